@@ -1,0 +1,88 @@
+"""Redundancy resolution: weighted pseudo-inverse (11)-(13) and joint-limit avoidance (15)-(16).
+
+Everything on 2x3 / 3x2 matrices is written out in closed form on Python floats
+(row-major tuples); :mod:`hil.oracle` holds the same equations in numpy for tests.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "velocity_weights_inverse",
+    "weighted_pinv",
+    "resolve_rates",
+    "joint_limit_cost",
+    "joint_limit_gradient",
+]
+
+Mat23 = tuple[float, float, float, float, float, float]
+Mat32 = tuple[float, float, float, float, float, float]
+Vec3 = tuple[float, float, float]
+
+
+def velocity_weights_inverse(qd_min: Vec3, qd_max: Vec3) -> Vec3:
+    """Diagonal of W^-1 from the joint velocity ranges, eq. (11): W_i = 1 / (v_i^U - v_i^L)^2."""
+    return tuple((hi - lo) ** 2 for lo, hi in zip(qd_min, qd_max))  # type: ignore[return-value]
+
+
+def weighted_pinv(j: Mat23, winv: Vec3) -> Mat32:
+    """J_W^+ = W^-1 J^T (J W^-1 J^T)^-1, eq. (12), row-major 3x2 (P11, P12, P21, P22, P31, P32).
+
+    ``winv`` is the diagonal of W^-1. Raises ZeroDivisionError at a singular J.
+    """
+    j11, j12, j13, j21, j22, j23 = j
+    w1, w2, w3 = winv
+    # Rows of W^-1 J^T
+    a1, b1 = w1 * j11, w1 * j21
+    a2, b2 = w2 * j12, w2 * j22
+    a3, b3 = w3 * j13, w3 * j23
+    # S = J W^-1 J^T (2x2 symmetric)
+    s11 = j11 * a1 + j12 * a2 + j13 * a3
+    s12 = j11 * b1 + j12 * b2 + j13 * b3
+    s22 = j21 * b1 + j22 * b2 + j23 * b3
+    det = s11 * s22 - s12 * s12
+    i11, i12, i22 = s22 / det, -s12 / det, s11 / det
+    return (a1 * i11 + b1 * i12, a1 * i12 + b1 * i22,
+            a2 * i11 + b2 * i12, a2 * i12 + b2 * i22,
+            a3 * i11 + b3 * i12, a3 * i12 + b3 * i22)
+
+
+def resolve_rates(j: Mat23, p: Mat32, xd1: float, xd2: float, qd0: Vec3) -> Vec3:
+    """qd = J_W^+ xd + (I - J_W^+ J) qd0, eq. (13), as J_W^+ (xd - J qd0) + qd0.
+
+    The projector is the n x n (3x3) one of (13); the text under Fig. 6 writes
+    (I - J J_W^+), which is 2x2 and cannot act on qd0 (DESIGN point 1).
+    """
+    j11, j12, j13, j21, j22, j23 = j
+    o1, o2, o3 = qd0
+    e1 = xd1 - (j11 * o1 + j12 * o2 + j13 * o3)
+    e2 = xd2 - (j21 * o1 + j22 * o2 + j23 * o3)
+    p11, p12, p21, p22, p31, p32 = p
+    return (p11 * e1 + p12 * e2 + o1, p21 * e1 + p22 * e2 + o2, p31 * e1 + p32 * e2 + o3)
+
+
+def joint_limit_cost(q: Vec3, q_min: Vec3, q_max: Vec3) -> float:
+    """h(q) = 1/3 sum ((q_i - a_i) / (a_i - y_i^U))^2, a_i = (y^U + y^L) / 2, eqs. (15)-(16).
+
+    Dimensionless: 0 at mid-range, 1/3 per joint at a limit.
+    """
+    h = 0.0
+    for qi, lo, hi in zip(q, q_min, q_max):
+        a = 0.5 * (hi + lo)
+        h += ((qi - a) / (a - hi)) ** 2
+    return h / 3.0
+
+
+def joint_limit_gradient(q1: float, q2: float, q3: float, q_min: Vec3, q_max: Vec3) -> Vec3:
+    """dh/dq_i = 2/3 (q_i - a_i) / (a_i - y_i^U)^2 (1/rad or 1/m).
+
+    The null-space velocity *descends* this: qd0 = -k W^-1 dh/dq (DESIGN point 2;
+    (14) as printed would ascend it and drive the joints into their limits; W^-1
+    makes the projected self-motion a descent direction, see hil.law).
+    """
+    a1 = 0.5 * (q_max[0] + q_min[0])
+    a2 = 0.5 * (q_max[1] + q_min[1])
+    a3 = 0.5 * (q_max[2] + q_min[2])
+    c = 2.0 / 3.0
+    return (c * (q1 - a1) / (a1 - q_max[0]) ** 2,
+            c * (q2 - a2) / (a2 - q_max[1]) ** 2,
+            c * (q3 - a3) / (a3 - q_max[2]) ** 2)
