@@ -78,7 +78,7 @@ def valve_feedforward(v_m_s: float, pa_pa: float, pb_pa: float, ps_pa: float, pt
         den = 0.5 * (ps_pa - pt_pa) * (area_a_m2 + area_b_m2)
     if not den >= floor:
         den = floor
-    u = v_m_s / k_valve * sqrt((area_a_m2 ** 3 + area_b_m2 ** 3) / den)
+    u = v_m_s / k_valve * sqrt((area_a_m2 * area_a_m2 * area_a_m2 + area_b_m2 * area_b_m2 * area_b_m2) / den)
     if u > 1.0:
         return 1.0
     if u < -1.0:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from math import cos, sin
 
-__all__ = ["forward_kinematics", "jacobian"]
+__all__ = ["forward_kinematics", "jacobian", "kinematics"]
 
 
 def forward_kinematics(q1: float, q2: float, q3: float, l1_m: float, l2_m: float) -> tuple[float, float]:
@@ -36,3 +36,14 @@ def jacobian(q1: float, q2: float, q3: float, l1_m: float, l2_m: float
     rs, rc = r * sa, r * ca
     return (-l1_m * sin(q1) - rs, rs, ca,
             l1_m * cos(q1) + rc, -rc, sa)
+
+
+def kinematics(q1: float, q2: float, q3: float, l1_m: float, l2_m: float
+               ) -> tuple[float, float, float, float, float, float, float, float]:
+    """(x1, x2, J11, J12, J13, J21, J22, J23): (1)-(2) and (5) sharing their sines and cosines."""
+    r = l2_m + q3
+    a = q1 - q2
+    ca, sa = cos(a), sin(a)
+    c1, s1 = l1_m * cos(q1), l1_m * sin(q1)
+    rs, rc = r * sa, r * ca
+    return c1 + rc, s1 + rs, -s1 - rs, rs, ca, c1 + rc, -rc, sa

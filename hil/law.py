@@ -22,9 +22,9 @@ measurements; :meth:`ToolPointLaw.step` returns three spool fractions in [-1, 1]
 from __future__ import annotations
 
 from hil.actuator import lever_arm, pi_step, valve_feedforward
-from hil.kinematics import forward_kinematics, jacobian
+from hil.kinematics import forward_kinematics, kinematics
 from hil.params import Controller, Manipulator
-from hil.redundancy import joint_limit_gradient, resolve_rates, velocity_weights_inverse, weighted_pinv
+from hil.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse, weighted_rates
 from hil.reference import compensation_reference, tool_point_earth
 
 __all__ = ["ToolPointLaw", "COMPENSATE", "HOLD"]
@@ -40,45 +40,40 @@ class ToolPointLaw:
 
     Units: q (rad, rad, m), q_dot (rad/s, rad/s, m/s), pressures (Pa), MRU sample
     (h m, h_dot m/s, phi rad, phi_dot rad/s). After each step the intermediate
-    signals are readable as attributes (``x``, ``x_ref``, ``qd_ref``, ``v_ref``,
-    ``u_ff``) for telemetry.
+    signals are readable as properties (``x``, ``xd``, ``x_ref``, ``xd_ref``,
+    ``qd_ref``, ``v_ref``, ``u_ff``) for telemetry; the cycle itself only stores
+    one tuple.
     """
 
     __slots__ = (
-        "_l1", "_l2", "_qmin", "_qmax", "_winv", "_kp", "_kd", "_kh", "_e",
-        "_lev1", "_lev2", "_aa", "_ab", "_kv", "_ps", "_pt", "_dpmin", "_pikp", "_piki", "_wff",
-        "dt_s", "integral", "mode", "target",
-        "x", "xd", "x_ref", "xd_ref", "qd_ref", "v_ref", "u_ff",
+        "_l1", "_l2", "_e", "_k",
+        "dt_s", "integral", "mode", "target", "_sig",
     )
 
     def __init__(self, manip: Manipulator, ctrl: Controller) -> None:
         self._l1 = manip.link1_m
         self._l2 = manip.link2_m
-        self._qmin = manip.q_min
-        self._qmax = manip.q_max
-        self._winv = velocity_weights_inverse(ctrl.qd_min, ctrl.qd_max)
-        self._kp = ctrl.kp_task_1_s
-        self._kd = ctrl.kd_task
-        self._kh = ctrl.null_space_gain if ctrl.null_space else 0.0
-        self._e = manip.base_offset_m
         lv = manip.levers
-        self._lev1 = (lv[0].radius_m, lv[0].pivot_distance_m, lv[0].psi0_rad)
-        self._lev2 = (lv[1].radius_m, lv[1].pivot_distance_m, lv[1].psi0_rad)
-        self._aa = tuple(c.area_a_m2 for c in manip.cylinders)
-        self._ab = tuple(c.area_b_m2 for c in manip.cylinders)
-        self._kv = tuple(manip.valve_gain(i) for i in range(3))
-        self._ps = manip.supply_pa
-        self._pt = manip.tank_pa
-        self._dpmin = ctrl.dp_min_frac * manip.supply_pa
-        self._pikp = ctrl.pi_kp_1_m_s
-        self._piki = ctrl.pi_ki_1_m
-        self._wff = ctrl.ff_weight
+        winv = velocity_weights_inverse(ctrl.qd_min, ctrl.qd_max)
+        kh = ctrl.null_space_gain if ctrl.null_space else 0.0
+        centre, coef = joint_limit_gradient_coefficients(manip.q_min, manip.q_max)
+        # every constant of the cycle in one tuple, unpacked once per step
+        self._k = (
+            manip.link1_m, manip.link2_m, ctrl.kp_task_1_s, ctrl.kd_task, winv, centre,
+            tuple(-kh * w * c for w, c in zip(winv, coef)),
+            (lv[0].radius_m, lv[0].pivot_distance_m, lv[0].psi0_rad),
+            (lv[1].radius_m, lv[1].pivot_distance_m, lv[1].psi0_rad),
+            tuple(c.area_a_m2 for c in manip.cylinders), tuple(c.area_b_m2 for c in manip.cylinders),
+            tuple(manip.valve_gain(i) for i in range(3)), manip.supply_pa, manip.tank_pa,
+            ctrl.dp_min_frac * manip.supply_pa, ctrl.ff_weight, 1.0 / ctrl.rate_hz,
+            ctrl.pi_kp_1_m_s, ctrl.pi_ki_1_m,
+        )
+        self._e = manip.base_offset_m
         self.dt_s = 1.0 / ctrl.rate_hz
         self.integral = [0.0, 0.0, 0.0]
         self.mode = COMPENSATE
         self.target = (0.0, 0.0)
-        self.x = self.xd = self.x_ref = self.xd_ref = (0.0, 0.0)
-        self.qd_ref = self.v_ref = self.u_ff = (0.0, 0.0, 0.0)
+        self._sig = (0.0,) * 17
 
     # ------------------------------------------------------------------ targets
 
@@ -108,54 +103,75 @@ class ToolPointLaw:
     def step(self, q: tuple[float, float, float], qd: tuple[float, float, float],
              pa: tuple[float, float, float], pb: tuple[float, float, float],
              mru: tuple[float, float, float, float]) -> tuple[float, float, float]:
-        """One control cycle: measurements in, spool fractions (u1, u2, u3) out."""
+        """One control cycle: measurements in, spool fractions (u1, u2, u3) out.
+
+        The reference is (29)-(33) from the MRU sample in compensate mode, the
+        captured base-frame point (zero velocity) in hold mode.
+        """
         if self.mode == COMPENSATE:
             xr1, xr2, xdr1, xdr2 = compensation_reference(
                 self.target[0], self.target[1], mru[0], mru[1], mru[2], mru[3], self._e)
         else:
             xr1, xr2 = self.target
             xdr1 = xdr2 = 0.0
-        return self.step_reference(q, qd, pa, pb, xr1, xr2, xdr1, xdr2)
-
-    def step_reference(self, q: tuple[float, float, float], qd: tuple[float, float, float],
-                       pa: tuple[float, float, float], pb: tuple[float, float, float],
-                       xr1: float, xr2: float, xdr1: float, xdr2: float) -> tuple[float, float, float]:
-        """One control cycle towards a given base-frame reference (m, m/s)."""
         q1, q2, q3 = q
         qd1, qd2, qd3 = qd
-        l1, l2 = self._l1, self._l2
-        x1, x2 = forward_kinematics(q1, q2, q3, l1, l2)
-        j = jacobian(q1, q2, q3, l1, l2)
-        xd1 = j[0] * qd1 + j[1] * qd2 + j[2] * qd3
-        xd2 = j[3] * qd1 + j[4] * qd2 + j[5] * qd3
-        kp, kd = self._kp, self._kd
+        (l1, l2, kp, kd, winv, (a1, a2, a3), (n1, n2, n3), lev1, lev2, aa, ab, kv, ps, pt, dpmin, wff,
+         dt, pkp, pki) = self._k
+        x1, x2, j11, j12, j13, j21, j22, j23 = kinematics(q1, q2, q3, l1, l2)
+        j = (j11, j12, j13, j21, j22, j23)
+        xd1 = j11 * qd1 + j12 * qd2 + j13 * qd3
+        xd2 = j21 * qd1 + j22 * qd2 + j23 * qd3
         xc1 = xdr1 + kp * (xr1 - x1) + kd * (xdr1 - xd1)
         xc2 = xdr2 + kp * (xr2 - x2) + kd * (xdr2 - xd2)
-        p = weighted_pinv(j, self._winv)
-        kh = self._kh
-        if kh:
-            g1, g2, g3 = joint_limit_gradient(q1, q2, q3, self._qmin, self._qmax)
-            w = self._winv
-            qd0 = (-kh * w[0] * g1, -kh * w[1] * g2, -kh * w[2] * g3)
-        else:
-            qd0 = (0.0, 0.0, 0.0)
-        r1, r2, r3 = resolve_rates(j, p, xc1, xc2, qd0)
-        c1 = lever_arm(q1, *self._lev1)
-        c2 = lever_arm(q2, *self._lev2)
+        # q0_dot = -k_h W^-1 dh/dq, with dh/dq_i = c_i (q_i - a_i) and n_i = -k_h W^-1_i c_i
+        r1, r2, r3 = weighted_rates(j, winv, xc1, xc2, (n1 * (q1 - a1), n2 * (q2 - a2), n3 * (q3 - a3)))
+        c1 = lever_arm(q1, *lev1)
+        c2 = lever_arm(q2, *lev2)
         vr1, vr2, vr3 = c1 * r1, c2 * r2, r3
-        aa, ab, kv, ps, pt, dpmin, wff = self._aa, self._ab, self._kv, self._ps, self._pt, self._dpmin, self._wff
         f1 = wff * valve_feedforward(vr1, pa[0], pb[0], ps, pt, aa[0], ab[0], kv[0], dpmin)
         f2 = wff * valve_feedforward(vr2, pa[1], pb[1], ps, pt, aa[1], ab[1], kv[1], dpmin)
         f3 = wff * valve_feedforward(vr3, pa[2], pb[2], ps, pt, aa[2], ab[2], kv[2], dpmin)
-        integ, dt, pkp, pki = self.integral, self.dt_s, self._pikp, self._piki
+        integ = self.integral
         u1, integ[0] = pi_step(integ[0], vr1 - c1 * qd1, dt, pkp[0], pki[0], f1)
         u2, integ[1] = pi_step(integ[1], vr2 - c2 * qd2, dt, pkp[1], pki[1], f2)
         u3, integ[2] = pi_step(integ[2], vr3 - qd3, dt, pkp[2], pki[2], f3)
-        self.x = (x1, x2)
-        self.xd = (xd1, xd2)
-        self.x_ref = (xr1, xr2)
-        self.xd_ref = (xdr1, xdr2)
-        self.qd_ref = (r1, r2, r3)
-        self.v_ref = (vr1, vr2, vr3)
-        self.u_ff = (f1, f2, f3)
+        self._sig = (x1, x2, xd1, xd2, xr1, xr2, xdr1, xdr2, r1, r2, r3, vr1, vr2, vr3, f1, f2, f3)
         return u1, u2, u3
+
+    # ------------------------------------------------------------------ last cycle's signals
+
+    @property
+    def x(self) -> tuple[float, float]:
+        """Tool point f(q) in the base frame (m)."""
+        return self._sig[0:2]
+
+    @property
+    def xd(self) -> tuple[float, float]:
+        """Tool velocity J q_dot in the base frame (m/s)."""
+        return self._sig[2:4]
+
+    @property
+    def x_ref(self) -> tuple[float, float]:
+        """Reference tool point in the base frame (m)."""
+        return self._sig[4:6]
+
+    @property
+    def xd_ref(self) -> tuple[float, float]:
+        """Reference tool velocity in the base frame (m/s)."""
+        return self._sig[6:8]
+
+    @property
+    def qd_ref(self) -> tuple[float, float, float]:
+        """Joint velocity reference of (13) (rad/s, rad/s, m/s)."""
+        return self._sig[8:11]
+
+    @property
+    def v_ref(self) -> tuple[float, float, float]:
+        """Cylinder velocity reference C(q) q_ref_dot (m/s)."""
+        return self._sig[11:14]
+
+    @property
+    def u_ff(self) -> tuple[float, float, float]:
+        """Weighted feed-forward spool fractions w_ff D(p) v_ref."""
+        return self._sig[14:17]

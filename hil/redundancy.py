@@ -12,6 +12,8 @@ __all__ = [
     "resolve_rates",
     "joint_limit_cost",
     "joint_limit_gradient",
+    "joint_limit_gradient_coefficients",
+    "weighted_rates",
 ]
 
 Mat23 = tuple[float, float, float, float, float, float]
@@ -60,6 +62,28 @@ def resolve_rates(j: Mat23, p: Mat32, xd1: float, xd2: float, qd0: Vec3) -> Vec3
     return (p11 * e1 + p12 * e2 + o1, p21 * e1 + p22 * e2 + o2, p31 * e1 + p32 * e2 + o3)
 
 
+def weighted_rates(j: Mat23, winv: Vec3, xd1: float, xd2: float, qd0: Vec3) -> Vec3:
+    """resolve_rates(j, weighted_pinv(j, winv), xd1, xd2, qd0) fused: eq. (12)-(13) in one pass.
+
+    qd = W^-1 J^T (J W^-1 J^T)^-1 (xd - J qd0) + qd0, without forming J_W^+.
+    """
+    j11, j12, j13, j21, j22, j23 = j
+    w1, w2, w3 = winv
+    o1, o2, o3 = qd0
+    e1 = xd1 - (j11 * o1 + j12 * o2 + j13 * o3)
+    e2 = xd2 - (j21 * o1 + j22 * o2 + j23 * o3)
+    a1, b1 = w1 * j11, w1 * j21
+    a2, b2 = w2 * j12, w2 * j22
+    a3, b3 = w3 * j13, w3 * j23
+    s11 = j11 * a1 + j12 * a2 + j13 * a3
+    s12 = j11 * b1 + j12 * b2 + j13 * b3
+    s22 = j21 * b1 + j22 * b2 + j23 * b3
+    det = s11 * s22 - s12 * s12
+    y1 = (s22 * e1 - s12 * e2) / det
+    y2 = (s11 * e2 - s12 * e1) / det
+    return a1 * y1 + b1 * y2 + o1, a2 * y1 + b2 * y2 + o2, a3 * y1 + b3 * y2 + o3
+
+
 def joint_limit_cost(q: Vec3, q_min: Vec3, q_max: Vec3) -> float:
     """h(q) = 1/3 sum ((q_i - a_i) / (a_i - y_i^U))^2, a_i = (y^U + y^L) / 2, eqs. (15)-(16).
 
@@ -72,6 +96,13 @@ def joint_limit_cost(q: Vec3, q_min: Vec3, q_max: Vec3) -> float:
     return h / 3.0
 
 
+def joint_limit_gradient_coefficients(q_min: Vec3, q_max: Vec3) -> tuple[Vec3, Vec3]:
+    """(a, c) with dh/dq_i = c_i (q_i - a_i): a_i = (y^U + y^L) / 2, c_i = 2 / (3 (a_i - y_i^U)^2)."""
+    a = tuple(0.5 * (hi + lo) for lo, hi in zip(q_min, q_max))
+    c = tuple(2.0 / 3.0 / (ai - hi) ** 2 for ai, hi in zip(a, q_max))
+    return a, c  # type: ignore[return-value]
+
+
 def joint_limit_gradient(q1: float, q2: float, q3: float, q_min: Vec3, q_max: Vec3) -> Vec3:
     """dh/dq_i = 2/3 (q_i - a_i) / (a_i - y_i^U)^2 (1/rad or 1/m).
 
@@ -79,10 +110,5 @@ def joint_limit_gradient(q1: float, q2: float, q3: float, q_min: Vec3, q_max: Ve
     (14) as printed would ascend it and drive the joints into their limits; W^-1
     makes the projected self-motion a descent direction, see hil.law).
     """
-    a1 = 0.5 * (q_max[0] + q_min[0])
-    a2 = 0.5 * (q_max[1] + q_min[1])
-    a3 = 0.5 * (q_max[2] + q_min[2])
-    c = 2.0 / 3.0
-    return (c * (q1 - a1) / (a1 - q_max[0]) ** 2,
-            c * (q2 - a2) / (a2 - q_max[1]) ** 2,
-            c * (q3 - a3) / (a3 - q_max[2]) ** 2)
+    (a1, a2, a3), (c1, c2, c3) = joint_limit_gradient_coefficients(q_min, q_max)
+    return c1 * (q1 - a1), c2 * (q2 - a2), c3 * (q3 - a3)

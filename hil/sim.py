@@ -128,8 +128,9 @@ def summarize(rows: np.ndarray, q_min, q_max) -> dict:
     q = rows[:, ci("q1_rad"):ci("q3_m") + 1]
     u = rows[:, ci("u1_cmd"):ci("u3_cmd") + 1]
     sat = np.abs(u) >= 1.0 - 1e-9
-    margin = np.minimum(q - np.asarray(q_min), np.asarray(q_max) - q).min(axis=0)
+    margins = np.minimum(q - np.asarray(q_min), np.asarray(q_max) - q)
     n = len(t)
+    tail = margins[n - max(1, n // 10):]
     dt = (t[1] - t[0]) if n > 1 else 0.0
     heave_rms = float(np.sqrt(np.mean(heave**2)))
     err_rms = float(np.sqrt(np.mean(err**2)))
@@ -144,7 +145,8 @@ def summarize(rows: np.ndarray, q_min, q_max) -> dict:
         "heave_rms_mm": 1e3 * heave_rms,
         "pitch_rms_deg": float(np.degrees(np.sqrt(np.mean(rows[:, ci("pitch_rad")] ** 2)))),
         "error_ratio": err_rms / heave_rms if heave_rms > 0 else float("inf"),
-        "min_limit_margin": [float(v) for v in margin],
+        "min_limit_margin": [float(v) for v in margins.min(axis=0)],
+        "final_limit_margin": [float(v) for v in tail.min(axis=0)],
         "spool_saturated_frac": float(sat.any(axis=1).mean()),
         "spool_saturated_frac_per_valve": [float(v) for v in sat.mean(axis=0)],
     }

@@ -15,7 +15,12 @@ Input: spool commands u (fraction, clipped to [-1, 1]) and the base motion
 Mechanics (Lagrange on the moving base, in the base frame):
     M(q) q_ddot = tau_cyl(q, q_dot, p) - b(q, q_dot) - Q_field(q, q_dot, base)
 where the field term carries gravity, the base's translation acceleration, and
-the Euler, centrifugal and Coriolis terms of the pitching frame. Bodies: link 1
+the Euler, centrifugal and Coriolis terms of the pitching frame. Each body's
+generalized force is -m J^T a with a the acceleration its COM would have at
+q_ddot = 0 (earth frame, expressed in the base frame). Every body on link 2 sits
+on its axis at distance s from joint 2, so their sums reduce to the moments
+sum m, sum m s, sum m s^2 (and the same over the telescoping bodies): the code
+works with those, no loop over bodies. Bodies: link 1
 (mass, COM, inertia), link 2, the telescope sliding in link 2, a point payload at
 the tool point. tau_cyl_i = (dl_i/dq_i) F_i with F = pA A_A - pB A_B - b v -
 F_c tanh(v / v_eps) + end-stop force (cylinder coordinates; see hil.actuator for
@@ -165,56 +170,45 @@ class RigModel:
         mp_ = self.params
         q1, q2, q3, w1, w2r, w3 = x[0], x[1], x[2], x[3], x[4], x[5]
         phi, phid, phidd, aax, aay = base
+        # gravity and base translation as an acceleration field, in the base frame
         cp, sp = cos(phi), sin(phi)
-        gax = aax
         gay = aay + GRAVITY_M_S2
-        gx = cp * gax + sp * gay
-        gy = -sp * gax + cp * gay
-        pd2 = phid * phid
+        gx = cp * aax + sp * gay
+        gy = -sp * aax + cp * gay
         c1, s1 = cos(q1), sin(q1)
-        a12 = q1 - q2
-        c12, s12 = cos(a12), sin(a12)
-        w2 = w1 - w2r                      # absolute rate of link 2
+        c12, s12 = cos(q1 - q2), sin(q1 - q2)
+        cq2, sq2 = cos(q2), sin(q2)
         iz = i2 + i3
-        # --- link 1 COM: r = lc1 e1, r_dot = lc1 w1 n1
-        rx, ry = lc1 * c1, lc1 * s1
-        vx, vy = -lc1 * w1 * s1, lc1 * w1 * c1
-        ax = -lc1 * w1 * w1 * c1 + gx - phidd * ry - pd2 * rx - 2.0 * phid * vy
-        ay = -lc1 * w1 * w1 * s1 + gy + phidd * rx - pd2 * ry + 2.0 * phid * vx
-        f1 = -m1 * (-lc1 * s1 * ax + lc1 * c1 * ay) - (i1 + iz) * phidd
-        f2 = iz * phidd
-        f3 = 0.0
-        # --- points on link 2 at distance s from joint 2: (mass, s, delta)
-        m11 = i1 + m1 * lc1 * lc1 + iz
-        m12 = -iz
-        m13 = 0.0
-        m22 = iz
-        m33 = 0.0
-        cq2 = cos(q2)
-        sq2 = sin(q2)
-        bx, by = -l1 * w1 * w1 * c1, -l1 * w1 * w1 * s1     # joint-2 centripetal acceleration
-        j2x, j2y = -l1 * w1 * s1, l1 * w1 * c1                # joint-2 velocity
-        for m, s, dlt in ((m2, lc2, 0.0), (m3, lc3 + q3, 1.0), (mp, l2 + q3, 1.0)):
-            if m == 0.0:
-                continue
-            sd = dlt * w3
-            rx = l1 * c1 + s * c12
-            ry = l1 * s1 + s * s12
-            vx = j2x - s * w2 * s12 + sd * c12
-            vy = j2y + s * w2 * c12 + sd * s12
-            ax = bx - s * w2 * w2 * c12 - 2.0 * sd * w2 * s12 + gx - phidd * ry - pd2 * rx - 2.0 * phid * vy
-            ay = by - s * w2 * w2 * s12 + 2.0 * sd * w2 * c12 + gy + phidd * rx - pd2 * ry + 2.0 * phid * vx
-            # columns of the point's Jacobian: col1 = L1 n1 + s n, col2 = -s n, col3 = delta u
-            n_dot_a = -s12 * ax + c12 * ay
-            f1 -= m * (l1 * (-s1 * ax + c1 * ay) + s * n_dot_a)
-            f2 += m * s * n_dot_a
-            f3 -= m * dlt * (c12 * ax + s12 * ay)
-            if need_mass:
-                m11 += m * (l1 * l1 + s * s + 2.0 * l1 * s * cq2)
-                m12 -= m * (s * s + l1 * s * cq2)
-                m13 -= m * dlt * l1 * sq2
-                m22 += m * s * s
-                m33 += m * dlt * dlt
+        # Mass moments of the bodies on link 2 about joint 2 (s = distance along link 2,
+        # delta = ds/dq3): link 2 (s = lc2, delta 0), telescope (lc3 + q3, 1), payload (L2 + q3, 1).
+        s3, s4 = lc3 + q3, l2 + q3
+        k0 = m2 + m3 + mp                                  # sum m
+        k1 = m2 * lc2 + m3 * s3 + mp * s4                  # sum m s
+        k2 = m2 * lc2 * lc2 + m3 * s3 * s3 + mp * s4 * s4  # sum m s^2
+        d0 = m3 + mp                                       # sum m delta
+        d1 = m3 * s3 + mp * s4                             # sum m delta s
+        # Absolute (earth) angular rates of links 1 and 2, and the field at joint 2 projected
+        # on link 2's axis u, its normal n and link 1's normal n1 (see the module docstring).
+        wa1 = w1 + phid
+        wa2 = w1 - w2r + phid
+        gn1 = -s1 * gx + c1 * gy
+        n10 = gn1 + phidd * l1
+        n0 = -l1 * wa1 * wa1 * sq2 + phidd * l1 * cq2 - s12 * gx + c12 * gy
+        u0 = -l1 * wa1 * wa1 * cq2 - phidd * l1 * sq2 + c12 * gx + s12 * gy
+        cor = 2.0 * w3 * wa2
+        t2 = k1 * n0 + k2 * phidd + d1 * cor
+        f1 = (-m1 * lc1 * (gn1 + phidd * lc1) - (i1 + iz) * phidd
+              - l1 * (k0 * n10 + k1 * (wa2 * wa2 * sq2 + phidd * cq2) + d0 * cor * cq2) - t2)
+        f2 = t2 + iz * phidd
+        f3 = -d0 * u0 + d1 * wa2 * wa2
+        if need_mass:
+            m11 = i1 + m1 * lc1 * lc1 + iz + k0 * l1 * l1 + k2 + 2.0 * l1 * cq2 * k1
+            m12 = -iz - k2 - l1 * cq2 * k1
+            m13 = -l1 * sq2 * d0
+            m22 = iz + k2
+            m33 = d0
+        else:
+            m11 = m12 = m13 = m22 = m33 = 0.0
         # --- cylinders: friction and end stops in cylinder coordinates
         lev = self._lev
         la, ca = cylinder_geometry(q1, *lev[0])
