@@ -3,8 +3,8 @@
 Scenario: the default rig from rest at sim.q0, open loop, spools driven by
 smooth sinusoids (|u| <= 0.15), the platform moving under the default sea state,
 for --duration seconds. Reference: solve_ivp(Radau) at rtol 1e-9 on the same
-f(t, x, u, base) (RigModel.rhs). Accuracy: RMS over time of the earth-frame...
-tool-point deviation (mm) and of the chamber pressures (bar) from the reference.
+f(t, x, u, base) (RigModel.rhs). Accuracy: RMS over time of the tool-point
+deviation (mm) and of the chamber pressures (bar) from the reference.
 For each fixed step it prints the accuracy and the real-time factor (median of
 --repeats runs); then, for solve_ivp methods at a ladder of tolerances, the
 cheapest run at least as accurate as the default 0.5 ms step, and the time ratio.
@@ -75,6 +75,31 @@ def run_ivp(cfg, platform, method: str, rtol: float, duration: float, t_out: np.
     return sol.y.T, wall, sol.nfev
 
 
+def oil_column_modes(cfg) -> list[tuple[float, float]]:
+    """(frequency Hz, damping ratio) of the rig linearised at rest at sim.q0, Coulomb friction
+    left out (it only damps near zero velocity), spool modes excluded."""
+    import dataclasses
+
+    m = dataclasses.replace(cfg.manipulator, coulomb_n=(0.0, 0.0, 0.0))
+    rig = RigModel(m)
+    x0 = np.array(rig.equilibrium_state(cfg.sim.q0))
+    a = np.zeros((18, 18))
+    for i in range(18):
+        h = 1e-6 * max(1.0, abs(x0[i]))
+        xp, xm = x0.copy(), x0.copy()
+        xp[i] += h
+        xm[i] -= h
+        a[:, i] = (np.array(rig.rhs(0.0, xp, (0, 0, 0))) - np.array(rig.rhs(0.0, xm, (0, 0, 0)))) / (2 * h)
+    spool_hz = set(round(f, 3) for f in m.valve_bandwidth_hz)
+    out = []
+    for ev in np.linalg.eigvals(a):
+        if ev.imag > 1e-6:
+            f = abs(ev) / (2 * np.pi)
+            if round(f, 3) not in spool_hz:
+                out.append((f, -ev.real / abs(ev)))
+    return sorted(out)
+
+
 def deviation(cfg, a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     m = cfg.manipulator
     pa = np.array([forward_kinematics(*r[:3], m.link1_m, m.link2_m) for r in a])
@@ -113,7 +138,7 @@ def main() -> None:
     print(f"\nsolve_ivp at matching accuracy (pos <= {pos0:.4f} mm and p <= {pres0:.4f} bar):")
     for method in ("Radau", "BDF", "LSODA"):
         found = None
-        for rtol in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7):
+        for rtol in (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7):
             y, wall, nfev = run_ivp(cfg, platform, method, rtol, dur, t_out)
             if y is None:
                 continue
@@ -127,7 +152,12 @@ def main() -> None:
         rtol, wall, nfev, pos, pres = found
         print(f"  {method:6}: rtol {rtol:g}: {wall:.2f} s wall ({nfev} evaluations), pos {pos:.4f} mm, "
               f"p {pres:.4f} bar -> fixed step is {wall / wall0:.1f}x faster")
+    print("\nnote: in closed loop the spool command changes every control cycle,")
+    print("so an adaptive solver restarts every 2 ms; the open-loop ratio above is its best case.")
     print(f"\ndefault step 0.5 ms: rig model alone runs {dur / wall0:.1f}x real time (target >= 5x)")
+    print("\noil-column modes, linearised at rest at sim.q0 (Coulomb friction off):")
+    for f, z in oil_column_modes(cfg):
+        print(f"  {f:7.2f} Hz  damping ratio {z:.3f}   w dt at 0.5 ms = {2 * np.pi * f * 5e-4:.2f}")
 
 
 if __name__ == "__main__":
