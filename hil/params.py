@@ -408,7 +408,8 @@ def _sim(raw: dict[str, Any], manip: Manipulator) -> SimSettings:
         duration_s=_pos(s, "sim", "duration_s"),
         seed=int(seed),
         q0=q0,  # type: ignore[arg-type]
-        rig_step_s=_check("sim.rig_step_s", float(s["rig_step_s"]), 0.0, 0.01),
+        # above 1 ms the telescope's end stop is past the integrator's stability limit
+        rig_step_s=_check("sim.rig_step_s", float(s["rig_step_s"]), 0.0, 0.001),
     )
 
 

@@ -38,13 +38,15 @@ Integrator (:meth:`RigModel.step`), fixed step dt, default 0.5 ms:
      end-stop damping, taken implicitly so they cannot destabilise the step;
   3. positions: q_{n+1} = q_n + dt q_dot_{n+1} (symplectic with 2.);
   4. pressures: linearly implicit Euler in the orifice and leakage conductance
-     dQ/dp (unbounded at small dp and small volumes), with the new cylinder
-     velocity (chamber volumes from step n), floored at the cavitation pressure.
+     dQ/dp (unbounded at small dp and small volumes); the compression term is the
+     piston displacement of the step over the mid-step chamber volume, so a
+     closed chamber conserves its oil; floored at the cavitation pressure.
 Why: the oil columns make stiff, lightly damped modes (15-130 Hz here) and the
 orifice conductance is stiffer still near dp = 0. Explicit RK4 would need
 dt <~ 0.1 ms; a full implicit method costs a Newton solve per step. This scheme is
-symplectic for the oil-spring/mass oscillation (stable for w dt < 2; w dt <= 0.45
-at 0.5 ms for the stiffest mode, the telescope against its end stop) and
+symplectic for the oil-spring/mass oscillation (stable for w dt < 2; w dt is
+about 1.0-1.3 at 0.5 ms for the stiffest case, the telescope against its end
+stop, which is why the step is 0.5 ms and not the 2 ms control period) and
 unconditionally stable for the dissipative terms, at ~1 evaluation of the model
 per step. `bench/rig_speed.py` compares it with scipy's solve_ivp at matching
 accuracy; `rhs` is the same model as a plain f(t, x, u, params) ODE for that.
@@ -282,7 +284,8 @@ class RigModel:
         dx += x[15:18]
         for i in range(3):
             w = self._spool_w[i]
-            uc = min(1.0, max(-1.0, u[i]))
+            uc = u[i]
+            uc = 1.0 if uc > 1.0 else (-1.0 if uc < -1.0 else (uc if uc == uc else 0.0))
             dx.append(w * w * (uc - x[12 + i]) - 2.0 * self.params.valve_damping_ratio[i] * w * x[15 + i])
         return dx
 
@@ -313,9 +316,15 @@ class RigModel:
         x[0] += dt * x[3]
         x[1] += dt * x[4]
         x[2] += dt * x[5]
-        # 4. pressures, linearly implicit in dQ/dp, with the new cylinder velocities
-        vel = (levers[0] * x[3], levers[1] * x[4], x[5])
-        terms = self._pressure_terms(x, xc, vel, opening)
+        # 4. pressures, linearly implicit in dQ/dp; the piston displacement of this step
+        #    over the mid-step volumes, so a closed chamber keeps its oil (V exp(p / beta))
+        lev, lmin = self._lev, self.derived.l_min
+        xn = (cylinder_geometry(x[0], *lev[0])[0] - lmin[0], cylinder_geometry(x[1], *lev[1])[0] - lmin[1],
+              x[2] - mp_.q_min[2])
+        inv_dt = 1.0 / dt
+        vel = ((xn[0] - xc[0]) * inv_dt, (xn[1] - xc[1]) * inv_dt, (xn[2] - xc[2]) * inv_dt)
+        xmid = (0.5 * (xn[0] + xc[0]), 0.5 * (xn[1] + xc[1]), 0.5 * (xn[2] + xc[2]))
+        terms = self._pressure_terms(x, xmid, vel, opening)
         kb = dt * mp_.bulk_modulus_pa
         pcav = mp_.cavitation_pa
         for i in range(3):
@@ -330,7 +339,10 @@ class RigModel:
     # ------------------------------------------------------------------ diagnostics
 
     def energy(self, x: list[float]) -> float:
-        """Mechanical + compressed-oil energy (J) at rest base: 1/2 qd^T M qd + potential + sum V p^2 / (2 beta).
+        """Mechanical + compressed-oil energy (J), base at rest: 1/2 qd^T M qd + potential + oil.
+
+        Oil: for dp = -beta dV / V the energy stored in a chamber of volume V at
+        gauge pressure p is V beta (exp(p / beta) - 1 - p / beta) (~ V p^2 / (2 beta)).
 
         Potential from gravity with the base level and still. Without supply
         inflow (closed valves, no leakage) and without base motion, it cannot grow.
@@ -346,8 +358,8 @@ class RigModel:
                               + m3 * (l1 * s1 + (lc3 + q3) * s12) + mp * (l1 * s1 + (l2 + q3) * s12))
         terms = self._pressure_terms(list(x), xc, vel, (0.0, 0.0, 0.0))
         beta = self.params.bulk_modulus_pa
-        oil = sum(t[5] * x[6 + 2 * i] ** 2 / (2 * beta) + t[6] * x[7 + 2 * i] ** 2 / (2 * beta)
-                  for i, t in enumerate(terms))
+        oil = sum(v * beta * math.expm1(p / beta) - v * p
+                  for i, t in enumerate(terms) for v, p in ((t[5], x[6 + 2 * i]), (t[6], x[7 + 2 * i])))
         # stop springs store energy too
         mp_ = self.params
         stop = 0.0

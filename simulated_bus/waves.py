@@ -3,7 +3,7 @@
 Modified Pierson-Moskowitz (24)-(26):
     S(w) = A / w^5 exp(-B / w^4),  A = 172.53 H^2 / T^4,  B = 689.97 / T^4
 (H significant height in m, T mean period in s, w in rad/s, S in m^2 s / rad).
-Its zeroth moment is A / (4 B) = H^2 / 16.03, so H = 4 sqrt(m0).
+Its zeroth moment is A / (4 B) = H^2 / 16.0, so H = 4 sqrt(m0).
 
 Time series (27)-(28), following Perez (2005):
     zeta(t) = sum_n sqrt(2 S(w_n*) dw) cos(w_n* t + eps_n)

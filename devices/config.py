@@ -1,0 +1,347 @@
+"""Rig configuration: the CAN bus, the CANopen devices and their PDO layouts.
+
+TOML in (``hil/data/rig.toml`` is the shipped default for the simulated rig),
+validated frozen dataclasses out. Errors name the field, e.g.
+``devices.valve2.node_id: 130 is outside 1..127``; the CLI exits 2 on them.
+Node ids, COB-ids, scalings and PDO mappings live here, never in code.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from hil.params import ConfigError
+
+__all__ = [
+    "ConfigError", "Signal", "Pdo", "Identity", "Device", "BusConfig", "GatewayConfig", "RigConfig",
+    "load_rig_config", "default_rig_config", "PROFILES", "TYPES",
+]
+
+PROFILES = ("cia406", "cia404", "cia408")
+
+TYPES: dict[str, tuple[str, int, int]] = {
+    # name: (struct code, bits, CANopen data type index)
+    "u8": ("B", 8, 0x0005), "i8": ("b", 8, 0x0002),
+    "u16": ("H", 16, 0x0006), "i16": ("h", 16, 0x0003),
+    "u32": ("I", 32, 0x0007), "i32": ("i", 32, 0x0004),
+}
+
+# signals the control loop reads (TPDOs) and writes (RPDOs)
+REQUIRED_INPUTS = ("q1_rad", "q2_rad", "q3_m", "pa1_pa", "pb1_pa", "pa2_pa", "pb2_pa", "pa3_pa", "pb3_pa")
+REQUIRED_OUTPUTS = ("u1", "u2", "u3")
+
+
+@dataclass(frozen=True, slots=True)
+class Signal:
+    """One mapped object: SI = offset + scale * raw."""
+
+    index: int
+    subindex: int
+    type: str
+    name: str
+    scale: float
+    offset: float
+
+    @property
+    def bits(self) -> int:
+        return TYPES[self.type][1]
+
+    @property
+    def code(self) -> str:
+        return TYPES[self.type][0]
+
+    @property
+    def raw_range(self) -> tuple[int, int]:
+        bits = self.bits
+        if self.type.startswith("u"):
+            return 0, (1 << bits) - 1
+        return -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+
+    @property
+    def mapping_entry(self) -> int:
+        """The 32-bit PDO mapping entry (index << 16 | subindex << 8 | bits), CiA 301."""
+        return (self.index << 16) | (self.subindex << 8) | self.bits
+
+
+@dataclass(frozen=True, slots=True)
+class Pdo:
+    """A TPDO or RPDO: its number (1..4), COB-id and mapped signals."""
+
+    number: int
+    cob_id: int
+    signals: tuple[Signal, ...]
+
+    @property
+    def dlc(self) -> int:
+        return sum(s.bits for s in self.signals) // 8
+
+    @property
+    def struct_format(self) -> str:
+        return "<" + "".join(s.code for s in self.signals)
+
+
+@dataclass(frozen=True, slots=True)
+class Identity:
+    """Object 0x1018: vendor-ID, product code, revision; serial checked only if given."""
+
+    vendor_id: int
+    product_code: int
+    revision: int
+    serial: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Device:
+    name: str
+    profile: str
+    node_id: int
+    heartbeat_ms: int
+    identity: Identity
+    tpdos: tuple[Pdo, ...]
+    rpdos: tuple[Pdo, ...]
+    consumer_heartbeat_ms: int = 0
+    setpoint_timeout_ms: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class BusConfig:
+    interface: str
+    channel: str
+    bitrate: int
+    max_load_frac: float
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class GatewayConfig:
+    node_id: int
+    heartbeat_ms: int
+    rate_hz: float
+    sync_cob_id: int
+    sdo_timeout_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class RigConfig:
+    bus: BusConfig
+    gateway: GatewayConfig
+    devices: tuple[Device, ...]
+
+    def device(self, name: str) -> Device:
+        for d in self.devices:
+            if d.name == name:
+                return d
+        raise KeyError(name)
+
+
+# --------------------------------------------------------------------------- parsing
+
+def _req(t: dict, key: str, where: str) -> Any:
+    if key not in t:
+        raise ConfigError(f"{where}.{key}: missing")
+    return t[key]
+
+
+def _int(t: dict, key: str, where: str, lo: int, hi: int, default: int | None = None) -> int:
+    v = t.get(key, default) if default is not None else _req(t, key, where)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f"{where}.{key}: {v!r} must be an integer")
+    if not lo <= v <= hi:
+        raise ConfigError(f"{where}.{key}: {v} is outside {lo}..{hi}")
+    return v
+
+
+def _num(t: dict, key: str, where: str, positive: bool = False, default: float | None = None) -> float:
+    v = t.get(key, default) if default is not None else _req(t, key, where)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"{where}.{key}: {v!r} must be a finite number")
+    if positive and not v > 0:
+        raise ConfigError(f"{where}.{key}: {v!r} must be > 0")
+    return float(v)
+
+
+def _check_keys(t: dict, allowed: set[str], where: str) -> None:
+    for k in t:
+        if k not in allowed:
+            raise ConfigError(f"{where}.{k}: unknown key (known here: {', '.join(sorted(allowed))})")
+
+
+def _signal(s: Any, where: str) -> Signal:
+    if not isinstance(s, dict):
+        raise ConfigError(f"{where}: must be a table")
+    _check_keys(s, {"object", "type", "name", "scale", "offset"}, where)
+    obj = _req(s, "object", where)
+    try:
+        idx_s, sub_s = str(obj).split(":")
+        index, sub = int(idx_s, 0), int(sub_s, 0)
+    except ValueError:
+        raise ConfigError(f"{where}.object: {obj!r} must be 'INDEX:SUBINDEX', e.g. '0x6004:0'") from None
+    if not 0x1000 <= index <= 0xFFFF or not 0 <= sub <= 0xFF:
+        raise ConfigError(f"{where}.object: {obj!r} is outside 0x1000..0xFFFF:0..255")
+    typ = _req(s, "type", where)
+    if typ not in TYPES:
+        raise ConfigError(f"{where}.type: {typ!r} must be one of {', '.join(TYPES)}")
+    name = _req(s, "name", where)
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ConfigError(f"{where}.name: {name!r} must be an identifier")
+    scale = _num(s, "scale", where)
+    if scale == 0.0:
+        raise ConfigError(f"{where}.scale: must not be 0")
+    return Signal(index, sub, typ, name, scale, _num(s, "offset", where, default=0.0))
+
+
+def _pdos(d: dict, key: str, where: str) -> tuple[Pdo, ...]:
+    out = []
+    for i, p in enumerate(d.get(key, [])):
+        w = f"{where}.{key}[{i}]"
+        if not isinstance(p, dict):
+            raise ConfigError(f"{w}: must be a table")
+        _check_keys(p, {"number", "cob_id", "signals"}, w)
+        sigs = tuple(_signal(s, f"{w}.signals[{j}]") for j, s in enumerate(_req(p, "signals", w)))
+        if not sigs:
+            raise ConfigError(f"{w}.signals: must map at least one object")
+        pdo = Pdo(_int(p, "number", w, 1, 4), _int(p, "cob_id", w, 0x181, 0x57F), sigs)
+        if sum(s.bits for s in sigs) > 64:
+            raise ConfigError(f"{w}.signals: {sum(s.bits for s in sigs)} bits exceed the 64 of one CAN frame")
+        out.append(pdo)
+    nums = [p.number for p in out]
+    if len(set(nums)) != len(nums):
+        raise ConfigError(f"{where}.{key}: PDO numbers repeat ({nums})")
+    return tuple(out)
+
+
+def _device(name: str, d: Any) -> Device:
+    where = f"devices.{name}"
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: must be a table")
+    _check_keys(d, {"profile", "node_id", "heartbeat_ms", "identity", "tpdo", "rpdo",
+                    "consumer_heartbeat_ms", "setpoint_timeout_ms"}, where)
+    profile = _req(d, "profile", where)
+    if profile not in PROFILES:
+        raise ConfigError(f"{where}.profile: {profile!r} must be one of {', '.join(PROFILES)}")
+    ident = _req(d, "identity", where)
+    if not isinstance(ident, dict):
+        raise ConfigError(f"{where}.identity: must be a table")
+    _check_keys(ident, {"vendor_id", "product_code", "revision", "serial"}, f"{where}.identity")
+    iw = f"{where}.identity"
+    identity = Identity(_int(ident, "vendor_id", iw, 0, 0xFFFFFFFF), _int(ident, "product_code", iw, 0, 0xFFFFFFFF),
+                        _int(ident, "revision", iw, 0, 0xFFFFFFFF),
+                        _int(ident, "serial", iw, 0, 0xFFFFFFFF) if "serial" in ident else None)
+    dev = Device(
+        name=name, profile=profile, node_id=_int(d, "node_id", where, 1, 127),
+        heartbeat_ms=_int(d, "heartbeat_ms", where, 0, 65535), identity=identity,
+        tpdos=_pdos(d, "tpdo", where), rpdos=_pdos(d, "rpdo", where),
+        consumer_heartbeat_ms=_int(d, "consumer_heartbeat_ms", where, 0, 65535, default=0),
+        setpoint_timeout_ms=_int(d, "setpoint_timeout_ms", where, 0, 65535, default=0),
+    )
+    if profile == "cia408":
+        if len(dev.rpdos) != 1 or len(dev.tpdos) != 1:
+            raise ConfigError(f"{where}: a cia408 valve needs exactly one tpdo and one rpdo")
+        objs = [(s.index, s.subindex) for s in dev.rpdos[0].signals]
+        if objs != [(0x6040, 0), (0x6300, 1)]:
+            raise ConfigError(f"{where}.rpdo[0].signals: must map 0x6040:0 (control word) then 0x6300:1 (setpoint)")
+        objs = [(s.index, s.subindex) for s in dev.tpdos[0].signals]
+        if objs != [(0x6041, 0), (0x6301, 1)]:
+            raise ConfigError(f"{where}.tpdo[0].signals: must map 0x6041:0 (status word) then 0x6301:1 (actual)")
+        if dev.consumer_heartbeat_ms == 0:
+            raise ConfigError(f"{where}.consumer_heartbeat_ms: a valve must watch the master's heartbeat (> 0)")
+    elif dev.rpdos:
+        raise ConfigError(f"{where}.rpdo: a {profile} sensor takes no RPDO")
+    if profile == "cia406":
+        if [(s.index, s.subindex) for p in dev.tpdos for s in p.signals][:1] != [(0x6004, 0)]:
+            raise ConfigError(f"{where}.tpdo[0].signals[0]: an encoder maps 0x6004:0 (position value) first")
+    if profile == "cia404":
+        for p in dev.tpdos:
+            for s in p.signals:
+                if s.index not in (0x7130, 0x9130):
+                    raise ConfigError(f"{where}.tpdo: {s.name} maps 0x{s.index:04X}; a cia404 input maps "
+                                      "0x7130 (INT16) or 0x9130 (INT32)")
+    return dev
+
+
+def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
+    """Validate a parsed TOML document into a :class:`RigConfig`."""
+    _check_keys(raw, {"bus", "gateway", "devices"}, "rig")
+    b = _req(raw, "bus", "rig")
+    _check_keys(b, {"interface", "channel", "bitrate", "max_load_frac", "options"}, "bus")
+    interface = _req(b, "interface", "bus")
+    if not isinstance(interface, str) or not interface:
+        raise ConfigError(f"bus.interface: {interface!r} must be a python-can interface name")
+    load = _num(b, "max_load_frac", "bus", positive=True, default=0.8)
+    if load > 1.0:
+        raise ConfigError(f"bus.max_load_frac: {load} must be <= 1")
+    options = b.get("options", {})
+    if not isinstance(options, dict):
+        raise ConfigError("bus.options: must be a table")
+    bus = BusConfig(interface, str(_req(b, "channel", "bus")), _int(b, "bitrate", "bus", 10_000, 8_000_000),
+                    load, dict(options))
+    g = _req(raw, "gateway", "rig")
+    _check_keys(g, {"node_id", "heartbeat_ms", "rate_hz", "sync_cob_id", "sdo_timeout_s"}, "gateway")
+    gw = GatewayConfig(_int(g, "node_id", "gateway", 1, 127), _int(g, "heartbeat_ms", "gateway", 1, 65535),
+                       _num(g, "rate_hz", "gateway", positive=True), _int(g, "sync_cob_id", "gateway", 1, 0x7FF, 0x80),
+                       _num(g, "sdo_timeout_s", "gateway", positive=True, default=0.5))
+    devs_raw = _req(raw, "devices", "rig")
+    if not isinstance(devs_raw, dict) or not devs_raw:
+        raise ConfigError("devices: must name at least one device")
+    devices = tuple(_device(n, d) for n, d in devs_raw.items())
+    # cross-checks
+    ids: dict[int, str] = {gw.node_id: "gateway"}
+    for d in devices:
+        if d.node_id in ids:
+            raise ConfigError(f"devices.{d.name}.node_id: {d.node_id} is already used by {ids[d.node_id]}")
+        ids[d.node_id] = f"devices.{d.name}"
+    cobs: dict[int, str] = {gw.sync_cob_id: "gateway.sync_cob_id"}
+    names: dict[str, str] = {}
+    for d in devices:
+        for kind, pdos in (("tpdo", d.tpdos), ("rpdo", d.rpdos)):
+            for i, p in enumerate(pdos):
+                w = f"devices.{d.name}.{kind}[{i}].cob_id"
+                if p.cob_id in cobs:
+                    raise ConfigError(f"{w}: 0x{p.cob_id:03X} is already used by {cobs[p.cob_id]}")
+                for other in ids:
+                    if p.cob_id in (0x80 + other, 0x580 + other, 0x600 + other, 0x700 + other):
+                        raise ConfigError(f"{w}: 0x{p.cob_id:03X} collides with the EMCY/SDO/heartbeat "
+                                          f"COB-ids of node {other}")
+                cobs[p.cob_id] = w
+                for s in p.signals:
+                    if s.name in names:
+                        raise ConfigError(f"devices.{d.name}.{kind}[{i}]: signal {s.name!r} is also mapped by "
+                                          f"{names[s.name]}")
+                    names[s.name] = f"devices.{d.name}"
+    tpdo_names = {s.name for d in devices for p in d.tpdos for s in p.signals}
+    rpdo_names = {s.name for d in devices for p in d.rpdos for s in p.signals}
+    for n in REQUIRED_INPUTS:
+        if n not in tpdo_names:
+            raise ConfigError(f"devices: no TPDO maps the signal {n!r} the control loop reads")
+    for n in REQUIRED_OUTPUTS:
+        if n not in rpdo_names:
+            raise ConfigError(f"devices: no RPDO maps the signal {n!r} the control loop writes")
+    return RigConfig(bus, gw, devices)
+
+
+def load_rig_config(path: str | Path | None = None) -> RigConfig:
+    """The rig configuration from ``path``, or the shipped default (simulated rig)."""
+    if path is None:
+        text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
+        where = "hil/data/rig.toml"
+    else:
+        where = str(path)
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{where}: cannot read ({exc.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+    return parse_rig_config(raw)
+
+
+def default_rig_config() -> RigConfig:
+    return load_rig_config(None)
+

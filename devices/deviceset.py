@@ -1,0 +1,378 @@
+"""The gateway's device set: NMT master, SYNC producer, heartbeat and EMCY watcher,
+and the two calls the control loop makes each cycle.
+
+    ds = DeviceSet(load_rig_config(path)); ds.open(); ds.start_up()
+    every cycle:  ds.sync(); ds.wait(deadline_s); inputs = ds.read(); ds.write(u, state)
+    at the end:   ds.neutral(); ds.close()
+
+Frames are routed by COB-id through a ``canopen.Network`` (its notifier thread
+calls our subscribers), SDO start-up uses canopen's SDO client against the
+devices' EDS files, and the per-cycle PDO path is plain ``struct``
+(:mod:`devices.pdo`). Bad frames (wrong DLC, undecodable payloads) and unknown
+COB-ids are counted and dropped: nothing from the bus raises into the loop.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import can
+import canopen
+
+from devices.analog import AnalogDriver
+from devices.cia301 import (HB_BOOTUP, HB_OPERATIONAL, HB_STATES, NMT_PRE_OPERATIONAL, NMT_START, FrameError,
+                            cob_emcy, cob_heartbeat, cob_sdo_tx, decode_emcy, decode_heartbeat, nmt_frame)
+from devices.config import Device, RigConfig
+from devices.encoder import EncoderDriver
+from devices.node import DeviceDriver, DeviceError
+from devices.valve import STATE_HOLD, ValveDriver, ValveStatus
+
+__all__ = ["DeviceSet", "CycleInputs", "BusStats", "FrameRecorder", "eds_path", "make_driver", "open_bus"]
+
+_EDS = {"cia406": "cia406_encoder.eds", "cia404": "cia404_analog.eds", "cia408": "cia408_valve.eds"}
+_DRIVERS = {"cia406": EncoderDriver, "cia404": AnalogDriver, "cia408": ValveDriver}
+
+
+def eds_path(profile: str) -> str:
+    """Path of the shipped EDS file for a device profile."""
+    return str(resources.files("devices").joinpath("eds", _EDS[profile]))
+
+
+def make_driver(dev: Device) -> DeviceDriver:
+    return _DRIVERS[dev.profile](dev)
+
+
+def open_bus(rig: RigConfig) -> can.BusABC:
+    """A python-can bus from the configuration (any interface python-can knows)."""
+    kwargs = dict(rig.bus.options)
+    if rig.bus.interface in ("socketcand",):
+        import logging
+
+        # python-can's socketcand client warns on every partial TCP read under load
+        logging.getLogger("can.socketcand").setLevel(logging.ERROR)
+    elif rig.bus.interface not in ("virtual", "socketcan"):
+        kwargs.setdefault("bitrate", rig.bus.bitrate)
+    return can.Bus(interface=rig.bus.interface, channel=rig.bus.channel, **kwargs)
+
+
+class FrameRecorder(can.Listener):
+    """Record every frame to a python-can log file (.blf, .asc, .log, ...) from a writer
+    thread: ``on_message_received`` and ``record_sent`` only enqueue, so recording
+    never blocks the cycle. ``stop()`` writes what is queued and closes the file.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._writer = can.Logger(str(self.path))
+        self._q: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
+        self.count = 0
+        self._thread = threading.Thread(target=self._run, name="can-recorder", daemon=True)
+        self._thread.start()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._q.put(msg)
+
+    def record_sent(self, msg: can.Message) -> None:
+        self._q.put(msg)
+
+    def _run(self) -> None:
+        while True:
+            msg = self._q.get()
+            if msg is None:
+                break
+            self._writer.on_message_received(msg)
+            self.count += 1
+
+    def stop(self) -> None:
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join(timeout=10.0)
+        self._writer.stop()
+
+
+@dataclass
+class BusStats:
+    """Counters of the receive path (never reset while running)."""
+
+    frames: int = 0
+    unknown_ids: int = 0
+    bad_frames: int = 0
+    late_tpdos: int = 0          # arrived after the cycle's read
+    missing_tpdos: int = 0       # not there at the cycle's read
+    emcy: int = 0
+    last_bad: str = ""
+
+
+@dataclass
+class CycleInputs:
+    """What one cycle read: values by signal name (SI), and what was missing."""
+
+    values: dict[str, float]
+    missing: tuple[str, ...]          # "device TPDOn" not received this cycle
+    sync_time_s: float                # time.monotonic() at SYNC
+    arrival_s: tuple[float, ...]      # time.monotonic() of each TPDO's arrival (nan if missing)
+    faults: tuple[str, ...] = field(default=())
+
+
+class _Slot:
+    __slots__ = ("label", "codec", "indices", "arrived", "stamp", "frame_time")
+
+    def __init__(self, label, codec, indices):
+        self.label = label
+        self.codec = codec
+        self.indices = indices
+        self.arrived = False
+        self.stamp = math.nan
+        self.frame_time = math.nan
+
+
+class DeviceSet:
+    """Every configured device behind one object: start-up, SYNC, read, write, safe state."""
+
+    def __init__(self, rig: RigConfig, bus: can.BusABC | None = None, recorder: FrameRecorder | None = None,
+                 heartbeat_timeout_factor: float = 3.0) -> None:
+        self.rig = rig
+        self.drivers = tuple(make_driver(d) for d in rig.devices)
+        self.valves = tuple(d for d in self.drivers if isinstance(d, ValveDriver))
+        self.stats = BusStats()
+        self.recorder = recorder
+        self._bus = bus
+        self._own_bus = bus is None
+        self.network = canopen.Network()
+        self._hb_factor = heartbeat_timeout_factor
+        names = [s.name for d in rig.devices for p in d.tpdos for s in p.signals]
+        self.signal_names = tuple(names)
+        self._index = {n: i for i, n in enumerate(names)}
+        self.values = [math.nan] * len(names)
+        self._slots: dict[int, _Slot] = {}
+        for drv in self.drivers:
+            for codec in drv.tpdo_codecs:
+                self._slots[codec.pdo.cob_id] = _Slot(f"{drv.dev.name} TPDO{codec.pdo.number}", codec,
+                                                      tuple(self._index[n] for n in codec.names))
+        self._n_slots = len(self._slots)
+        self._got = 0
+        self._lock = threading.Lock()
+        self._event = threading.Event()
+        self._sync_time = math.nan
+        self._reading_done = True
+        # heartbeat and EMCY bookkeeping, by node id
+        self._by_node = {d.node_id: d for d in rig.devices}
+        self._hb_last: dict[int, float] = {}
+        self._hb_state: dict[int, int] = {}
+        self._faults: list[str] = []
+        self._running = False
+        self._hb_task = None
+        self._known = set(self._slots)
+        for d in rig.devices:
+            self._known.update((cob_heartbeat(d.node_id), cob_emcy(d.node_id), cob_sdo_tx(d.node_id)))
+        self._valve_slot = {v.dev.name: self._slots[v.dev.tpdos[0].cob_id] for v in self.valves}
+
+    # ------------------------------------------------------------------ bus
+
+    def open(self) -> None:
+        """Open the bus (unless one was given) and start routing frames."""
+        if self._bus is None:
+            self._bus = open_bus(self.rig)
+        self.network.bus = self._bus
+        self.network.listeners.append(_Counter(self))
+        if self.recorder is not None:
+            self.network.listeners.append(self.recorder)
+        for cob in self._slots:
+            self.network.subscribe(cob, self._on_tpdo)
+        for d in self.rig.devices:
+            self.network.subscribe(cob_heartbeat(d.node_id), self._on_heartbeat)
+            self.network.subscribe(cob_emcy(d.node_id), self._on_emcy)
+        self.network.connect()
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+        with self.network.send_lock:
+            self._bus.send(msg)
+        if self.recorder is not None:
+            msg.timestamp = time.time()
+            self.recorder.record_sent(msg)
+
+    # ------------------------------------------------------------------ start-up
+
+    def start_up(self) -> None:
+        """NMT master start-up: pre-operational, SDO configuration of every device (identity
+        checked), master heartbeat on, NMT start, and wait until every device reports
+        OPERATIONAL in its heartbeat. Raises DeviceError naming the device at fault."""
+        gw = self.rig.gateway
+        self.send(0x000, nmt_frame(NMT_PRE_OPERATIONAL, 0))
+        time.sleep(0.02)
+        for drv in self.drivers:
+            node = canopen.RemoteNode(drv.dev.node_id, eds_path(drv.dev.profile))
+            node.sdo.RESPONSE_TIMEOUT = gw.sdo_timeout_s
+            node.sdo.MAX_RETRIES = 1
+            self.network.add_node(node)
+            drv.configure(node.sdo, gw.node_id)
+        self._hb_task = self.network.send_periodic(cob_heartbeat(gw.node_id), bytes((HB_OPERATIONAL,)),
+                                                   gw.heartbeat_ms / 1000.0)
+        self.send(0x000, nmt_frame(NMT_START, 0))
+        deadline = time.monotonic() + max(3.0 * max(d.heartbeat_ms for d in self.rig.devices) / 1000.0, 0.5)
+        while True:
+            waiting = [d.name for d in self.rig.devices if self._hb_state.get(d.node_id) != HB_OPERATIONAL]
+            if not waiting:
+                break
+            if time.monotonic() > deadline:
+                raise DeviceError(f"devices.{waiting[0]}: no OPERATIONAL heartbeat after NMT start "
+                                  f"({', '.join(waiting)} still waiting)")
+            time.sleep(0.005)
+        with self._lock:
+            self._faults.clear()
+        self._running = True
+
+    # ------------------------------------------------------------------ receive path (notifier thread)
+
+    def _on_tpdo(self, cob_id: int, data: bytearray, timestamp: float) -> None:
+        slot = self._slots[cob_id]
+        try:
+            vals = slot.codec.decode(bytes(data))
+        except FrameError as exc:
+            self.stats.bad_frames += 1
+            self.stats.last_bad = str(exc)
+            return
+        now = time.monotonic()
+        with self._lock:
+            if self._reading_done:
+                self.stats.late_tpdos += 1
+            values = self.values
+            for i, v in zip(slot.indices, vals):
+                values[i] = v
+            slot.stamp = now
+            slot.frame_time = timestamp
+            if not slot.arrived:
+                slot.arrived = True
+                self._got += 1
+                if self._got == self._n_slots:
+                    self._event.set()
+
+    def _on_heartbeat(self, cob_id: int, data: bytearray, timestamp: float) -> None:
+        node = cob_id - 0x700
+        try:
+            state = decode_heartbeat(bytes(data))
+        except FrameError as exc:
+            self.stats.bad_frames += 1
+            self.stats.last_bad = f"node {node} {exc}"
+            return
+        with self._lock:
+            self._hb_last[node] = time.monotonic()
+            self._hb_state[node] = state
+            if self._running and state != HB_OPERATIONAL:
+                name = self._by_node[node].name
+                what = "reset (boot-up message) mid-run" if state == HB_BOOTUP else f"left OPERATIONAL: {HB_STATES[state]}"
+                self._faults.append(f"devices.{name}: {what}")
+
+    def _on_emcy(self, cob_id: int, data: bytearray, timestamp: float) -> None:
+        node = cob_id - 0x80
+        try:
+            e = decode_emcy(bytes(data))
+        except FrameError as exc:
+            self.stats.bad_frames += 1
+            self.stats.last_bad = f"node {node} {exc}"
+            return
+        self.stats.emcy += 1
+        if e.code == 0x0000:  # error reset
+            return
+        with self._lock:
+            self._faults.append(f"devices.{self._by_node[node].name}: {e.text}")
+
+    # ------------------------------------------------------------------ the cycle
+
+    def sync(self) -> float:
+        """Start a cycle: clear arrivals, send SYNC; returns time.monotonic() at SYNC."""
+        with self._lock:
+            for s in self._slots.values():
+                s.arrived = False
+            self._got = 0
+            self._event.clear()
+            self._reading_done = False
+            self._sync_time = time.monotonic()
+        self.send(self.rig.gateway.sync_cob_id, b"")
+        return self._sync_time
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait until every TPDO of this cycle arrived, at most ``timeout_s``; True if all did."""
+        return self._event.wait(timeout_s)
+
+    def read(self) -> CycleInputs:
+        """This cycle's values (the last received where a TPDO is missing), and faults."""
+        now = time.monotonic()
+        with self._lock:
+            self._reading_done = True
+            missing = tuple(s.label for s in self._slots.values() if not s.arrived)
+            self.stats.missing_tpdos += len(missing)
+            values = dict(zip(self.signal_names, self.values))
+            arrival = tuple(s.stamp if s.arrived else math.nan for s in self._slots.values())
+            faults = list(self._faults)
+        for d in self.rig.devices:
+            last = self._hb_last.get(d.node_id)
+            limit = self._hb_factor * d.heartbeat_ms / 1000.0
+            if d.heartbeat_ms and (last is None or now - last > limit):
+                faults.append(f"devices.{d.name}: heartbeat silent for more than {1e3 * limit:.0f} ms")
+        for v in self.valves:
+            st = ValveStatus(int(values[v.dev.tpdos[0].signals[0].name]) if not math.isnan(
+                values[v.dev.tpdos[0].signals[0].name]) else 0)
+            if st.fault:
+                faults.append(f"devices.{v.dev.name}: valve in {st.text}")
+        return CycleInputs(values, missing, self._sync_time, arrival, tuple(faults))
+
+    def write(self, spool_frac: tuple[float, ...], state: str) -> None:
+        """One RPDO per valve: control word for ``state`` and its spool setpoint (fraction)."""
+        for v, u in zip(self.valves, spool_frac):
+            self.send(v.dev.rpdos[0].cob_id, v.encode_command(state, u))
+
+    def neutral(self, state: str = STATE_HOLD) -> None:
+        """Safe state: every valve to HOLD (neutral spool)."""
+        self.write((0.0,) * len(self.valves), state)
+
+    def valve_states(self) -> dict[str, str]:
+        """Last reported state of each valve (from its status word)."""
+        with self._lock:
+            out = {}
+            for v in self.valves:
+                raw = self.values[self._index[v.dev.tpdos[0].signals[0].name]]
+                out[v.dev.name] = ValveStatus(0 if math.isnan(raw) else int(raw)).state
+        return out
+
+    def clear_faults(self) -> None:
+        with self._lock:
+            self._faults.clear()
+
+    # ------------------------------------------------------------------ shutdown
+
+    def close(self) -> None:
+        """Stop the master heartbeat and the notifier, close the bus we opened."""
+        self._running = False
+        if self._hb_task is not None:
+            self._hb_task.stop()
+            self._hb_task = None
+        if self.network.notifier is not None:
+            self.network.notifier.stop(2.0)
+            self.network.notifier = None
+        if self._own_bus and self._bus is not None:
+            self._bus.shutdown()
+        self._bus = None
+        self.network.bus = None
+        if self.recorder is not None:
+            self.recorder.stop()
+
+
+class _Counter(can.Listener):
+    """Counts every received frame and the ones with an id no subscriber knows."""
+
+    def __init__(self, ds: DeviceSet) -> None:
+        self.ds = ds
+
+    def on_message_received(self, msg: can.Message) -> None:
+        st = self.ds.stats
+        st.frames += 1
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.arbitration_id not in self.ds._known:
+            st.unknown_ids += 1

@@ -1,0 +1,263 @@
+"""Simulated CANopen devices: the rig model behind the same protocol as the real ones.
+
+Each node is a ``canopen.LocalNode`` built from the EDS file the driver uses
+(``devices/eds``), so device and emulation share one object dictionary: SDO
+server, NMT slave and heartbeat producer come from canopen. On top:
+
+- sensors answer SYNC with their synchronous TPDOs while OPERATIONAL, packing
+  the objects the master mapped (read back from 0x1800/0x1A00, as configured over
+  SDO) with the rig's current raw readings;
+- valves take their RPDO (control word + setpoint, mapping from 0x1400/0x1600),
+  run the CiA 408 state machine of :mod:`devices.valve`, report status word and
+  actual spool in their TPDO, consume the master's heartbeat (0x1016) and watch
+  their setpoints (0x2000): when either stops they go to the neutral spool,
+  set the fault bits and send EMCY 0x8130 or 0x8250, as CiA 408 devices do.
+
+This is the only place that imports both the device layer and the rig model.
+Which physical reading feeds which object is the rig's wiring: it follows the
+signal names of the rig configuration (``q1_rad`` -> encoder counts of joint 1,
+``pa2_pa`` -> chamber A pressure of cylinder 2, ...).
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+
+import canopen
+
+from devices.cia301 import HB_OPERATIONAL, cob_heartbeat, encode_emcy
+from devices.config import Device, RigConfig
+from devices.deviceset import eds_path
+from devices.valve import (CW_ACTIVE, CW_ENABLE, CW_HOLD, CW_RESET, STATE_ACTIVE, STATE_DISABLED,
+                           STATE_FAULT_HOLD, STATE_HOLD, status_word)
+
+__all__ = ["SimulatedNode", "SimulatedSensor", "SimulatedValve", "build_nodes", "SENSOR_WIRING", "SPOOL_FULL_SCALE"]
+
+SPOOL_FULL_SCALE = 16384  # CiA 408: 0x4000 = 100 %
+
+# signal name -> index into SensorModel.raw()'s flat tuple (e1, e2, pot, pA1, pB1, pA2, pB2, pA3, pB3, p_supply)
+SENSOR_WIRING = {"q1_rad": 0, "q2_rad": 1, "q3_m": 2, "pa1_pa": 3, "pb1_pa": 4, "pa2_pa": 5, "pb2_pa": 6,
+                 "pa3_pa": 7, "pb3_pa": 8, "ps_pa": 9}
+
+_TYPE_CODE = {(8, True): "b", (8, False): "B", (16, True): "h", (16, False): "H", (32, True): "i", (32, False): "I"}
+
+
+class SimulatedNode:
+    """A LocalNode with its identity set from the configuration and PDO maps cached."""
+
+    def __init__(self, dev: Device, network: canopen.Network) -> None:
+        self.dev = dev
+        self.network = network
+        self.node = canopen.LocalNode(dev.node_id, eds_path(dev.profile))
+        ident = dev.identity
+        for sub, val in ((1, ident.vendor_id), (2, ident.product_code), (3, ident.revision),
+                         (4, ident.serial or 0)):
+            self.node.set_data(0x1018, sub, struct.pack("<I", val))
+        self._dirty = True
+        self._tpdos: list[tuple[int, struct.Struct, tuple[tuple[int, int], ...]]] = []
+        self.node.add_write_callback(self._on_write)
+        network.add_node(self.node)
+        self.sent = 0
+
+    def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        if 0x1400 <= index <= 0x1BFF:
+            self._dirty = True
+
+    @property
+    def operational(self) -> bool:
+        return self.node.nmt.state == "OPERATIONAL"
+
+    def _u32(self, index: int, sub: int) -> int:
+        return struct.unpack("<I", self.node.get_data(index, sub))[0]
+
+    def _u8(self, index: int, sub: int) -> int:
+        return self.node.get_data(index, sub)[0]
+
+    def _read_map(self, comm: int, mapping: int):
+        """(COB-id, struct, ((index, sub), ...)) of a PDO as configured, or None if disabled."""
+        cob = self._u32(comm, 1)
+        if cob & 0x80000000:
+            return None
+        n = self._u8(mapping, 0)
+        fmt, objs = "<", []
+        for i in range(1, n + 1):
+            e = self._u32(mapping, i)
+            index, sub, bits = e >> 16, (e >> 8) & 0xFF, e & 0xFF
+            obj = self.node.object_dictionary[index]
+            var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+            signed = var.data_type in canopen.objectdictionary.SIGNED_TYPES
+            fmt += _TYPE_CODE[(bits, signed)]
+            objs.append((index, sub))
+        return cob & 0x7FF, struct.Struct(fmt), tuple(objs)
+
+    def refresh_maps(self) -> None:
+        self._tpdos = []
+        for k in range(4):
+            if 0x1800 + k in self.node.object_dictionary:
+                m = self._read_map(0x1800 + k, 0x1A00 + k)
+                if m is not None:
+                    self._tpdos.append(m)
+        self._dirty = False
+
+    def send_tpdos(self, value_of) -> None:
+        """Send every enabled TPDO with ``value_of((index, sub)) -> raw int``."""
+        if self._dirty:
+            self.refresh_maps()
+        for cob, st, objs in self._tpdos:
+            self.network.send_message(cob, st.pack(*[value_of(o) for o in objs]))
+            self.sent += 1
+
+    def emcy(self, code: int, register: int = 0x11) -> None:
+        self.network.send_message(0x80 + self.dev.node_id, encode_emcy(code, register))
+
+
+class SimulatedSensor(SimulatedNode):
+    """Encoder or measuring amplifier: raw readings from the rig, TPDOs on SYNC."""
+
+    def __init__(self, dev: Device, network: canopen.Network, raw_source) -> None:
+        super().__init__(dev, network)
+        self._raw_source = raw_source      # () -> flat tuple of raw readings
+        self._wiring: dict[tuple[int, int], int] = {}
+        for p in dev.tpdos:
+            for s in p.signals:
+                if s.name not in SENSOR_WIRING:
+                    raise ValueError(f"devices.{dev.name}: no rig reading is wired to signal {s.name!r}")
+                self._wiring[(s.index, s.subindex)] = SENSOR_WIRING[s.name]
+        network.subscribe(0x080, self.on_sync)
+        self.silent = False                # fault injection hook: stop answering
+
+    def on_sync(self, can_id: int, data, timestamp: float) -> None:
+        if self.silent or not self.operational:
+            return
+        raw = self._raw_source()
+        wiring = self._wiring
+        self.send_tpdos(lambda o: raw[wiring[o]] if o in wiring else 0)
+
+
+class SimulatedValve(SimulatedNode):
+    """CiA 408 valve: state machine, neutral on lost master heartbeat or setpoints."""
+
+    def __init__(self, dev: Device, network: canopen.Network, spool_actual) -> None:
+        super().__init__(dev, network)
+        self._spool_actual = spool_actual  # () -> spool position fraction of the rig
+        self.state = STATE_DISABLED
+        self.hb_lost = False
+        self.setpoint_timeout = False
+        self.setpoint_frac = 0.0
+        self._last_cw = 0
+        self._rpdo = None
+        self._last_rpdo = time.monotonic()
+        self._master_last = time.monotonic()
+        self._lock = threading.Lock()
+        self.emcy_sent: list[int] = []
+        network.subscribe(0x080, self.on_sync)
+        self._rpdo_cob = None
+
+    # --- configuration read back from the OD
+    def refresh_maps(self) -> None:
+        super().refresh_maps()
+        old = self._rpdo_cob
+        m = self._read_map(0x1400, 0x1600)
+        if old is not None:
+            self.network.unsubscribe(old, self.on_rpdo)
+        self._rpdo = m
+        self._rpdo_cob = None
+        if m is not None:
+            self._rpdo_cob = m[0]
+            self.network.subscribe(m[0], self.on_rpdo)
+        hb = self._u32(0x1016, 1)
+        self._master_id = (hb >> 16) & 0x7F
+        self._master_timeout_s = (hb & 0xFFFF) / 1000.0
+        if self._master_id:
+            for cb in (self.on_master_heartbeat,):
+                self.network.unsubscribe(cob_heartbeat(self._master_id), cb) if False else None
+            self.network.subscribe(cob_heartbeat(self._master_id), self.on_master_heartbeat)
+        self._setpoint_timeout_s = struct.unpack("<H", self.node.get_data(0x2000, 0))[0] / 1000.0
+
+    def on_master_heartbeat(self, can_id: int, data, timestamp: float) -> None:
+        if len(data) == 1 and data[0] & 0x7F == HB_OPERATIONAL:
+            self._master_last = time.monotonic()
+
+    def on_rpdo(self, can_id: int, data, timestamp: float) -> None:
+        m = self._rpdo
+        if m is None or len(data) != m[1].size or not self.operational:
+            return
+        vals = dict(zip(m[2], m[1].unpack(bytes(data))))
+        cw = vals.get((0x6040, 0), 0)
+        sp = vals.get((0x6300, 1), 0)
+        with self._lock:
+            self._last_rpdo = time.monotonic()
+            self._apply_control_word(cw)
+            self.setpoint_frac = sp / SPOOL_FULL_SCALE
+            self._last_cw = cw
+
+    def _apply_control_word(self, cw: int) -> None:
+        if self.state == STATE_FAULT_HOLD:
+            if cw & CW_RESET and not self._last_cw & CW_RESET:
+                self.hb_lost = self.setpoint_timeout = False
+                self.state = STATE_DISABLED
+                self.emcy(0x0000, 0x00)
+            return
+        if not cw & CW_ENABLE:
+            self.state = STATE_DISABLED
+        elif cw & (CW_HOLD | CW_ACTIVE) == (CW_HOLD | CW_ACTIVE):
+            if self.state != STATE_ACTIVE:
+                self._last_rpdo = time.monotonic()
+            self.state = STATE_ACTIVE
+        else:
+            self.state = STATE_HOLD
+
+    def _fault(self, code: int) -> None:
+        self.state = STATE_FAULT_HOLD
+        self.emcy(code)
+        self.emcy_sent.append(code)
+
+    def tick(self, now: float) -> None:
+        """Watchdogs; called by the rig runner every few ms."""
+        if not self.operational or self._dirty:
+            return
+        with self._lock:
+            if self.state == STATE_FAULT_HOLD:
+                return
+            if self._master_id and self._master_timeout_s > 0 and now - self._master_last > self._master_timeout_s:
+                self.hb_lost = True
+                self._fault(0x8130)
+            elif (self.state == STATE_ACTIVE and self._setpoint_timeout_s > 0
+                  and now - self._last_rpdo > self._setpoint_timeout_s):
+                self.setpoint_timeout = True
+                self._fault(0x8250)
+
+    @property
+    def command(self) -> float:
+        """The spool command the valve's own electronics apply (fraction): 0 unless ACTIVE."""
+        return self.setpoint_frac if self.state == STATE_ACTIVE else 0.0
+
+    @property
+    def status(self) -> int:
+        return status_word(self.state, self.hb_lost, self.setpoint_timeout)
+
+    def on_sync(self, can_id: int, data, timestamp: float) -> None:
+        if not self.operational:
+            return
+        actual = round(self._spool_actual() * SPOOL_FULL_SCALE)
+        actual = max(-32768, min(32767, actual))
+        status = self.status
+        self.send_tpdos(lambda o: status if o == (0x6041, 0) else (actual if o == (0x6301, 1) else 0))
+
+
+def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actual):
+    """Simulated nodes for every configured device: (sensors, valves in configuration order).
+
+    ``raw_source()`` gives the rig's flat raw reading tuple (see SENSOR_WIRING);
+    ``spool_actual(i)`` the spool position fraction of valve i (0-based).
+    """
+    sensors, valves = [], []
+    for d in rig.devices:
+        if d.profile == "cia408":
+            i = len(valves)
+            valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i)))
+        else:
+            sensors.append(SimulatedSensor(d, network, raw_source))
+    return sensors, valves
