@@ -301,15 +301,15 @@ def main() -> int:
     print(f"burst throughput, frames/s to each of 2 receivers: {_spread(burst)}")
     print(f"paced at {a.rate:,.0f}/s, delivered frames/s: {_spread(paced)}")
     print(f"frames lost in all runs: {losses}; server drops {st['drops']}, malformed {st['malformed']}")
-    print(f"one-way latency, 2 processes over the bus, {a.latency_frames} frames at 1 kHz x {a.latency_repeats}: "
-          f"median {_spread(lat_med, '{:.0f}')} us; p99 {_spread(lat_p99, '{:.0f}')} us")
+    print(f"one-way latency, 2 processes over the bus, {a.latency_frames} frames at 1 kHz x {a.latency_repeats}:\n"
+          f"  per-run median: {_spread(lat_med, '{:.0f}')} us\n  per-run p99:    {_spread(lat_p99, '{:.0f}')} us")
     vm, vp = [], []
     for _ in range(a.latency_repeats):
         lat = [v / 1e3 for v in virtual_latency(a.latency_frames, 1000.0)]
         vm.append(statistics.median(lat))
         vp.append(_pct(lat, 0.99))
-    print(f"baseline, python-can 'virtual' in one process (receiver thread): "
-          f"median {_spread(vm, '{:.0f}')} us; p99 {_spread(vp, '{:.0f}')} us")
+    print(f"baseline, python-can 'virtual' in one process (receiver thread), same pattern:\n"
+          f"  per-run median: {_spread(vm, '{:.0f}')} us\n  per-run p99:    {_spread(vp, '{:.0f}')} us")
     ok = (losses == 0 and statistics.median(burst) >= TARGET
           and statistics.median(paced) >= min(TARGET, 0.99 * a.rate))
     print(f"target >= {TARGET:,} frames/s with three clients without loss: {'PASS' if ok else 'FAIL'}")

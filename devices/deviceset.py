@@ -28,7 +28,8 @@ import canopen
 from devices.analog import AnalogDriver
 from devices.cia301 import (HB_BOOTUP, HB_OPERATIONAL, HB_STATES, NMT_PRE_OPERATIONAL, NMT_START, FrameError,
                             cob_emcy, cob_heartbeat, cob_sdo_tx, decode_emcy, decode_heartbeat, nmt_frame)
-from devices.config import Device, RigConfig
+from devices.busload import cycle_budget
+from devices.config import ConfigError, Device, RigConfig
 from devices.encoder import EncoderDriver
 from devices.node import DeviceDriver, DeviceError
 from devices.valve import STATE_HOLD, ValveDriver, ValveStatus
@@ -72,6 +73,7 @@ class FrameRecorder(can.Listener):
         self._writer = can.Logger(str(self.path))
         self._q: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
         self.count = 0
+        self._stopped = False
         self._thread = threading.Thread(target=self._run, name="can-recorder", daemon=True)
         self._thread.start()
 
@@ -90,6 +92,10 @@ class FrameRecorder(can.Listener):
             self.count += 1
 
     def stop(self) -> None:
+        """Write what is queued and close the file (idempotent: the notifier stops its listeners too)."""
+        if self._stopped:
+            return
+        self._stopped = True
         if self._thread.is_alive():
             self._q.put(None)
             self._thread.join(timeout=10.0)
@@ -176,7 +182,17 @@ class DeviceSet:
     # ------------------------------------------------------------------ bus
 
     def open(self) -> None:
-        """Open the bus (unless one was given) and start routing frames."""
+        """Check the bus budget, open the bus (unless one was given) and start routing frames.
+
+        Raises ConfigError if one cycle's frames exceed bus.max_load_frac at the
+        configured rate and bitrate.
+        """
+        budget = cycle_budget(self.rig)
+        if not budget.ok:
+            raise ConfigError(f"bus.max_load_frac: the cycle's {budget.frames_per_cycle} frames "
+                              f"({budget.bits_per_cycle} bits) load the bus {100 * budget.load_frac:.0f} % at "
+                              f"{budget.rate_hz:g} Hz and {budget.bitrate} bit/s, above "
+                              f"{100 * budget.max_load_frac:.0f} %")
         if self._bus is None:
             self._bus = open_bus(self.rig)
         self.network.bus = self._bus

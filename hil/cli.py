@@ -1,6 +1,9 @@
 """The ``hil`` command line.
 
     hil sim [options]      offline closed-loop simulation (law against the rig model)
+    hil busload            the CAN frames of one cycle and the bus load of a rig configuration
+    hil bus                the virtual CAN bus (socketcand protocol) on 127.0.0.1
+    hil rig                the simulated rig (model + CANopen devices) on a CAN bus, in real time
 
 A configuration error prints one line naming the field and exits with code 2.
 """
@@ -73,6 +76,60 @@ def _cmd_sim(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_busload(a: argparse.Namespace) -> int:
+    from devices.busload import cycle_budget
+    from devices.config import load_rig_config
+
+    budget = cycle_budget(load_rig_config(a.config), a.rate)
+    if a.json:
+        print(json.dumps(budget.as_dict()))
+    else:
+        print(budget.format())
+    return 0 if budget.ok else 1
+
+
+def _cmd_bus(a: argparse.Namespace) -> int:
+    from simulated_bus import vbus
+
+    return vbus.main(a.bus_args)
+
+
+def _cmd_rig(a: argparse.Namespace) -> int:
+    import signal
+    import threading
+    import time
+
+    from devices.config import load_rig_config
+    from simulated_bus.platform import PlatformMotion
+    from simulated_bus.rig_runner import RigRunner
+
+    rig = load_rig_config(a.rig)
+    params = load_config(a.config)
+    platform = None
+    if a.platform:
+        platform = PlatformMotion(params.sea, params.manipulator.base_offset_m, params.sim.seed)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    runner = RigRunner(rig, params, platform=platform)
+    runner.start()
+    print(f"hil rig: {len(rig.devices)} simulated devices on {rig.bus.interface} {rig.bus.channel}"
+          f"{' ' + str(rig.bus.options) if rig.bus.options else ''}; Ctrl-C stops", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    try:
+        while not stop.wait(1.0):
+            if a.duration is not None and time.monotonic() - t0 >= a.duration:
+                break
+            if a.verbose:
+                q = runner.x[:3]
+                states = " ".join(v.state for v in runner.valve_nodes)
+                print(f"t {runner.sim_time_s:7.2f} s  q {q[0]:.4f} {q[1]:.4f} {q[2]:.4f}  valves {states}",
+                      file=sys.stderr, flush=True)
+    finally:
+        runner.stop()
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil", description="Heave-compensation HIL gateway")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -101,6 +158,31 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="DIR", help="write timeseries.csv, summary.json and PNG plots here")
     s.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     s.set_defaults(func=_cmd_sim)
+
+    b = sub.add_parser("busload", help="frames of one control cycle and the CAN bus load",
+                       description="Each frame of the cycle (SYNC, TPDOs, RPDOs) with its worst-case bits "
+                                   "(bit stuffing), the total and the load at the configured rate and bitrate. "
+                                   "Exit code 1 if the load is above bus.max_load_frac.")
+    b.add_argument("--config", metavar="FILE", help="rig configuration (default: the simulated rig, hil/data/rig.toml)")
+    b.add_argument("--rate", type=float, metavar="HZ", help="control rate to evaluate (default: gateway.rate_hz)")
+    b.add_argument("--json", action="store_true", help="one JSON object: frames_per_cycle, bits_per_cycle, load_frac, ...")
+    b.set_defaults(func=_cmd_busload)
+
+    v = sub.add_parser("bus", help="virtual CAN bus: socketcand protocol server on 127.0.0.1", add_help=False)
+    v.add_argument("bus_args", nargs=argparse.REMAINDER)
+    v.set_defaults(func=_cmd_bus)
+
+    r = sub.add_parser("rig", help="simulated rig with its CANopen devices on a CAN bus, in real time",
+                       description="Runs the rig model in real time behind simulated CANopen devices "
+                                   "(encoders, measuring amplifiers, servo valves) on the bus of the rig "
+                                   "configuration, until Ctrl-C, SIGTERM or --duration.")
+    r.add_argument("--rig", metavar="FILE", help="rig configuration (default hil/data/rig.toml: socketcand on "
+                                                  "127.0.0.1:29536, start `hil bus` first)")
+    r.add_argument("--config", metavar="FILE", help="model parameters over the defaults (as for hil sim)")
+    r.add_argument("--platform", action="store_true", help="drive the base with the platform motion of the sea state")
+    r.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds")
+    r.add_argument("--verbose", action="store_true", help="print the joint positions and valve states every second")
+    r.set_defaults(func=_cmd_rig)
     return ap
 
 

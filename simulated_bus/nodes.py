@@ -152,8 +152,10 @@ class SimulatedValve(SimulatedNode):
         self._master_last = time.monotonic()
         self._lock = threading.Lock()
         self.emcy_sent: list[int] = []
-        network.subscribe(0x080, self.on_sync)
         self._rpdo_cob = None
+        self._master_cob = None
+        self._master_id = 0
+        network.subscribe(0x080, self.on_sync)
 
     # --- configuration read back from the OD
     def refresh_maps(self) -> None:
@@ -168,13 +170,17 @@ class SimulatedValve(SimulatedNode):
             self._rpdo_cob = m[0]
             self.network.subscribe(m[0], self.on_rpdo)
         hb = self._u32(0x1016, 1)
+        if self._master_cob is not None:
+            self.network.unsubscribe(self._master_cob, self.on_master_heartbeat)
+            self._master_cob = None
         self._master_id = (hb >> 16) & 0x7F
         self._master_timeout_s = (hb & 0xFFFF) / 1000.0
         if self._master_id:
-            for cb in (self.on_master_heartbeat,):
-                self.network.unsubscribe(cob_heartbeat(self._master_id), cb) if False else None
-            self.network.subscribe(cob_heartbeat(self._master_id), self.on_master_heartbeat)
+            self._master_cob = cob_heartbeat(self._master_id)
+            self.network.subscribe(self._master_cob, self.on_master_heartbeat)
         self._setpoint_timeout_s = struct.unpack("<H", self.node.get_data(0x2000, 0))[0] / 1000.0
+        now = time.monotonic()
+        self._master_last = self._last_rpdo = now   # watchdogs start from the new configuration
 
     def on_master_heartbeat(self, can_id: int, data, timestamp: float) -> None:
         if len(data) == 1 and data[0] & 0x7F == HB_OPERATIONAL:
@@ -216,8 +222,10 @@ class SimulatedValve(SimulatedNode):
 
     def tick(self, now: float) -> None:
         """Watchdogs; called by the rig runner every few ms."""
-        if not self.operational or self._dirty:
+        if not self.operational:
             return
+        if self._dirty:
+            self.refresh_maps()
         with self._lock:
             if self.state == STATE_FAULT_HOLD:
                 return

@@ -36,6 +36,10 @@ answer, in raw mode silently (an ``< error >`` line would make python-can's
 client raise). A line longer than ``MAX_LINE`` bytes is discarded up to its
 ``>`` and counted once. Abrupt disconnects (RST, SIGKILL) close that client.
 
+When the server stops, python-can's client does not notice in ``recv`` (which
+keeps returning None on the closed socket until its timeout); its next ``send``
+after the close fails.
+
 Statistics per channel (:meth:`VirtualBusServer.stats`, ``--stats-interval``,
 ``--query``): frames and bits in total and per second over the last second,
 and the load in % of the nominal bitrate (default 1 Mbit/s) with worst-case
@@ -358,15 +362,22 @@ class VirtualBusServer:
                 for key, mask in events:
                     c = key.data
                     if c is None:
-                        self._accept()
+                        try:
+                            self._accept()
+                        except Exception:
+                            _log.exception("vbus: accept failed")
                     elif c is False:
                         with contextlib.suppress(OSError):
                             self._wake_r.recv(4096)
                     else:
-                        if mask & selectors.EVENT_READ and c.state != _ST_CLOSING:
-                            self._on_readable(c)
-                        if mask & selectors.EVENT_WRITE and c.state != _ST_CLOSING:
-                            dirty.add(c)
+                        try:
+                            if mask & selectors.EVENT_READ and c.state != _ST_CLOSING:
+                                self._on_readable(c)
+                            if mask & selectors.EVENT_WRITE and c.state != _ST_CLOSING:
+                                dirty.add(c)
+                        except Exception:     # one client's trouble never stops the bus
+                            _log.exception("vbus: client %s: unexpected error, closing it", c.peer)
+                            self._close(c)
                 now = time.monotonic()
                 if held:
                     for c in [c for c in held if c.hold_until <= now]:
@@ -376,7 +387,11 @@ class VirtualBusServer:
                 if dirty:
                     for c in list(dirty):
                         if c.state != _ST_CLOSING:
-                            self._flush(c)
+                            try:
+                                self._flush(c)
+                            except Exception:
+                                _log.exception("vbus: client %s: unexpected error, closing it", c.peer)
+                                self._close(c)
                     dirty.clear()
                 if now >= next_snap:
                     with self._lock:
@@ -586,6 +601,8 @@ class VirtualBusServer:
                     frames, bits, n_ext = [], 0, 0
                 self._reply(c, _OK)
                 self._flush(c)
+                if c.state == _ST_CLOSING:
+                    return
                 c.state = _ST_RAW
                 c.hold_until = time.monotonic() + self.hold_s
                 self._held.append(c)

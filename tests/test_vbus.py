@@ -79,14 +79,18 @@ class Client:
     def peer(self) -> str:
         return f"{self.sockname[0]}:{self.sockname[1]}"
 
+    def ask_exit(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.write(json.dumps({"op": "exit"}) + "\n")
+                self.proc.stdin.flush()
+            except (OSError, ValueError):
+                pass
+
     def stop(self) -> None:
         p = self.proc
         if p.poll() is None:
-            try:
-                p.stdin.write(json.dumps({"op": "exit"}) + "\n")
-                p.stdin.flush()
-            except (OSError, ValueError):
-                pass
+            self.ask_exit()
             try:
                 p.wait(3.0)
             except subprocess.TimeoutExpired:
@@ -110,6 +114,8 @@ def clients():
         return [c.ready() for c in new]
 
     yield spawn
+    for c in made:          # all at once, then reap each (SIGKILL after 3 s)
+        c.ask_exit()
     for c in made:
         c.stop()
 
@@ -254,9 +260,9 @@ def test_fan_out_to_three_clients_not_to_the_sender(make_server, clients):
 
 
 def test_client_joining_during_traffic_gets_a_clean_handshake(make_server, clients):
-    srv = make_server()
+    srv = make_server(queue_frames=2_000_000)
     tx, steady = clients(srv.port, "vcan0", "vcan0")
-    assert tx.cmd("stream_start", id=0x321, rate=0) == {"started": True}     # flat out
+    assert tx.cmd("stream_start", id=0x321, rate=0) == {"started": True}
     wait_until(lambda: srv.stats()["channels"]["vcan0"]["frames"] > 2000, what="traffic")
     joiners = clients(srv.port, *["vcan0"] * 4)     # would raise on a dirty handshake
     for j in joiners:
@@ -269,6 +275,31 @@ def test_client_joining_during_traffic_gets_a_clean_handshake(make_server, clien
     assert r["count"] == sent
     assert r["seq"][str(0x321)] == {"n": sent, "first": 0, "last": sent - 1, "gaps": 0, "backwards": 0}
     assert srv.stats()["malformed"] == 0
+
+
+def test_frames_for_a_new_client_wait_until_after_its_rawmode_ok(make_server, clients, raw_sockets):
+    """python-can reads each handshake answer with one recv: nothing may follow the '< ok >'."""
+    srv = make_server(hold_s=1.0)      # long hold, so the 0.1 s pause below is well inside it
+    tx, = clients(srv.port, "vcan0")
+    tx.cmd("stream_start", id=0x44, rate=5000)
+    wait_until(lambda: srv.stats()["channels"]["vcan0"]["frames"] > 500, what="traffic")
+    s = raw_sockets(srv.port)
+    assert s.recv(256) == b"< hi >"
+    s.sendall(b"< open vcan0 >")
+    assert s.recv(256) == b"< ok >"
+    s.sendall(b"< rawmode >")
+    time.sleep(0.1)                    # a slow client: the frames must still wait
+    assert s.recv(256) == b"< ok >"
+    buf = b""
+    while buf.count(b">") < 20:        # then the held frames and the live ones, whole
+        chunk = s.recv(4096)
+        assert chunk
+        buf += chunk
+    lines = [ln.strip() + b" >" for ln in buf.split(b">")[:20]]
+    seqs = [int(ln.split()[4][:8], 16) for ln in lines]
+    assert all(ln.startswith(b"< frame 044 ") for ln in lines), lines[:3]
+    assert seqs == list(range(seqs[0], seqs[0] + 20)) and seqs[0] > 0
+    tx.cmd("stream_stop")
 
 
 def test_killed_client_does_not_disturb_the_others(make_server, clients):
@@ -398,7 +429,13 @@ def test_stop_closes_every_client(clients, raw_sockets):
         srv.stop(timeout=5.0)
     assert not srv.running
     assert s.recv(256) == b""                          # EOF
-    assert c.cmd("wait", count=1, timeout=10)["closed"] is True
+    # python-can's client does not notice EOF in recv (it returns None), but a send fails
+    for _ in range(50):
+        r = c.cmd("send", frames=[[1, False, ""]])
+        if "error" in r:
+            break
+        time.sleep(0.05)
+    assert "error" in r
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", srv.port), timeout=2).close()
 

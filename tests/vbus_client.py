@@ -8,7 +8,8 @@ Opens ``can.Bus(interface="socketcand", host="127.0.0.1", port=PORT, channel=CHA
 thread receives all the time and keeps every frame. Commands arrive on stdin, one
 JSON object a line; each is answered with one JSON line on stdout:
 
-* ``{"op": "send", "frames": [[id, ext, hex], ...]}`` -> ``{"sent": n}``
+* ``{"op": "send", "frames": [[id, ext, hex], ...]}`` -> ``{"sent": n}`` (and
+  ``"error"`` if a send failed)
 * ``{"op": "stream_start", "id": I, "rate": R}``: a thread sends frames with id I
   and a 4-byte big-endian sequence number 0, 1, ... (R frames/s, 0 = flat out)
   -> ``{"started": true}``; ``{"op": "stream_stop"}`` -> ``{"sent": n}``
@@ -100,9 +101,15 @@ def main() -> int:
         cmd = json.loads(line)
         op = cmd["op"]
         if op == "send":
-            for can_id, ext, hexdata in cmd["frames"]:
-                bus.send(can.Message(arbitration_id=can_id, is_extended_id=ext, data=bytes.fromhex(hexdata)))
-            out({"sent": len(cmd["frames"])})
+            n = 0
+            try:
+                for can_id, ext, hexdata in cmd["frames"]:
+                    bus.send(can.Message(arbitration_id=can_id, is_extended_id=ext, data=bytes.fromhex(hexdata)))
+                    n += 1
+            except (can.CanError, OSError) as exc:
+                out({"sent": n, "error": f"{type(exc).__name__}: {exc}"})
+                continue
+            out({"sent": n})
         elif op == "stream_start":
             stream["stop"].clear()
             t = threading.Thread(target=streamer, args=(cmd["id"], float(cmd.get("rate", 0))), daemon=True)

@@ -1,0 +1,141 @@
+"""Run the rig model in real time with its simulated CANopen nodes on a CAN bus.
+
+    runner = RigRunner(rig_config, params, bus=None)   # bus from rig_config.bus
+    runner.start(); ...; runner.stop()
+or from the command line: ``hil rig [--rig FILE] [--config FILE] [--duration S]``.
+
+A background thread advances the model by whole fixed steps to keep up with the
+wall clock (ticks of ``tick_s``): the valves' spool commands (from their RPDOs,
+neutral unless ACTIVE) go in, a snapshot of raw sensor readings comes out for the
+nodes to send on the next SYNC. If the thread falls more than ``max_lag_s``
+behind (a stalled machine), the lag is dropped and counted, never caught up in a
+burst. The platform motion, if given, drives the base at the simulation time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+import canopen
+import numpy as np
+
+from devices.config import RigConfig
+from devices.deviceset import open_bus
+from hil.params import Config
+from simulated_bus.nodes import build_nodes
+from simulated_bus.platform import PlatformMotion
+from simulated_bus.rig import REST, RigModel
+from simulated_bus.sensors import SensorModel
+
+__all__ = ["RigRunner"]
+
+
+class RigRunner:
+    """The simulated rig: model + sensors + CANopen nodes + real-time thread."""
+
+    def __init__(self, rig: RigConfig, params: Config, bus: can.BusABC | None = None,
+                 platform: PlatformMotion | None = None, tick_s: float = 0.001, max_lag_s: float = 0.05) -> None:
+        self.rig = rig
+        self.params = params
+        self.model = RigModel(params.manipulator, params.sim.rig_step_s)
+        self.x = self.model.equilibrium_state(params.sim.q0)
+        self.sensors = SensorModel(params.manipulator, seed=params.sim.seed + 1_000_003)
+        self.platform = platform
+        self.tick_s = tick_s
+        self.max_lag_s = max_lag_s
+        self._bus = bus
+        self._own_bus = bus is None
+        self.network = canopen.Network()
+        self._raw = self._read_raw()
+        self.sensor_nodes, self.valve_nodes = build_nodes(rig, self.network, lambda: self._raw,
+                                                          lambda i: self.x[12 + i])
+        self.sim_time_s = 0.0
+        self.lag_drops = 0
+        self.steps = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    def _read_raw(self) -> tuple[int, ...]:
+        e1, e2, pot, pres = self.sensors.raw(self.x)
+        return (e1, e2, pot, *pres)
+
+    @property
+    def nodes(self):
+        return (*self.sensor_nodes, *self.valve_nodes)
+
+    def start(self) -> None:
+        """Connect, power the nodes up (boot-up message, PRE-OPERATIONAL) and start the clock."""
+        if self._bus is None:
+            self._bus = open_bus(self.rig)
+        self.network.bus = self._bus
+        self.network.connect()
+        for n in self.nodes:
+            n.node.nmt.send_command(0x81)   # reset: boot-up message
+            n.node.nmt.send_command(0x80)   # -> PRE-OPERATIONAL, heartbeat from 0x1017
+        self._thread = threading.Thread(target=self._run, name="rig-runner", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            dt = self.model.dt_s
+            t0 = time.monotonic()
+            done = 0
+            next_tick = t0
+            while not self._stop.is_set():
+                now = time.monotonic()
+                target = int((now - t0) / dt)
+                if (target - done) * dt > self.max_lag_s:
+                    self.lag_drops += 1
+                    t0 += (target - done) * dt
+                    target = done
+                u = tuple(v.command for v in self.valve_nodes)
+                base = REST
+                if self.platform is not None and target > done:
+                    p = self.platform.sample(np.array([done * dt]))
+                    base = (float(p.pitch_rad[0]), float(p.pitch_rate_rad_s[0]), float(p.pitch_acc_rad_s2[0]),
+                            float(p.base_acc_x_m_s2[0]), float(p.base_acc_y_m_s2[0]))
+                x = self.x
+                step = self.model.step
+                while done < target:
+                    step(x, u, base)
+                    done += 1
+                self.steps = done
+                self.sim_time_s = done * dt
+                self._raw = self._read_raw()
+                for v in self.valve_nodes:
+                    v.tick(now)
+                next_tick += self.tick_s
+                delay = next_tick - time.monotonic()
+                if delay > 0:
+                    self._stop.wait(delay)
+                else:
+                    next_tick = time.monotonic()
+        except BaseException as exc:  # pragma: no cover - surfaced by stop()
+            self.error = exc
+
+    def stop(self) -> None:
+        """Stop the clock, the nodes' heartbeats and the bus (bounded in time)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for n in self.nodes:
+            n.node.nmt.stop_heartbeat()
+        if self.network.notifier is not None:
+            self.network.notifier.stop(2.0)
+            self.network.notifier = None
+        if self._own_bus and self._bus is not None:
+            self._bus.shutdown()
+        self._bus = None
+        self.network.bus = None
+        if self.error is not None:
+            raise RuntimeError("rig runner thread failed") from self.error
+
+    def __enter__(self) -> "RigRunner":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
