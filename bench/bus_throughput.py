@@ -14,14 +14,16 @@ carrying a sequence number; each receiver counts what it gets, and the losses
 Then the one-way latency between two processes (sender and one receiver,
 ``--latency-frames`` frames 1 ms apart; CLOCK_MONOTONIC stamps in the payload,
 shared by all processes), and the same over python-can's ``virtual`` interface
-inside one process (receiver thread) as the baseline.
+inside one process (receiver thread) as the baseline, and over a bare Unix
+socketpair between two processes: the machine's own scheduling floor, which on a
+shared 2-core machine sets the p99.
 
-PASS when every burst and paced run lost nothing and the median burst
-throughput and the median paced delivered rate are both >= 50,000 frames/s
-(paced: at least 99 % of --rate, the tail of the run included).
+PASS when no run lost a frame, the median burst throughput is >= 50,000
+frames/s to each receiver, and the median paced delivered rate is >= 99 % of
+--rate (the pacing's cold start and the last frame's latency count against it).
 
     python bench/bus_throughput.py [--repeats 5] [--frames 100000] [--rate 50000]
-                                   [--latency-frames 2000]
+                                   [--latency-frames 2000] [--latency-repeats 3] [--tcp-tune]
 
 Bounded in time (every wait has a timeout); every process it starts is stopped
 by its pid (SIGTERM, then SIGKILL) on the way out.
@@ -55,7 +57,8 @@ def _bus(port: int):
     from simulated_bus.vbus import quiet_socketcand_logger
 
     quiet_socketcand_logger()
-    return can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0")
+    return can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0",
+                   tcp_tune=os.environ.get("VBUS_BENCH_TCP_TUNE") == "1")
 
 
 def _worker_recv(port: int, frames: int, idle_s: float, stamped: bool) -> None:
@@ -203,6 +206,7 @@ def run_flow(port: int, frames: int, rate: float, receivers: int = 2, stamped: b
             line = _readline(p, 20.0)
             if line != "READY":
                 raise RuntimeError(f"worker said {line!r}")
+        time.sleep(0.2)          # past the server's hold of the new receivers (50 ms)
         tx.stdin.write("GO\n")
         tx.stdin.flush()
         s = json.loads(_readline(tx, timeout))
@@ -246,6 +250,46 @@ def virtual_latency(frames: int, rate: float) -> list[int]:
     return lat
 
 
+def socketpair_latency(frames: int, rate: float) -> list[int]:
+    """The machine's floor: one-way latency of a bare Unix socketpair between two processes."""
+    import socket
+
+    a, b = socket.socketpair()
+    pid = os.fork()
+    if pid == 0:                       # child: send stamps, then exit without cleanup
+        try:
+            b.close()
+            for _ in range(frames):
+                a.sendall(time.monotonic_ns().to_bytes(8, "big"))
+                time.sleep(1.0 / rate)
+        finally:
+            os._exit(0)
+    a.close()
+    lat: list[int] = []
+    b.settimeout(5.0)
+    buf = b""
+    try:
+        while len(lat) < frames:
+            chunk = b.recv(4096)
+            if not chunk:
+                break
+            now = time.monotonic_ns()
+            buf += chunk
+            while len(buf) >= 8:
+                lat.append(now - int.from_bytes(buf[:8], "big"))
+                buf = buf[8:]
+    except OSError:
+        pass
+    finally:
+        b.close()
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        os.waitpid(pid, 0)
+    return lat
+
+
 def _pct(v: list[float], q: float) -> float:
     s = sorted(v)
     return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))]
@@ -263,8 +307,12 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=TARGET, help="paced run's rate, frames/s")
     ap.add_argument("--latency-frames", type=int, default=2000)
     ap.add_argument("--latency-repeats", type=int, default=3)
+    ap.add_argument("--tcp-tune", action="store_true",
+                    help="clients with python-can's tcp_tune=True (TCP_NODELAY); default: stock settings")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.tcp_tune:
+        os.environ["VBUS_BENCH_TCP_TUNE"] = "1"      # inherited by the worker processes
     if a.worker:
         kind, *w = a.worker
         if kind == "recv":
@@ -275,8 +323,9 @@ def main() -> int:
 
     from simulated_bus.vbus import run_server_process
 
-    print(f"virtual bus bench: 1 sender + 2 receivers (python-can socketcand, separate processes), "
-          f"8-byte frames, {a.frames:,} frames x {a.repeats}; {os.cpu_count()} cores")
+    print(f"virtual bus bench: 1 sender + 2 receivers (python-can socketcand, separate processes"
+          f"{', tcp_tune' if a.tcp_tune else ''}), 8-byte frames, {a.frames:,} frames x {a.repeats}; "
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     burst, paced, lat_med, lat_p99, losses = [], [], [], [], 0
     with run_server_process(port=0) as srv:
         for _ in range(a.repeats):
@@ -310,6 +359,13 @@ def main() -> int:
         vp.append(_pct(lat, 0.99))
     print(f"baseline, python-can 'virtual' in one process (receiver thread), same pattern:\n"
           f"  per-run median: {_spread(vm, '{:.0f}')} us\n  per-run p99:    {_spread(vp, '{:.0f}')} us")
+    fm, fp = [], []
+    for _ in range(a.latency_repeats):
+        lat = [v / 1e3 for v in socketpair_latency(a.latency_frames, 1000.0)]
+        fm.append(statistics.median(lat))
+        fp.append(_pct(lat, 0.99))
+    print(f"machine floor, bare Unix socketpair between 2 processes, same pattern:\n"
+          f"  per-run median: {_spread(fm, '{:.0f}')} us\n  per-run p99:    {_spread(fp, '{:.0f}')} us")
     ok = (losses == 0 and statistics.median(burst) >= TARGET
           and statistics.median(paced) >= min(TARGET, 0.99 * a.rate))
     print(f"target >= {TARGET:,} frames/s with three clients without loss: {'PASS' if ok else 'FAIL'}")

@@ -56,7 +56,8 @@ def open_bus(rig: RigConfig) -> can.BusABC:
         import logging
 
         # python-can's socketcand client warns on every partial TCP read under load
-        logging.getLogger("can.socketcand").setLevel(logging.ERROR)
+        for name in ("can.interfaces.socketcand.socketcand", "can.socketcand"):
+            logging.getLogger(name).setLevel(logging.ERROR)
     elif rig.bus.interface not in ("virtual", "socketcan"):
         kwargs.setdefault("bitrate", rig.bus.bitrate)
     return can.Bus(interface=rig.bus.interface, channel=rig.bus.channel, **kwargs)

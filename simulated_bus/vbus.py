@@ -5,7 +5,13 @@ through this server. It speaks the socketcand ASCII protocol, so python-can's
 stock ``socketcand`` interface and every python-can tool attach unchanged::
 
     can.Bus(interface="socketcand", host="127.0.0.1", port=29536, channel="vcan0")
-    python -m can.logger -i socketcand -c vcan0 --host 127.0.0.1 --port 29536   # etc.
+    python -m can.logger -i socketcand --bus-kwargs host=127.0.0.1 port=29536 -c vcan0
+    python -m can.viewer -i socketcand --bus-kwargs host=127.0.0.1 port=29536 -c vcan0
+    python -m can.player -i socketcand --bus-kwargs host=127.0.0.1 port=29536 -c vcan0 run.asc
+
+(``--bus-kwargs`` swallows every word after it: put it before ``-c`` and the file.)
+Pass ``tcp_tune=True`` to ``can.Bus`` for lower latency (TCP_NODELAY on the
+client; the server already sets TCP_NODELAY and answers with quick ACKs).
 
 Knows nothing of what frames mean: it moves them between processes.
 
@@ -79,7 +85,8 @@ from typing import Any, Iterable, Iterator, Sequence
 __all__ = [
     "DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_BITRATE", "DEFAULT_QUEUE_FRAMES",
     "SOCKETCAND_LOGGER", "VirtualBusServer", "ServerProcess",
-    "frame_bits", "quiet_socketcand_logger", "query_stats", "run_server_process", "main",
+    "frame_bits", "quiet_socketcand_logger", "query_stats", "run_server_process",
+    "add_arguments", "run", "main",
 ]
 
 DEFAULT_HOST = "127.0.0.1"
@@ -826,10 +833,12 @@ def _format_stats(st: dict[str, Any]) -> str:
     return "; ".join(rows)
 
 
-def _parser(prog: str = "hil bus") -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog=prog, description="Cross-process virtual CAN bus: a socketcand-compatible server. "
-        "Attach with python-can: can.Bus(interface='socketcand', host=HOST, port=PORT, channel=CH).")
+DESCRIPTION = ("Cross-process virtual CAN bus: a socketcand-compatible server on loopback. Attach with "
+               "python-can: can.Bus(interface='socketcand', host=HOST, port=PORT, channel=CH).")
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The ``hil bus`` options, onto ``ap`` (a parser or a subparser); see :func:`run`."""
     ap.add_argument("--host", default=DEFAULT_HOST, help="address to bind (default 127.0.0.1; "
                     "0.0.0.0 only if you mean every interface)")
     ap.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT}; 0: any free)")
@@ -845,9 +854,21 @@ def _parser(prog: str = "hil bus") -> argparse.ArgumentParser:
     return ap
 
 
+def _parser(prog: str = "hil bus") -> argparse.ArgumentParser:
+    return add_arguments(argparse.ArgumentParser(prog=prog, description=DESCRIPTION))
+
+
 def main(argv: Sequence[str] | None = None, prog: str = "hil bus") -> int:
     """``hil bus``: run the virtual bus until SIGINT/SIGTERM (exit 0), or ``--query`` it."""
-    a = _parser(prog).parse_args(argv)
+    return run(_parser(prog).parse_args(argv), prog)
+
+
+def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
+    """Run what :func:`add_arguments` parsed: the server until SIGINT/SIGTERM, or ``--query``.
+
+    Exit codes: 0 stopped cleanly (or query answered), 1 no server to query / the
+    loop failed, 2 bad arguments or the address is taken.
+    """
     if a.query:
         try:
             print(json.dumps(query_stats(a.host, a.port), indent=2))

@@ -323,20 +323,24 @@ def test_killed_client_does_not_disturb_the_others(make_server, clients):
 
 
 def test_stalled_client_drops_are_counted_and_nobody_else_loses(make_server, clients, raw_sockets):
-    srv = make_server(queue_frames=400, sndbuf=32768)
+    # The stalled client's kernel buffers take ~1000 frames, then its queue fills. The
+    # good client may lag by up to a queue (1.5 s at 10 kframes/s) without a loss.
+    q = 15000
+    srv = make_server(queue_frames=q)
     stalled = raw_sockets(srv.port, rcvbuf=4096)
     raw_handshake(stalled)                            # then never reads again
     tx, good = clients(srv.port, "vcan0", "vcan0")
-    tx.cmd("stream_start", id=0x77, rate=5000)
-    wait_until(lambda: client_stats(srv, peer_of(stalled))["drops"] > 0, timeout=30, what="drops at the stalled client")
-    wait_until(lambda: srv.stats()["channels"]["vcan0"]["frames"] > 8000, timeout=30, what="more traffic")
+    tx.cmd("stream_start", id=0x77, rate=10000)
+    wait_until(lambda: client_stats(srv, peer_of(stalled))["drops"] > 0, timeout=60, what="drops at the stalled client")
+    at_drop = srv.stats()["channels"]["vcan0"]["frames"]
+    wait_until(lambda: srv.stats()["channels"]["vcan0"]["frames"] > at_drop + 2000, timeout=30, what="more traffic")
     sent = tx.cmd("stream_stop")["sent"]
     r = good.cmd("wait", count=sent, timeout=30, summary=True)
     assert r["seq"][str(0x77)] == {"n": sent, "first": 0, "last": sent - 1, "gaps": 0, "backwards": 0}
     wait_until(lambda: srv.stats()["channels"]["vcan0"]["frames"] == sent, what="all frames counted")
     s, g = client_stats(srv, peer_of(stalled)), client_stats(srv, good.peer)
     assert g["drops"] == 0 and g["frames_out"] == sent
-    assert s["drops"] > 0 and s["frames_out"] + s["drops"] == sent and s["queued"] <= 400
+    assert s["drops"] > 2000 and s["frames_out"] + s["drops"] == sent and s["queued"] <= q
     assert srv.stats()["drops"] == s["drops"]
 
 
@@ -440,7 +444,7 @@ def test_stop_closes_every_client(clients, raw_sockets):
         socket.create_connection(("127.0.0.1", srv.port), timeout=2).close()
 
 
-def test_server_process_command_line_and_python_can_logger(clients):
+def test_server_process_command_line_and_python_can_tools(clients, tmp_path):
     with run_server_process(channels=("vcan0", "vcan1"), extra_args=["--stats-interval", "0.2"]) as srv:
         q = subprocess.run([sys.executable, "-m", "simulated_bus.vbus", "--query", "--port", str(srv.port)],
                            capture_output=True, text=True, timeout=30, cwd=ROOT)
@@ -450,19 +454,41 @@ def test_server_process_command_line_and_python_can_logger(clients):
         logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", "vcan1",
                                    "--bus-kwargs", "host=127.0.0.1", f"port={srv.port}"],
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        out: list[str] = []
+        reader = threading.Thread(target=lambda: out.extend(iter(logger.stdout.readline, "")), daemon=True)
+        reader.start()
+
+        def logged() -> str:
+            return "".join(out).lower()
+
         try:
             wait_until(lambda: srv.stats()["channels"]["vcan1"]["clients"] == 1, timeout=30, what="can.logger")
             tx, = clients(srv.port, "vcan1")
             tx.cmd("send", frames=[[0x2A5, False, "deadbeef"], [0x1234ABC, True, "01"]])
-            wait_until(lambda: srv.stats()["channels"]["vcan1"]["frames"] == 2, what="frames on vcan1")
+            wait_until(lambda: "1234abc" in logged(), timeout=30, what="can.logger printing the frames")
         finally:
             logger.send_signal(signal.SIGINT)
             try:
-                out, _ = logger.communicate(timeout=15)
+                logger.wait(15)
             except subprocess.TimeoutExpired:
                 logger.kill()
-                out, _ = logger.communicate(timeout=5)
-        assert "2a5" in out.lower() and "de ad be ef" in out.lower() and "1234abc" in out.lower(), out
+                logger.wait(5)
+            reader.join(5)
+            logger.stdout.close()
+        assert "2a5" in logged() and "de ad be ef" in logged(), logged()
+        log = tmp_path / "run.asc"                  # can.player replays a log onto the bus
+        w = can.ASCWriter(str(log))
+        played = [[0x10, False, ""], [0x1ABCDE, True, "0102"], [0x7FF, False, "ffffffffffffffff"]]
+        for i, (cid, ext, hexdata) in enumerate(played):
+            w.on_message_received(can.Message(timestamp=i * 0.001, arbitration_id=cid, is_extended_id=ext,
+                                              data=bytes.fromhex(hexdata)))
+        w.stop()
+        rx, = clients(srv.port, "vcan0")
+        pl = subprocess.run([sys.executable, "-m", "can.player", "-i", "socketcand", "--bus-kwargs",
+                             "host=127.0.0.1", f"port={srv.port}", "-c", "vcan0", str(log)],
+                            capture_output=True, text=True, timeout=30)
+        assert pl.returncode == 0, pl.stderr
+        assert [list(f) for f in rx.cmd("wait", count=3, timeout=15)["frames"]] == played
         wait_until(lambda: any("frames/s" in line for line in list(srv.lines)), what="a stats line")
         rc = srv.stop()
         assert rc == 0

@@ -1,0 +1,129 @@
+"""SYNC -> every TPDO of the cycle received by the gateway (issue 3 target: p99 <= 1 ms
+through the virtual bus between processes), with the python-can `virtual` bus in
+one process as the baseline.
+
+Cross-process: `hil bus` (socketcand server) and `hil rig` (the simulated rig and
+its CANopen devices) as child processes, the gateway's DeviceSet in this one,
+--cycles SYNC cycles at --rate Hz with absolute deadlines. Latency of a cycle =
+arrival of its last TPDO (sensors and valves, 8 frames) - SYNC sent, both
+time.monotonic() in this process. Prints median, p99 and max over all cycles of
+each repeat, and the median of the repeats' p99.
+
+    python bench/can_cycle.py [--cycles 2500] [--repeats 3] [--rate 500]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import statistics
+import tempfile
+import time
+from importlib import resources
+from pathlib import Path
+
+import can
+import numpy as np
+
+from devices.config import default_rig_config, load_rig_config
+from devices.deviceset import DeviceSet
+from devices.valve import STATE_HOLD
+from hil.params import default_config
+from simulated_bus.proc import python_cmd, run_process
+from simulated_bus.rig_runner import RigRunner
+from simulated_bus.vbus import run_server_process
+
+
+def run_cycles(ds: DeviceSet, n: int, rate_hz: float) -> tuple[np.ndarray, int]:
+    period = 1.0 / rate_hz
+    lat, missing = [], 0
+    next_t = time.monotonic() + period
+    for _ in range(n):
+        while True:
+            d = next_t - time.monotonic()
+            if d <= 0:
+                break
+            time.sleep(d - 0.0003 if d > 0.0004 else 0)
+        t0 = ds.sync()
+        ok = ds.wait(period * 0.9)
+        inp = ds.read()
+        ds.write((0.0, 0.0, 0.0), STATE_HOLD)
+        if ok:
+            lat.append(max(inp.arrival_s) - t0)
+        else:
+            missing += 1
+        next_t += period
+        if next_t < time.monotonic():
+            next_t = time.monotonic() + period
+    return np.array(lat), missing
+
+
+def report(label: str, runs: list[tuple[np.ndarray, int]]) -> float:
+    p99s = []
+    for i, (lat, miss) in enumerate(runs):
+        us = lat * 1e6
+        p99 = float(np.percentile(us, 99))
+        p99s.append(p99)
+        print(f"  {label} run {i + 1}: median {np.median(us):6.0f} us, p99 {p99:6.0f} us, max {us.max():7.0f} us, "
+              f"{miss} of {len(lat) + miss} cycles incomplete at 0.9 period")
+    med = statistics.median(p99s)
+    print(f"  {label}: p99 median over runs {med:.0f} us (min {min(p99s):.0f}, max {max(p99s):.0f})")
+    return med
+
+
+def cross_process(cycles: int, repeats: int, rate: float) -> float:
+    runs = []
+    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
+    with run_server_process(channels=("vcan0",)) as srv, tempfile.TemporaryDirectory() as tmp:
+        rig_file = Path(tmp) / "rig.toml"
+        rig_file.write_text(text.replace("port = 29536", f"port = {srv.port}"), encoding="utf-8")
+        rig = load_rig_config(rig_file)
+        with run_process(python_cmd("-m", "hil", "rig", "--rig", str(rig_file)), r"hil rig: \d+ simulated"):
+            for _ in range(repeats):
+                ds = DeviceSet(rig)
+                try:
+                    ds.open()
+                    ds.start_up()
+                    runs.append(run_cycles(ds, cycles, rate))
+                finally:
+                    ds.neutral()
+                    ds.close()
+    return report("socketcand, 3 processes", runs)
+
+
+def in_process(cycles: int, repeats: int, rate: float) -> float:
+    runs = []
+    for k in range(repeats):
+        ch = f"bench{k}"
+        rig = default_rig_config()
+        rig = dataclasses.replace(rig, bus=dataclasses.replace(rig.bus, interface="virtual", channel=ch, options={}))
+        runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
+        ds = DeviceSet(rig, bus=can.Bus(interface="virtual", channel=ch))
+        try:
+            runner.start()
+            ds.open()
+            ds.start_up()
+            runs.append(run_cycles(ds, cycles, rate))
+        finally:
+            ds.close()
+            runner.stop()
+    return report("python-can virtual, 1 process", runs)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cycles", type=int, default=2500)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rate", type=float, default=500.0)
+    a = ap.parse_args()
+    print(f"SYNC -> last TPDO, {a.cycles} cycles at {a.rate:g} Hz, {a.repeats} runs each")
+    base = in_process(a.cycles, a.repeats, a.rate)
+    cross = cross_process(a.cycles, a.repeats, a.rate)
+    print(f"\ncross-process p99 {cross:.0f} us vs in-process baseline {base:.0f} us "
+          f"(ratio {cross / base if base and not math.isnan(base) else float('nan'):.2f}); "
+          f"target p99 <= 1000 us: {'PASS' if cross <= 1000 else 'FAIL'}")
+
+
+if __name__ == "__main__":
+    main()
