@@ -91,7 +91,7 @@ def _cmd_busload(a: argparse.Namespace) -> int:
 def _cmd_bus(a: argparse.Namespace) -> int:
     from simulated_bus import vbus
 
-    return vbus.main(a.bus_args)
+    return vbus.run(a)
 
 
 def _cmd_rig(a: argparse.Namespace) -> int:
@@ -168,8 +168,11 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="one JSON object: frames_per_cycle, bits_per_cycle, load_frac, ...")
     b.set_defaults(func=_cmd_busload)
 
-    v = sub.add_parser("bus", help="virtual CAN bus: socketcand protocol server on 127.0.0.1", add_help=False)
-    v.add_argument("bus_args", nargs=argparse.REMAINDER)
+    from simulated_bus.vbus import DESCRIPTION, add_arguments
+
+    v = sub.add_parser("bus", help="virtual CAN bus: socketcand protocol server on 127.0.0.1",
+                       description=DESCRIPTION)
+    add_arguments(v)
     v.set_defaults(func=_cmd_bus)
 
     r = sub.add_parser("rig", help="simulated rig with its CANopen devices on a CAN bus, in real time",

@@ -47,7 +47,7 @@ class ToolPointLaw:
 
     __slots__ = (
         "_l1", "_l2", "_e", "_k",
-        "dt_s", "integral", "mode", "target", "_sig",
+        "dt_s", "integral", "mode", "target", "_sig", "blend", "blend_rate_1_s", "hold_point",
     )
 
     def __init__(self, manip: Manipulator, ctrl: Controller) -> None:
@@ -74,6 +74,9 @@ class ToolPointLaw:
         self.mode = COMPENSATE
         self.target = (0.0, 0.0)
         self._sig = (0.0,) * 17
+        self.blend = 1.0
+        self.blend_rate_1_s = 0.0
+        self.hold_point = (0.0, 0.0)
 
     # ------------------------------------------------------------------ targets
 
@@ -82,19 +85,26 @@ class ToolPointLaw:
         return forward_kinematics(q[0], q[1], q[2], self._l1, self._l2)
 
     def capture_target(self, q: tuple[float, float, float], mru: tuple[float, float, float, float],
-                       mode: str = COMPENSATE) -> None:
+                       mode: str = COMPENSATE, ramp_s: float = 0.0) -> None:
         """Make the current tool point the target of ``mode`` and reset the integrators.
 
         compensate: the target is the tool point in the earth frame, from q and
-        the MRU's (h, phi); hold: the tool point in the base frame.
+        the MRU's (h, phi); hold: the tool point in the base frame. With
+        ``ramp_s`` > 0, entering compensate blends the reference from holding the
+        base-frame point to the earth-fixed one over that time (never a step):
+            x_ref = x_hold + b (x_comp - x_hold),  b: 0 -> 1 at rate 1 / ramp_s,
+            x_ref_dot = b x_comp_dot + b_dot (x_comp - x_hold).
         """
         x1, x2 = self.tool_point(q)
         if mode == COMPENSATE:
             self.target = tool_point_earth(x1, x2, mru[0], mru[2], self._e)
+            self.blend = 0.0 if ramp_s > 0.0 else 1.0
+            self.blend_rate_1_s = 1.0 / ramp_s if ramp_s > 0.0 else 0.0
         elif mode == HOLD:
             self.target = (x1, x2)
         else:
             raise ValueError(f"mode: {mode!r} is not {COMPENSATE!r} or {HOLD!r}")
+        self.hold_point = (x1, x2)
         self.mode = mode
         self.integral = [0.0, 0.0, 0.0]
 
@@ -111,6 +121,16 @@ class ToolPointLaw:
         if self.mode == COMPENSATE:
             xr1, xr2, xdr1, xdr2 = compensation_reference(
                 self.target[0], self.target[1], mru[0], mru[1], mru[2], mru[3], self._e)
+            b = self.blend
+            if b < 1.0:
+                h1, h2 = self.hold_point
+                rate = self.blend_rate_1_s
+                xdr1 = b * xdr1 + rate * (xr1 - h1)
+                xdr2 = b * xdr2 + rate * (xr2 - h2)
+                xr1 = h1 + b * (xr1 - h1)
+                xr2 = h2 + b * (xr2 - h2)
+                b += rate * self.dt_s
+                self.blend = b if b < 1.0 else 1.0
         else:
             xr1, xr2 = self.target
             xdr1 = xdr2 = 0.0

@@ -20,6 +20,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from hil.mru import MruLimits
+
 __all__ = [
     "ConfigError",
     "Lever",
@@ -28,6 +30,7 @@ __all__ = [
     "Controller",
     "SeaState",
     "SimSettings",
+    "LoopSettings",
     "Config",
     "load_config",
     "default_config",
@@ -165,6 +168,18 @@ class SimSettings:
 
 
 @dataclass(frozen=True, slots=True)
+class LoopSettings:
+    """The live control loop: timing, modes and safety (``hil run``)."""
+
+    collect_frac: float
+    spin_s: float
+    telemetry_hz: float
+    missing_cycles_fault: int
+    limit_margin: tuple[float, float, float]
+    ramp_s: float
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     """The whole validated configuration."""
 
@@ -172,6 +187,8 @@ class Config:
     controller: Controller
     sea: SeaState
     sim: SimSettings
+    loop: LoopSettings
+    mru: MruLimits
 
 
 # --------------------------------------------------------------------------- loading
@@ -413,6 +430,26 @@ def _sim(raw: dict[str, Any], manip: Manipulator) -> SimSettings:
     )
 
 
+def _loop(raw: dict[str, Any]) -> LoopSettings:
+    t = raw["loop"]
+    n = t["missing_cycles_fault"]
+    if n < 1:
+        raise ConfigError(f"loop.missing_cycles_fault: {n} must be >= 1")
+    return LoopSettings(
+        collect_frac=_check("loop.collect_frac", float(t["collect_frac"]), 0.0, 0.95),
+        spin_s=_check("loop.spin_s", float(t["spin_s"]), 0.0, 0.01, lo_open=False),
+        telemetry_hz=_pos(t, "loop", "telemetry_hz"),
+        missing_cycles_fault=int(n),
+        limit_margin=_pos3(t, "loop", "limit_margin", allow_zero=True),
+        ramp_s=_pos(t, "loop", "ramp_s", allow_zero=True),
+    )
+
+
+def _mru(raw: dict[str, Any]) -> MruLimits:
+    t = raw["mru"]
+    return MruLimits(**{k: _pos(t, "mru", k) for k in t})
+
+
 def build_config(raw: dict[str, Any]) -> Config:
     """Validate a merged raw dictionary into a :class:`Config`."""
     manip = _manipulator(raw)
@@ -423,7 +460,7 @@ def build_config(raw: dict[str, Any]) -> Config:
         raise ConfigError(
             f"sim.rig_step_s: {sim.rig_step_s} must divide the control period 1/controller.rate_hz = "
             f"{1.0 / ctrl.rate_hz}")
-    return Config(manip, ctrl, _sea(raw), sim)
+    return Config(manip, ctrl, _sea(raw), sim, _loop(raw), _mru(raw))
 
 
 def raw_defaults() -> dict[str, Any]:

@@ -150,3 +150,71 @@ def summarize(rows: np.ndarray, q_min, q_max) -> dict:
         "spool_saturated_frac": float(sat.any(axis=1).mean()),
         "spool_saturated_frac_per_valve": [float(v) for v in sat.mean(axis=0)],
     }
+
+
+class SimHardware:
+    """Mock hardware for :class:`hil.loop.ControlLoop`: the rig model in virtual time.
+
+    Each ``write`` holds the spool commands for one control period and integrates
+    the rig over it; ``read`` returns the sensors' quantised, noisy readings.
+    ``clock()`` is the virtual time (s). ``silent`` names devices whose frames
+    are reported missing (fault injection); the valves report neutral unless
+    commanded active.
+    """
+
+    def __init__(self, cfg: Config, platform: PlatformMotion | None = None) -> None:
+        m, s = cfg.manipulator, cfg.sim
+        self.cfg = cfg
+        self.rig = RigModel(m, s.rig_step_s)
+        self.x = self.rig.equilibrium_state(s.q0)
+        self.sensors = SensorModel(m, seed=s.seed + 1_000_003)
+        self.platform = platform if platform is not None else PlatformMotion(cfg.sea, m.base_offset_m, s.seed)
+        self.period_s = 1.0 / cfg.controller.rate_hz
+        self.n_sub = round(self.period_s / s.rig_step_s)
+        self.t_s = 0.0
+        self.active = False
+        self.silent: set[str] = set()
+        self.faults: tuple[str, ...] = ()
+
+    def clock(self) -> float:
+        return self.t_s
+
+    def motion(self, t_s: float):
+        """(h, h_dot, phi, phi_dot) and the base tuple for the rig at time t."""
+        p = self.platform.sample(np.array([t_s]))
+        mru = (float(p.heave_m[0]), float(p.heave_rate_m_s[0]), float(p.pitch_rad[0]), float(p.pitch_rate_rad_s[0]))
+        base = (float(p.pitch_rad[0]), float(p.pitch_rate_rad_s[0]), float(p.pitch_acc_rad_s2[0]),
+                float(p.base_acc_x_m_s2[0]), float(p.base_acc_y_m_s2[0]))
+        return mru, base
+
+    def tool_error_m(self, target: tuple[float, float]) -> float:
+        """True earth-frame distance of the tool point from ``target`` (m)."""
+        m = self.cfg.manipulator
+        (h, _, ph, _), _ = self.motion(self.t_s)
+        xe, ye = tool_point_earth(*forward_kinematics(self.x[0], self.x[1], self.x[2], m.link1_m, m.link2_m),
+                                  h, ph, m.base_offset_m)
+        return float(np.hypot(xe - target[0], ye - target[1]))
+
+    # --- the Hardware protocol
+    def start_cycle(self) -> None:
+        pass
+
+    def wait_inputs(self, timeout_s: float) -> bool:
+        return not self.silent
+
+    def read(self):
+        from hil.loop import Measurement
+
+        q, p = self.sensors.measure(self.x)
+        spool = (self.x[12], self.x[13], self.x[14])
+        neutral = not self.active and all(abs(v) < 0.01 for v in spool)
+        return Measurement(q, (p[0], p[2], p[4]), (p[1], p[3], p[5]), p[6], spool,
+                           tuple(sorted(self.silent)), self.faults, neutral)
+
+    def write(self, u: tuple[float, float, float], active: bool) -> None:
+        self.active = active
+        cmd = u if active else (0.0, 0.0, 0.0)
+        _, base = self.motion(self.t_s)
+        for _ in range(self.n_sub):
+            self.rig.step(self.x, cmd, base)
+        self.t_s += self.period_s

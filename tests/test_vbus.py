@@ -262,7 +262,7 @@ def test_fan_out_to_three_clients_not_to_the_sender(make_server, clients):
 def test_client_joining_during_traffic_gets_a_clean_handshake(make_server, clients):
     srv = make_server(queue_frames=2_000_000)
     tx, steady = clients(srv.port, "vcan0", "vcan0")
-    assert tx.cmd("stream_start", id=0x321, rate=0) == {"started": True}
+    assert tx.cmd("stream_start", id=0x321, rate=50000) == {"started": True}   # dense traffic
     wait_until(lambda: srv.stats()["channels"]["vcan0"]["frames"] > 2000, what="traffic")
     joiners = clients(srv.port, *["vcan0"] * 4)     # would raise on a dirty handshake
     for j in joiners:

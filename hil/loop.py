@@ -1,0 +1,329 @@
+"""The fixed-rate control loop: read -> update -> write, in the manner of ros2_control.
+
+The loop owns time. Each cycle, at an absolute deadline (sleep until ``spin_s``
+before it, then spin):
+    hardware.start_cycle()                 SYNC
+    hardware.wait_inputs(collect)          this cycle's sensor frames, by a deadline
+    m = hardware.read()                    SI values, missing frames, device faults
+    safety checks -> maybe the safe state  (latched until reset)
+    u = law.step(q, q_dot, pA, pB, MRU predicted to now)
+    hardware.write(u, active)
+A cycle that starts late by a whole period or more is an overrun: the missed
+deadlines are counted and skipped, never caught up in a burst. Statistics live in
+preallocated ring buffers (no allocation in the cycle); telemetry is handed to a
+non-blocking publisher every ``1 / telemetry_hz``.
+
+The hardware is anything with the :class:`Hardware` methods: the CANopen device
+set (``hil.gateway``), or a mock. The law never sees it.
+
+Modes: ``idle`` (valves neutral), ``hold`` (tool point fixed in the base frame),
+``compensate`` (fixed in the earth frame, entered with a ramp). The safe state:
+valves neutral (HOLD, spool 0), mode idle, the fault published, then confirmed
+once the valves report neutral on the bus (``safe_confirmed``); it latches until
+a ``reset`` command. Commands come from any thread
+through :meth:`ControlLoop.command`, which answers at once (accepted, or refused
+with the reason) and hands accepted ones to the loop for its next cycle.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from hil.estimator import VelocityEstimator
+from hil.law import COMPENSATE, HOLD, ToolPointLaw
+from hil.mru import MruFilter
+from hil.params import Config
+from hil.reference import tool_point_earth
+
+__all__ = ["Hardware", "Measurement", "ControlLoop", "LoopStats", "IDLE", "HOLD", "COMPENSATE", "MODES"]
+
+IDLE = "idle"
+MODES = (IDLE, HOLD, COMPENSATE)
+
+
+@dataclass(slots=True)
+class Measurement:
+    """One cycle's inputs in SI units."""
+
+    q: tuple[float, float, float]
+    pa: tuple[float, float, float]
+    pb: tuple[float, float, float]
+    ps_pa: float
+    spool: tuple[float, float, float]          # valves' reported spool positions (fraction)
+    missing: tuple[str, ...]                   # devices whose frames did not arrive this cycle
+    faults: tuple[str, ...]                    # device faults (EMCY, heartbeat, valve fault states)
+    valves_neutral: bool                       # every valve reports a neutral state and spool
+
+
+class Hardware(Protocol):
+    def start_cycle(self) -> None: ...
+    def wait_inputs(self, timeout_s: float) -> bool: ...
+    def read(self) -> Measurement: ...
+    def write(self, u: tuple[float, float, float], active: bool) -> None: ...
+
+
+class LoopStats:
+    """Per-cycle timing in preallocated ring buffers (seconds), plus counters."""
+
+    def __init__(self, size: int = 65536) -> None:
+        self.size = size
+        self.lateness = array("d", bytes(8 * size))
+        self.compute = array("d", bytes(8 * size))
+        self.mru_age = array("d", bytes(8 * size))
+        self.n = 0
+        self.overruns = 0
+        self.incomplete = 0        # cycles whose inputs were not all there by the collect deadline
+
+    def record(self, lateness: float, compute: float, mru_age: float) -> None:
+        i = self.n % self.size
+        self.lateness[i] = lateness
+        self.compute[i] = compute
+        self.mru_age[i] = mru_age
+        self.n += 1
+
+    def _window(self, a: array) -> np.ndarray:
+        n = min(self.n, self.size)
+        return np.frombuffer(a, dtype=float)[:n].copy()
+
+    def summary(self) -> dict:
+        """Percentiles over the last ``size`` cycles (computed here, outside the cycle)."""
+        lat, comp, age = self._window(self.lateness), self._window(self.compute), self._window(self.mru_age)
+        age = age[np.isfinite(age)]
+
+        def pct(x: np.ndarray, p: float, scale: float) -> float:
+            return float(np.percentile(x, p) * scale) if x.size else float("nan")
+
+        cycles = self.n + self.overruns
+        return {
+            "cycles": self.n,
+            "overruns": self.overruns,
+            "overrun_frac": self.overruns / cycles if cycles else 0.0,
+            "incomplete": self.incomplete,
+            "loop_lateness_p50_us": pct(lat, 50, 1e6),
+            "loop_lateness_p99_us": pct(lat, 99, 1e6),
+            "loop_lateness_max_us": float(lat.max() * 1e6) if lat.size else float("nan"),
+            "compute_p50_us": pct(comp, 50, 1e6),
+            "compute_p99_us": pct(comp, 99, 1e6),
+            "mru_age_p50_ms": pct(age, 50, 1e3),
+            "mru_age_p99_ms": pct(age, 99, 1e3),
+        }
+
+
+class ControlLoop:
+    """The gateway's cycle. ``run()`` blocks until ``stop()`` (or ``duration_s``)."""
+
+    def __init__(self, cfg: Config, hardware: Hardware, mru: MruFilter,
+                 publish: Callable[[dict], None] | None = None,
+                 publish_health: Callable[[dict], None] | None = None,
+                 clock: Callable[[], float] = time.time) -> None:
+        self.cfg = cfg
+        self.hw = hardware
+        self.mru = mru
+        self.law = ToolPointLaw(cfg.manipulator, cfg.controller)
+        self.period_s = 1.0 / cfg.controller.rate_hz
+        self.est = VelocityEstimator(self.period_s, cfg.controller.velocity_filter_hz)
+        self.publish = publish
+        self.publish_health = publish_health
+        self.clock = clock
+        self.stats = LoopStats()
+        self.mode = IDLE
+        self.safe = False                  # latched safe state
+        self.stopped = False               # operator stop, latched
+        self.faults: list[str] = []
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._missing_run: dict[str, int] = {}
+        self._decim = max(1, round(cfg.controller.rate_hz / cfg.loop.telemetry_hz))
+        self._lock = threading.Lock()
+        self.last_u = (0.0, 0.0, 0.0)
+        self.last_m: Measurement | None = None
+        self.safe_confirmed = False
+
+    # ------------------------------------------------------------------ commands (any thread)
+
+    def command(self, name: str, args: dict) -> dict:
+        """Validate an operator command against the current state; accepted ones run next cycle.
+
+        Commands: ``mode`` {"mode": "idle"|"hold"|"compensate"}, ``stop`` (valves
+        neutral, latched), ``reset`` (clears a stop and the safe state if no fault
+        is active).
+        """
+        with self._lock:
+            if name == "stop":
+                self._commands.put(("stop", None))
+                return {"accepted": True}
+            if name == "reset":
+                self._commands.put(("reset", None))
+                return {"accepted": True}
+            if name == "mode":
+                mode = args.get("mode") if isinstance(args, dict) else None
+                if mode not in MODES:
+                    return {"accepted": False, "reason": f"mode: {mode!r} is not one of {', '.join(MODES)}"}
+                if self.stopped:
+                    return {"accepted": False, "reason": "stop is latched: send reset first"}
+                if self.safe and mode != IDLE:
+                    return {"accepted": False, "reason": "in the safe state: send reset first "
+                                                         f"({'; '.join(self.faults[-3:]) or 'no fault text'})"}
+                if mode == COMPENSATE:
+                    now = self.clock()
+                    if self.mru.stale(now, time.monotonic()):
+                        return {"accepted": False, "reason": "no fresh MRU sample: compensation needs the feed"}
+                self._commands.put(("mode", mode))
+                return {"accepted": True}
+            return {"accepted": False, "reason": f"unknown command {name!r} (mode, stop, reset)"}
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ------------------------------------------------------------------ the cycle
+
+    def _enter_safe(self, reason: str) -> None:
+        if not self.safe:
+            self.safe = True
+            self.faults.append(reason)
+            self.mode = IDLE
+            self.safe_confirmed = False
+            self.hw.write((0.0, 0.0, 0.0), False)
+            if self.publish_health is not None:
+                self.publish_health({"t_s": self.clock(), "event": "safe_state", "fault": reason})
+
+    def _apply_commands(self, m: Measurement, mru4) -> None:
+        while True:
+            try:
+                kind, arg = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if kind == "stop":
+                self.stopped = True
+                self.mode = IDLE
+                self.safe_confirmed = False
+            elif kind == "reset":
+                self.stopped = False
+                self.safe = False
+                self.faults.clear()
+                self._missing_run.clear()
+            elif kind == "mode" and not self.stopped and not self.safe:
+                if arg == COMPENSATE:
+                    self.law.capture_target(m.q, mru4, COMPENSATE, self.cfg.loop.ramp_s)
+                elif arg == HOLD:
+                    self.law.capture_target(m.q, mru4, HOLD)
+                self.mode = arg
+
+    def _check(self, m: Measurement, now: float, now_mono: float) -> str | None:
+        if m.faults:
+            return m.faults[0]
+        n_fault = self.cfg.loop.missing_cycles_fault
+        run = self._missing_run
+        for k in list(run):
+            if k not in m.missing:
+                del run[k]
+        for k in m.missing:
+            run[k] = run.get(k, 0) + 1
+            if run[k] >= n_fault:
+                return f"{k}: silent for {run[k]} cycles"
+        man, marg = self.cfg.manipulator, self.cfg.loop.limit_margin
+        for i in range(3):
+            q = m.q[i]
+            if not (math.isfinite(q) and man.q_min[i] + marg[i] <= q <= man.q_max[i] - marg[i]):
+                return f"joint {i + 1}: q = {q:.4f} within {marg[i]} of its limits [{man.q_min[i]}, {man.q_max[i]}]"
+        if self.mode == COMPENSATE and self.mru.stale(now, now_mono):
+            return f"mru: feed stale ({1e3 * self.mru.age(now, now_mono):.0f} ms > {1e3 * self.mru.limits.stale_s:.0f} ms)"
+        return None
+
+    def cycle(self) -> tuple[float, float, tuple[float, float, float, float]]:
+        """One read -> update -> write cycle (exposed for tests and mocks).
+
+        Returns (perf_counter at read, clock time, the MRU prediction used)."""
+        hw = self.hw
+        hw.start_cycle()
+        hw.wait_inputs(self.cfg.loop.collect_frac * self.period_s)
+        t_c0 = time.perf_counter()
+        m = hw.read()
+        self.last_m = m
+        if m.missing:
+            self.stats.incomplete += 1
+        now, now_mono = self.clock(), time.monotonic()
+        mru4 = self.mru.predict(now, now_mono)
+        self._apply_commands(m, mru4)
+        qd = self.est.update(m.q)
+        fault = self._check(m, now, now_mono)
+        if fault is not None and not self.safe:
+            self._enter_safe(fault)
+        if self.mode == IDLE or self.safe or self.stopped:
+            u = (0.0, 0.0, 0.0)
+            hw.write(u, False)
+            if (self.safe or self.stopped) and not self.safe_confirmed and m.valves_neutral:
+                self.safe_confirmed = True          # the valves report neutral on the bus
+                if self.publish_health is not None:
+                    self.publish_health({"t_s": now, "event": "safe_state_confirmed",
+                                         "fault": self.faults[-1] if self.faults else "stop"})
+        else:
+            u = self.law.step(m.q, (qd[0], qd[1], qd[2]), m.pa, m.pb, mru4)
+            hw.write(u, True)
+        self.last_u = u
+        return t_c0, now, mru4
+
+    def run(self, duration_s: float | None = None) -> dict:
+        """Run cycles at absolute deadlines until stop() or duration; returns the stats summary."""
+        period, spin = self.period_s, self.cfg.loop.spin_s
+        t_start = time.monotonic()
+        deadline = t_start + period
+        k = 0
+        while not self._stop.is_set():
+            # sleep to just before the deadline, then spin
+            while True:
+                rem = deadline - time.monotonic()
+                if rem <= 0.0:
+                    break
+                if rem > spin:
+                    time.sleep(rem - spin)
+            t0 = time.monotonic()
+            lateness = t0 - deadline
+            t_c0, now, mru4 = self.cycle()
+            compute = time.perf_counter() - t_c0
+            self.stats.record(lateness, compute, self.mru.age(now, time.monotonic()))
+            k += 1
+            if self.publish is not None and k % self._decim == 0:
+                self.publish(self.telemetry(now, mru4))
+            deadline += period
+            behind = time.monotonic() - deadline
+            if behind > 0.0:                       # overrun: skip the missed deadlines
+                skipped = int(behind // period) + 1
+                self.stats.overruns += skipped
+                deadline += skipped * period
+            if duration_s is not None and time.monotonic() - t_start >= duration_s:
+                break
+        return self.stats.summary()
+
+    # ------------------------------------------------------------------ telemetry
+
+    def telemetry(self, now: float, mru4) -> dict:
+        """The state sample published on hil/<rig>/state (field names carry units)."""
+        m, law = self.last_m, self.law
+        e = self.cfg.manipulator.base_offset_m
+        x = law.tool_point(m.q) if m is not None else (math.nan, math.nan)
+        xe = tool_point_earth(x[0], x[1], mru4[0], mru4[2], e)
+        err = (xe[0] - law.target[0], xe[1] - law.target[1]) if self.mode == COMPENSATE else (math.nan, math.nan)
+        return {
+            "t_s": now, "mode": self.mode, "safe": self.safe, "stopped": self.stopped,
+            "faults": self.faults[-5:],
+            "q": list(m.q) if m else None, "qd": list(self.est.qd),
+            "pa_pa": list(m.pa) if m else None, "pb_pa": list(m.pb) if m else None,
+            "ps_pa": m.ps_pa if m else None,
+            "u_cmd": list(self.last_u), "spool_actual": list(m.spool) if m else None,
+            "tool_base_m": list(x), "tool_earth_m": list(xe), "target_earth_m": list(law.target),
+            "x_ref_base_m": list(law.x_ref), "error_earth_m": list(err),
+            "mru": {"heave_m": mru4[0], "heave_rate_m_s": mru4[1], "pitch_rad": mru4[2],
+                    "pitch_rate_rad_s": mru4[3]},
+            "mru_age_s": self.mru.age(now, time.monotonic()),
+            "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "incomplete": self.stats.incomplete},
+        }

@@ -1,0 +1,135 @@
+"""MRU samples in: validation, prediction to the cycle's time, staleness.
+
+A sample carries heave h (m), heave rate (m/s), pitch phi (rad), pitch rate
+(rad/s), the sender's time ``t_s`` (s, UNIX time) and a sequence number. The
+gateway accepts a sample only if every field is present and finite, within the
+configured ranges, newer than the last one (sequence and time moving forward),
+and plausible against the last accepted one (the jump from the last sample,
+predicted forward with its rate, stays below a bound). Everything else is
+rejected and counted by reason; nothing raises.
+
+Between samples (MRU at 50-200 Hz, loop at 500 Hz) the loop uses the last
+accepted sample predicted forward with its rates to the cycle's time:
+h(t) = h + h_dot (t - t_s), phi(t) = phi + phi_dot (t - t_s). The age used is
+``now - t_s`` on the shared clock (same machine, or PTP-synchronised); if that is
+negative or above a second the clocks disagree and the local receive time is
+used instead. A feed older than ``stale_s`` is stale: the loop stops
+compensating, on purpose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+__all__ = ["MruLimits", "MruSample", "MruFilter", "FIELDS"]
+
+FIELDS = ("t_s", "seq", "heave_m", "heave_rate_m_s", "pitch_rad", "pitch_rate_rad_s")
+
+
+@dataclass(frozen=True, slots=True)
+class MruLimits:
+    """Plausibility bounds (SI)."""
+
+    heave_max_m: float = 0.5
+    heave_rate_max_m_s: float = 1.0
+    pitch_max_rad: float = 0.3
+    pitch_rate_max_rad_s: float = 1.0
+    jump_heave_m: float = 0.02        # |h - (h_last + h_dot_last dt)| above this is a jump
+    jump_pitch_rad: float = 0.02
+    stale_s: float = 0.05
+    max_predict_s: float = 0.1        # never extrapolate further than this
+
+
+@dataclass(frozen=True, slots=True)
+class MruSample:
+    t_s: float
+    seq: int
+    heave_m: float
+    heave_rate_m_s: float
+    pitch_rad: float
+    pitch_rate_rad_s: float
+    rx_s: float                       # local receive time (same clock as ``now`` of the callers)
+
+
+class MruFilter:
+    """Validate incoming samples and hand the loop a prediction of the current motion.
+
+    ``offer`` runs in the subscriber's thread, ``predict`` in the loop's; the
+    accepted sample is swapped in as one immutable object, so no lock is needed.
+    """
+
+    def __init__(self, limits: MruLimits = MruLimits()) -> None:
+        self.limits = limits
+        self.last: MruSample | None = None
+        self.accepted = 0
+        self.rejected: Counter[str] = Counter()
+        self.last_reason = ""
+
+    def _reject(self, reason: str, detail: str) -> tuple[bool, str]:
+        self.rejected[reason] += 1
+        self.last_reason = detail
+        return False, detail
+
+    def offer(self, d: object, rx_s: float) -> tuple[bool, str]:
+        """Validate a decoded payload; returns (accepted, reason)."""
+        lim = self.limits
+        if not isinstance(d, dict):
+            return self._reject("malformed", "mru: payload is not an object")
+        vals = {}
+        for f in FIELDS:
+            v = d.get(f)
+            if f == "seq":
+                if isinstance(v, bool) or not isinstance(v, int):
+                    return self._reject("malformed", f"mru.seq: {v!r} is not an integer")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)):
+                return self._reject("malformed", f"mru.{f}: {v!r} is not a number")
+            elif not math.isfinite(v):
+                return self._reject("nonfinite", f"mru.{f}: {v!r} is not finite")
+            vals[f] = v
+        for f, bound in (("heave_m", lim.heave_max_m), ("heave_rate_m_s", lim.heave_rate_max_m_s),
+                         ("pitch_rad", lim.pitch_max_rad), ("pitch_rate_rad_s", lim.pitch_rate_max_rad_s)):
+            if abs(vals[f]) > bound:
+                return self._reject("range", f"mru.{f}: {vals[f]:.4g} is beyond +-{bound:g}")
+        s = MruSample(float(vals["t_s"]), vals["seq"], float(vals["heave_m"]), float(vals["heave_rate_m_s"]),
+                      float(vals["pitch_rad"]), float(vals["pitch_rate_rad_s"]), rx_s)
+        last = self.last
+        if last is not None:
+            if s.seq <= last.seq:
+                return self._reject("sequence", f"mru.seq: {s.seq} does not follow {last.seq}")
+            dt = s.t_s - last.t_s
+            if not dt > 0.0:
+                return self._reject("time", f"mru.t_s: {s.t_s:.6f} is not after {last.t_s:.6f}")
+            if dt < 1.0:   # after a long gap anything may have happened: accept afresh
+                if abs(s.heave_m - (last.heave_m + last.heave_rate_m_s * dt)) > lim.jump_heave_m:
+                    return self._reject("jump", f"mru.heave_m: jumped to {s.heave_m:.4f} from {last.heave_m:.4f}")
+                if abs(s.pitch_rad - (last.pitch_rad + last.pitch_rate_rad_s * dt)) > lim.jump_pitch_rad:
+                    return self._reject("jump", f"mru.pitch_rad: jumped to {s.pitch_rad:.4f} from "
+                                                f"{last.pitch_rad:.4f}")
+        self.last = s
+        self.accepted += 1
+        return True, ""
+
+    def age(self, now_s: float, now_rx_s: float) -> float:
+        """Age of the last accepted sample (s): on the shared clock ``now_s`` vs t_s, or on
+        the local clock ``now_rx_s`` vs its receive time if the clocks disagree; inf if none."""
+        s = self.last
+        if s is None:
+            return math.inf
+        a = now_s - s.t_s
+        if a < 0.0 or a > 1.0:
+            a = now_rx_s - s.rx_s
+        return a
+
+    def stale(self, now_s: float, now_rx_s: float) -> bool:
+        return self.age(now_s, now_rx_s) > self.limits.stale_s
+
+    def predict(self, now_s: float, now_rx_s: float) -> tuple[float, float, float, float]:
+        """(h m, h_dot m/s, phi rad, phi_dot rad/s) predicted to now; zeros if no sample."""
+        s = self.last
+        if s is None:
+            return 0.0, 0.0, 0.0, 0.0
+        dt = min(self.age(now_s, now_rx_s), self.limits.max_predict_s)
+        return (s.heave_m + s.heave_rate_m_s * dt, s.heave_rate_m_s,
+                s.pitch_rad + s.pitch_rate_rad_s * dt, s.pitch_rate_rad_s)

@@ -1,0 +1,173 @@
+"""The control loop (hil.loop) on mock hardware in virtual time: modes and commands,
+compensation, the safe state and its triggers. Cycles are stepped by hand, so
+nothing here depends on the machine's timing.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from hil.loop import COMPENSATE, HOLD, IDLE, ControlLoop
+from hil.mru import MruFilter
+from hil.params import load_config
+from hil.sim import SimHardware
+
+
+class Harness:
+    def __init__(self, overrides=None):
+        self.cfg = load_config(overrides=overrides or {"sim": {"seed": 4}})
+        self.hw = SimHardware(self.cfg)
+        self.mru = MruFilter(self.cfg.mru)
+        self.health = []
+        self.loop = ControlLoop(self.cfg, self.hw, self.mru, publish_health=self.health.append, clock=self.hw.clock)
+        self.seq = 0
+        self.feed = True
+
+    def offer_mru(self, **changes):
+        (h, hd, ph, phd), _ = self.hw.motion(self.hw.t_s)
+        self.seq += 1
+        d = {"t_s": self.hw.t_s, "seq": self.seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
+             "pitch_rate_rad_s": phd}
+        d.update(changes)
+        return self.mru.offer(d, time.monotonic())
+
+    def run(self, seconds: float):
+        n = round(seconds * self.cfg.controller.rate_hz)
+        for k in range(n):
+            if self.feed and k % 5 == 0:      # MRU at 100 Hz, loop at 500 Hz
+                self.offer_mru()
+            self.loop.cycle()
+
+
+def test_idle_keeps_the_valves_neutral_and_hold_keeps_the_tool_still():
+    h = Harness()
+    h.run(0.5)
+    assert h.loop.mode == IDLE and h.hw.active is False and h.loop.last_u == (0.0, 0.0, 0.0)
+    assert h.loop.command("mode", {"mode": "hold"}) == {"accepted": True}
+    h.run(2.0)
+    assert h.loop.mode == HOLD and h.hw.active
+    x0 = h.loop.law.hold_point
+    q = h.hw.x[:3]
+    x = h.loop.law.tool_point(tuple(q))
+    assert math.hypot(x[0] - x0[0], x[1] - x0[1]) < 2e-3
+
+
+def test_compensate_holds_the_tool_in_the_earth_frame():
+    h = Harness()
+    h.run(0.2)
+    assert h.loop.command("mode", {"mode": "compensate"}) == {"accepted": True}
+    h.run(0.1)
+    target = h.loop.law.target
+    errors = []
+    for _ in range(12):
+        h.run(1.0)
+        errors.append(h.hw.tool_error_m(target))
+    assert h.loop.mode == COMPENSATE and not h.loop.safe
+    assert max(errors[4:]) < 5e-3            # after the 3 s ramp: within 5 mm while the platform heaves
+    assert h.loop.law.blend == 1.0
+
+
+def test_commands_are_answered_and_stop_latches():
+    h = Harness()
+    assert h.loop.command("mode", {"mode": "sideways"})["accepted"] is False
+    assert "not one of" in h.loop.command("mode", {"mode": "sideways"})["reason"]
+    assert h.loop.command("mode", "compensate")["accepted"] is False
+    assert h.loop.command("jump", {})["reason"].startswith("unknown command")
+    r = h.loop.command("mode", {"mode": "compensate"})       # no MRU yet
+    assert r["accepted"] is False and "MRU" in r["reason"]
+    h.run(0.2)
+    assert h.loop.command("mode", {"mode": "hold"})["accepted"]
+    h.run(0.2)
+    assert h.loop.command("stop", {})["accepted"]
+    h.run(0.2)
+    assert h.loop.stopped and h.loop.mode == IDLE and not h.hw.active
+    r = h.loop.command("mode", {"mode": "hold"})
+    assert r == {"accepted": False, "reason": "stop is latched: send reset first"}
+    h.run(0.1)
+    assert h.loop.stopped                                # still latched
+    assert h.loop.command("reset", {})["accepted"]
+    h.run(0.1)
+    assert not h.loop.stopped
+    assert h.loop.command("mode", {"mode": "hold"})["accepted"]
+    h.run(0.1)
+    assert h.loop.mode == HOLD
+
+
+def test_stale_mru_stops_compensation_on_purpose():
+    h = Harness()
+    h.run(0.2)
+    h.loop.command("mode", {"mode": "compensate"})
+    h.run(1.0)
+    assert h.loop.mode == COMPENSATE
+    h.feed = False
+    h.run(0.2)                                           # 200 ms without MRU > 50 ms stale limit
+    assert h.loop.safe and h.loop.mode == IDLE and not h.hw.active
+    assert h.loop.faults[0].startswith("mru: feed stale")
+    assert h.health[0]["event"] == "safe_state" and h.health[0]["fault"].startswith("mru: feed stale")
+    assert h.loop.safe_confirmed and h.health[-1]["event"] == "safe_state_confirmed"
+    r = h.loop.command("mode", {"mode": "compensate"})
+    assert r["accepted"] is False and "safe state" in r["reason"]
+    h.feed = True
+    h.run(0.1)
+    assert h.loop.safe                                   # latched until reset
+    h.loop.command("reset", {})
+    h.run(0.05)
+    assert h.loop.command("mode", {"mode": "compensate"})["accepted"]
+
+
+def test_a_silent_device_puts_the_loop_in_the_safe_state():
+    h = Harness()
+    h.run(0.2)
+    h.loop.command("mode", {"mode": "hold"})
+    h.run(0.2)
+    h.hw.silent = {"encoder1 TPDO1"}
+    for _ in range(4):
+        h.offer_mru()
+        h.loop.cycle()
+    assert not h.loop.safe                               # 4 missing cycles: tolerated
+    h.loop.cycle()
+    assert h.loop.safe and h.loop.faults == ["encoder1 TPDO1: silent for 5 cycles"]
+    assert not h.hw.active
+
+
+def test_device_fault_and_joint_limit_are_faults():
+    h = Harness()
+    h.run(0.1)
+    h.hw.faults = ("devices.valve2: EMCY 0x8130 (life guard or heartbeat error)",)
+    h.loop.cycle()
+    assert h.loop.safe and "EMCY 0x8130" in h.loop.faults[0]
+    h2 = Harness({"sim": {"seed": 4, "q0": [1.11, 1.3, 0.04]}})     # 10 mrad from q1's lower limit
+    h2.loop.cycle()
+    assert h2.loop.safe and h2.loop.faults[0].startswith("joint 1:")
+
+
+@pytest.mark.parametrize("change, reason", [
+    ({"heave_m": float("nan")}, "nonfinite"),
+    ({"heave_m": 3.0}, "range"),
+    ({"pitch_rate_rad_s": -7.0}, "range"),
+    ({"seq": 0}, "sequence"),
+    ({"heave_m": "0.1"}, "malformed"),
+    ({"seq": 1.5}, "malformed"),
+])
+def test_bad_mru_samples_are_rejected_and_counted(change, reason):
+    h = Harness()
+    assert h.offer_mru()[0]
+    h.hw.t_s += 0.01
+    ok, why = h.offer_mru(**change)
+    assert not ok and h.mru.rejected[reason] == 1 and why.startswith("mru.")
+    assert h.mru.accepted == 1
+
+
+def test_backwards_time_and_jumps_are_rejected():
+    h = Harness()
+    h.hw.t_s = 10.0
+    assert h.offer_mru()[0]
+    h.hw.t_s = 9.99
+    assert h.offer_mru()[1].startswith("mru.t_s")
+    h.hw.t_s = 10.01
+    ok, why = h.offer_mru(heave_m=h.mru.last.heave_m + 0.05)
+    assert not ok and h.mru.rejected["jump"] == 1
+    assert h.offer_mru()[0]                              # the feed goes on
