@@ -121,7 +121,7 @@ class CycleInputs:
     """What one cycle read: values by signal name (SI), and what was missing."""
 
     values: dict[str, float]
-    missing: tuple[str, ...]          # "device TPDOn" not received this cycle
+    missing: dict[str, float]         # "device TPDOn" not received this cycle -> s since its last frame
     sync_time_s: float                # time.monotonic() at SYNC
     arrival_s: tuple[float, ...]      # time.monotonic() of each TPDO's arrival (nan if missing)
     faults: tuple[str, ...] = field(default=())
@@ -242,6 +242,13 @@ class DeviceSet:
                 raise DeviceError(f"devices.{waiting[0]}: no OPERATIONAL heartbeat after NMT start "
                                   f"({', '.join(waiting)} still waiting)")
             time.sleep(0.005)
+        # one SYNC so that every value holds a reading before the first control cycle
+        self.sync()
+        if not self.wait(1.0):
+            missing = [s.label for s in self._slots.values() if not s.arrived]
+            raise DeviceError(f"devices: no answer to the first SYNC from {', '.join(missing)}")
+        self.read()
+        self.neutral()
         with self._lock:
             self._faults.clear()
         self._running = True
@@ -324,7 +331,8 @@ class DeviceSet:
         now = time.monotonic()
         with self._lock:
             self._reading_done = True
-            missing = tuple(s.label for s in self._slots.values() if not s.arrived)
+            missing = {s.label: (now - s.stamp if s.stamp == s.stamp else math.inf)
+                       for s in self._slots.values() if not s.arrived}
             self.stats.missing_tpdos += len(missing)
             values = dict(zip(self.signal_names, self.values))
             arrival = tuple(s.stamp if s.arrived else math.nan for s in self._slots.values())

@@ -4,6 +4,8 @@
     hil busload            the CAN frames of one cycle and the bus load of a rig configuration
     hil bus                the virtual CAN bus (socketcand protocol) on 127.0.0.1
     hil rig                the simulated rig (model + CANopen devices) on a CAN bus, in real time
+    hil platform           the Stewart platform simulator: MRU samples on Zenoh
+    hil run                the control process: devices over CAN, MRU over Zenoh, the law at a fixed rate
 
 A configuration error prints one line naming the field and exits with code 2.
 """
@@ -94,6 +96,119 @@ def _cmd_bus(a: argparse.Namespace) -> int:
     return vbus.run(a)
 
 
+def _zenoh_config(a: argparse.Namespace):
+    from hil import zenoh_link as zl
+
+    try:
+        if a.zenoh_config:
+            return zl.make_config(config_file=a.zenoh_config)
+        return zl.make_config(a.zenoh_mode, port=a.zenoh_port)
+    except ValueError as exc:
+        raise ConfigError(f"zenoh: {exc}") from None
+
+
+def _add_zenoh_args(p: argparse.ArgumentParser, default_mode: str = "client") -> None:
+    p.add_argument("--rig-name", default="rig1", help="Zenoh keys are hil/<rig-name>/... (default rig1)")
+    p.add_argument("--zenoh-port", type=int, default=7447, help="the router's port on 127.0.0.1 (default 7447)")
+    p.add_argument("--zenoh-mode", default=default_mode, choices=("client", "peer", "router"),
+                   help=f"session mode on 127.0.0.1 (default {default_mode})")
+    p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config for a lab network instead")
+
+
+def _cmd_router(a: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from hil import zenoh_link as zl
+
+    try:
+        cfg = zl.make_config("router", port=a.zenoh_port) if not a.zenoh_config else _zenoh_config(a)
+    except ValueError as exc:
+        raise ConfigError(f"zenoh: {exc}") from None
+    session = zenoh.open(cfg)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"hil router: Zenoh router on tcp/127.0.0.1:{a.zenoh_port}", file=sys.stderr, flush=True)
+    try:
+        stop.wait(a.duration)
+    finally:
+        session.close()
+    return 0
+
+
+def _cmd_platform(a: argparse.Namespace) -> int:
+    import threading
+    import time
+
+    import zenoh
+
+    from hil import zenoh_link as zl
+    from simulated_bus.stewart import StewartSimulator
+
+    params = load_config(a.config)
+    session = zenoh.open(_zenoh_config(a))
+    try:
+        sim = StewartSimulator(session, zl.Keys(a.rig_name), params.sea, params.manipulator.base_offset_m,
+                               params.sim.seed, a.epoch if a.epoch is not None else time.time(), a.rate,
+                               a.latency_ms / 1000.0, tuple(a.noise))
+        stop = threading.Event()
+        th = threading.Thread(target=lambda: (stop.wait(), sim.stop()), daemon=True)
+        th.start()
+        print(f"hil platform: publishing {zl.Keys(a.rig_name).mru} at {a.rate:g} Hz", file=sys.stderr, flush=True)
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        n = sim.run(a.duration)
+        print(f"hil platform: {n} samples", file=sys.stderr)
+    finally:
+        session.close()
+    return 0
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    import threading
+    import time
+
+    from devices.config import load_rig_config
+    from devices.node import DeviceError
+    from hil.gateway import GatewayProcess, install_signal_handlers
+
+    rig = load_rig_config(a.rig)
+    params = load_config(a.config)
+    gw = GatewayProcess(params, rig, a.rig_name, _zenoh_config(a), a.record)
+    try:
+        try:
+            gw.start()
+        except DeviceError as exc:
+            print(f"hil run: device start-up failed: {exc}", file=sys.stderr)
+            return 3
+        install_signal_handlers(gw)
+        if a.start_mode != "idle":
+            def request() -> None:
+                end = time.monotonic() + 10.0
+                while time.monotonic() < end:
+                    if gw.loop.command("mode", {"mode": a.start_mode})["accepted"]:
+                        return
+                    time.sleep(0.05)
+            threading.Thread(target=request, daemon=True).start()
+        print(f"hil run: {len(rig.devices)} devices up, loop at {gw.cfg.controller.rate_hz:g} Hz, "
+              f"keys hil/{a.rig_name}/...", file=sys.stderr, flush=True)
+        summary = gw.run(a.duration)
+        summary["mru_rejected"] = dict(gw.loop.mru.rejected)
+        summary["mru_accepted"] = gw.loop.mru.accepted
+        summary["faults"] = list(gw.loop.faults)
+        summary["bus"] = {"frames": gw.ds.stats.frames, "bad_frames": gw.ds.stats.bad_frames,
+                          "unknown_ids": gw.ds.stats.unknown_ids, "missing_tpdos": gw.ds.stats.missing_tpdos}
+        print(json.dumps(summary) if a.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
+        return 0
+    finally:
+        gw.close()
+
+
 def _cmd_rig(a: argparse.Namespace) -> int:
     import signal
     import threading
@@ -111,8 +226,11 @@ def _cmd_rig(a: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    runner = RigRunner(rig, params, platform=platform)
+    runner = RigRunner(rig, params, platform=platform, epoch_s=a.epoch)
     runner.start()
+    tracker = None
+    if a.tracker:
+        tracker = _Tracker(runner, params, a)
     print(f"hil rig: {len(rig.devices)} simulated devices on {rig.bus.interface} {rig.bus.channel}"
           f"{' ' + str(rig.bus.options) if rig.bus.options else ''}; Ctrl-C stops", file=sys.stderr, flush=True)
     t0 = time.monotonic()
@@ -126,8 +244,59 @@ def _cmd_rig(a: argparse.Namespace) -> int:
                 print(f"t {runner.sim_time_s:7.2f} s  q {q[0]:.4f} {q[1]:.4f} {q[2]:.4f}  valves {states}",
                       file=sys.stderr, flush=True)
     finally:
+        if tracker is not None:
+            tracker.close()
         runner.stop()
     return 0
+
+
+class _Tracker:
+    """The laser tracker of the paper's rig: the true earth-frame tool point of the
+    simulated rig, published on hil/<rig>/tracker at 50 Hz (JSON: t_s, tool_earth_m,
+    heave_m, pitch_rad, q)."""
+
+    def __init__(self, runner, params, a: argparse.Namespace) -> None:
+        import threading
+
+        import zenoh
+
+        from hil import zenoh_link as zl
+
+        self.runner, self.params = runner, params
+        self.session = zenoh.open(_zenoh_config(a))
+        self.pub = zl.Publisher(self.session, f"{zl.Keys(a.rig_name).prefix}/tracker")
+        self.epoch = a.epoch
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import time
+
+        import numpy as np
+
+        from hil.kinematics import forward_kinematics
+        from hil.reference import tool_point_earth
+
+        m = self.params.manipulator
+        while not self._stop.wait(0.02):
+            x = self.runner.x
+            q = (x[0], x[1], x[2])
+            now = time.time()
+            h = ph = 0.0
+            if self.runner.platform is not None:
+                t = now - self.epoch if self.epoch is not None else self.runner.sim_time_s
+                p = self.runner.platform.sample(np.array([t]))
+                h, ph = float(p.heave_m[0]), float(p.pitch_rad[0])
+            xe = tool_point_earth(*forward_kinematics(*q, m.link1_m, m.link2_m), h, ph, m.base_offset_m)
+            self.pub.put({"t_s": now, "tool_earth_m": list(xe), "heave_m": h, "pitch_rad": ph, "q": list(q),
+                          "spool": [x[12], x[13], x[14]]})
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.pub.close()
+        self.session.close()
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -185,7 +354,46 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--platform", action="store_true", help="drive the base with the platform motion of the sea state")
     r.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds")
     r.add_argument("--verbose", action="store_true", help="print the joint positions and valve states every second")
+    r.add_argument("--epoch", type=float, metavar="UNIX_S", help="platform time 0 (with --platform; shared with "
+                                                                "hil platform)")
+    r.add_argument("--tracker", action="store_true", help="publish the true tool point on hil/<rig>/tracker (Zenoh)")
+    _add_zenoh_args(r)
     r.set_defaults(func=_cmd_rig)
+
+    pf = sub.add_parser("platform", help="Stewart platform simulator: MRU samples on Zenoh in real time",
+                        description="Publishes MRU samples (heave, pitch and their rates) on hil/<rig>/mru from "
+                                    "the wave generator of the sea state, in real time.")
+    pf.add_argument("--config", metavar="FILE", help="sea state etc. over the defaults")
+    pf.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="MRU rate (default 100 Hz)")
+    pf.add_argument("--epoch", type=float, metavar="UNIX_S", help="platform time 0 (default: now)")
+    pf.add_argument("--latency-ms", type=float, default=0.0, help="publish each sample this late (default 0)")
+    pf.add_argument("--noise", type=float, nargs=4, default=[0.0, 0.0, 0.0, 0.0],
+                    metavar=("H_M", "HD_M_S", "PHI_RAD", "PHID_RAD_S"), help="Gaussian noise std per field")
+    pf.add_argument("--duration", type=float, metavar="S")
+    _add_zenoh_args(pf)
+    pf.set_defaults(func=_cmd_platform)
+
+    ro = sub.add_parser("router", help="a Zenoh router on 127.0.0.1 for the other processes to connect to",
+                        description="A Zenoh session in router mode listening on tcp/127.0.0.1:PORT, multicast "
+                                    "scouting off (there is no pip zenohd). Start it first.")
+    ro.add_argument("--duration", type=float, metavar="S")
+    _add_zenoh_args(ro)
+    ro.set_defaults(func=_cmd_router)
+
+    rn = sub.add_parser("run", help="the control process: CANopen devices, MRU over Zenoh, the tool-point law",
+                        description="Opens the bus, brings the devices up (identity checked), opens a Zenoh "
+                                    "session, and runs the tool-point law at the rig's SYNC rate until SIGINT/"
+                                    "SIGTERM or --duration. Exit: 0 done, 2 configuration error, 3 a device "
+                                    "failed its start-up.")
+    rn.add_argument("--rig", metavar="FILE", help="rig configuration (default: the simulated rig)")
+    rn.add_argument("--config", metavar="FILE", help="controller, loop and MRU settings over the defaults")
+    rn.add_argument("--record", metavar="FILE", help="record every CAN frame (.blf, .asc, .log)")
+    rn.add_argument("--duration", type=float, metavar="S")
+    rn.add_argument("--start-mode", default="idle", choices=("idle", "hold", "compensate"),
+                    help="mode requested once running (default idle)")
+    rn.add_argument("--json", action="store_true", help="print the loop statistics as JSON at exit")
+    _add_zenoh_args(rn)
+    rn.set_defaults(func=_cmd_run)
     return ap
 
 

@@ -59,7 +59,7 @@ class Measurement:
     pb: tuple[float, float, float]
     ps_pa: float
     spool: tuple[float, float, float]          # valves' reported spool positions (fraction)
-    missing: tuple[str, ...]                   # devices whose frames did not arrive this cycle
+    missing: dict[str, float]                  # frames not arrived this cycle -> seconds since their last one
     faults: tuple[str, ...]                    # device faults (EMCY, heartbeat, valve fault states)
     valves_neutral: bool                       # every valve reports a neutral state and spool
 
@@ -82,6 +82,7 @@ class LoopStats:
         self.n = 0
         self.overruns = 0
         self.incomplete = 0        # cycles whose inputs were not all there by the collect deadline
+        self.nonfinite = 0         # cycles with a non-finite measurement (valves held neutral)
 
     def record(self, lateness: float, compute: float, mru_age: float) -> None:
         i = self.n % self.size
@@ -108,6 +109,7 @@ class LoopStats:
             "overruns": self.overruns,
             "overrun_frac": self.overruns / cycles if cycles else 0.0,
             "incomplete": self.incomplete,
+            "nonfinite": self.nonfinite,
             "loop_lateness_p50_us": pct(lat, 50, 1e6),
             "loop_lateness_p99_us": pct(lat, 99, 1e6),
             "loop_lateness_max_us": float(lat.max() * 1e6) if lat.size else float("nan"),
@@ -141,7 +143,6 @@ class ControlLoop:
         self.faults: list[str] = []
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
-        self._missing_run: dict[str, int] = {}
         self._decim = max(1, round(cfg.controller.rate_hz / cfg.loop.telemetry_hz))
         self._lock = threading.Lock()
         self.last_u = (0.0, 0.0, 0.0)
@@ -210,7 +211,6 @@ class ControlLoop:
                 self.stopped = False
                 self.safe = False
                 self.faults.clear()
-                self._missing_run.clear()
             elif kind == "mode" and not self.stopped and not self.safe:
                 if arg == COMPENSATE:
                     self.law.capture_target(m.q, mru4, COMPENSATE, self.cfg.loop.ramp_s)
@@ -221,19 +221,16 @@ class ControlLoop:
     def _check(self, m: Measurement, now: float, now_mono: float) -> str | None:
         if m.faults:
             return m.faults[0]
-        n_fault = self.cfg.loop.missing_cycles_fault
-        run = self._missing_run
-        for k in list(run):
-            if k not in m.missing:
-                del run[k]
-        for k in m.missing:
-            run[k] = run.get(k, 0) + 1
-            if run[k] >= n_fault:
-                return f"{k}: silent for {run[k]} cycles"
+        limit = self.cfg.loop.missing_cycles_fault * self.period_s
+        for label, silent_s in m.missing.items():
+            if silent_s >= limit - 1e-9:
+                return f"{label}: silent for {1e3 * silent_s:.0f} ms (>= {self.cfg.loop.missing_cycles_fault} cycles)"
         man, marg = self.cfg.manipulator, self.cfg.loop.limit_margin
         for i in range(3):
             q = m.q[i]
-            if not (math.isfinite(q) and man.q_min[i] + marg[i] <= q <= man.q_max[i] - marg[i]):
+            if not math.isfinite(q):
+                continue       # no reading yet: counted as missing above, the law is skipped
+            if not man.q_min[i] + marg[i] <= q <= man.q_max[i] - marg[i]:
                 return f"joint {i + 1}: q = {q:.4f} within {marg[i]} of its limits [{man.q_min[i]}, {man.q_max[i]}]"
         if self.mode == COMPENSATE and self.mru.stale(now, now_mono):
             return f"mru: feed stale ({1e3 * self.mru.age(now, now_mono):.0f} ms > {1e3 * self.mru.limits.stale_s:.0f} ms)"
@@ -258,7 +255,10 @@ class ControlLoop:
         fault = self._check(m, now, now_mono)
         if fault is not None and not self.safe:
             self._enter_safe(fault)
-        if self.mode == IDLE or self.safe or self.stopped:
+        finite = all(math.isfinite(v) for v in (*m.q, *m.pa, *m.pb))
+        if not finite:
+            self.stats.nonfinite += 1
+        if self.mode == IDLE or self.safe or self.stopped or not finite:
             u = (0.0, 0.0, 0.0)
             hw.write(u, False)
             if (self.safe or self.stopped) and not self.safe_confirmed and m.valves_neutral:

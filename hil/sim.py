@@ -174,6 +174,7 @@ class SimHardware:
         self.t_s = 0.0
         self.active = False
         self.silent: set[str] = set()
+        self._silent_cycles: dict[str, int] = {}
         self.faults: tuple[str, ...] = ()
 
     def clock(self) -> float:
@@ -208,8 +209,13 @@ class SimHardware:
         q, p = self.sensors.measure(self.x)
         spool = (self.x[12], self.x[13], self.x[14])
         neutral = not self.active and all(abs(v) < 0.01 for v in spool)
-        return Measurement(q, (p[0], p[2], p[4]), (p[1], p[3], p[5]), p[6], spool,
-                           tuple(sorted(self.silent)), self.faults, neutral)
+        for k in list(self._silent_cycles):
+            if k not in self.silent:
+                del self._silent_cycles[k]
+        for k in self.silent:
+            self._silent_cycles[k] = self._silent_cycles.get(k, 0) + 1
+        missing = {k: n * self.period_s for k, n in self._silent_cycles.items()}
+        return Measurement(q, (p[0], p[2], p[4]), (p[1], p[3], p[5]), p[6], spool, missing, self.faults, neutral)
 
     def write(self, u: tuple[float, float, float], active: bool) -> None:
         self.active = active

@@ -9,7 +9,9 @@ wall clock (ticks of ``tick_s``): the valves' spool commands (from their RPDOs,
 neutral unless ACTIVE) go in, a snapshot of raw sensor readings comes out for the
 nodes to send on the next SYNC. If the thread falls more than ``max_lag_s``
 behind (a stalled machine), the lag is dropped and counted, never caught up in a
-burst. The platform motion, if given, drives the base at the simulation time.
+burst. The platform motion, if given, drives the base: at the simulation time,
+or, with ``epoch_s``, at the wall-clock time since that epoch, the clock the
+Stewart platform simulator publishes its MRU samples on.
 """
 
 from __future__ import annotations
@@ -36,13 +38,15 @@ class RigRunner:
     """The simulated rig: model + sensors + CANopen nodes + real-time thread."""
 
     def __init__(self, rig: RigConfig, params: Config, bus: can.BusABC | None = None,
-                 platform: PlatformMotion | None = None, tick_s: float = 0.001, max_lag_s: float = 0.05) -> None:
+                 platform: PlatformMotion | None = None, epoch_s: float | None = None,
+                 tick_s: float = 0.001, max_lag_s: float = 0.05) -> None:
         self.rig = rig
         self.params = params
         self.model = RigModel(params.manipulator, params.sim.rig_step_s)
         self.x = self.model.equilibrium_state(params.sim.q0)
         self.sensors = SensorModel(params.manipulator, seed=params.sim.seed + 1_000_003)
         self.platform = platform
+        self.epoch_s = epoch_s
         self.tick_s = tick_s
         self.max_lag_s = max_lag_s
         self._bus = bus
@@ -94,7 +98,8 @@ class RigRunner:
                 u = tuple(v.command for v in self.valve_nodes)
                 base = REST
                 if self.platform is not None and target > done:
-                    p = self.platform.sample(np.array([done * dt]))
+                    t_p = done * dt if self.epoch_s is None else time.time() - self.epoch_s
+                    p = self.platform.sample(np.array([t_p]))
                     base = (float(p.pitch_rad[0]), float(p.pitch_rate_rad_s[0]), float(p.pitch_acc_rad_s2[0]),
                             float(p.base_acc_x_m_s2[0]), float(p.base_acc_y_m_s2[0]))
                 x = self.x

@@ -313,7 +313,8 @@ class VirtualBusServer:
         """Bus statistics: per channel totals, rates over the last ``window_s`` and load.
 
         ``channels[name]``: ``frames``, ``bits`` (worst-case stuffed), ``frames_ext``,
-        ``frames_s``, ``bits_s``, ``load_pct`` (of ``bitrate``), ``clients`` (raw).
+        ``frames_s``, ``bits_s``, ``load_pct`` (of ``bitrate``) over the window (at most
+        10 s), ``mean_frames_s`` and ``mean_load_pct`` since start, ``clients`` (raw).
         ``clients``: one dict per connection (``peer``, ``channel``, ``state``,
         ``frames_in`` sent by it, ``frames_out`` queued for it, ``drops``, ``malformed``,
         ``queued``). Totals: ``malformed``, ``drops`` (including closed clients),
@@ -333,10 +334,13 @@ class VirtualBusServer:
                         break
                 dt = max(now - t_ref, 1e-9)
                 bits_s = (bits - b_ref) / dt
+                up = max(now - self._t0, 1e-9)
                 chans[ch.name] = {
                     "frames": frames, "bits": bits, "frames_ext": ch.frames_ext,
                     "frames_s": round((frames - f_ref) / dt, 1), "bits_s": round(bits_s, 1),
                     "load_pct": round(100.0 * bits_s / self.bitrate, 3),
+                    "mean_frames_s": round(frames / up, 1),
+                    "mean_load_pct": round(100.0 * bits / up / self.bitrate, 3),
                     "clients": len(ch.clients),
                 }
         return {

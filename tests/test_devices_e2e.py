@@ -70,7 +70,7 @@ def test_start_up_and_a_full_sync_cycle(rig_and_gateway):
     assert all(n.operational for n in runner.nodes)
     for _ in range(5):
         inp = cycle(ds)
-    assert inp.missing == () and inp.faults == ()
+    assert inp.missing == {} and inp.faults == ()
     m = default_config().manipulator
     x = runner.x
     v = inp.values
@@ -169,7 +169,7 @@ def test_bad_frames_are_counted_and_the_cycle_goes_on(rig_and_gateway):
         assert ds.stats.bad_frames - before.bad_frames == 3
         assert ds.stats.unknown_ids - before.unknown_ids == 2
         inp = cycle(ds)
-        assert inp.missing == ()
+        assert inp.missing == {}
         assert math.isfinite(inp.values["q1_rad"])
     finally:
         inj.shutdown()
@@ -204,7 +204,7 @@ def test_recording_keeps_every_frame(tmp_path, suffix):
             b.shutdown()
     recorded = list(can.LogReader(str(path)))
     ids = [m.arbitration_id for m in recorded]
-    assert ids.count(0x080) == 20                      # every SYNC we sent
-    assert ids.count(0x215) == 20                      # every RPDO to valve 1
+    assert ids.count(0x080) == 21                      # every SYNC: start-up's priming one + 20 cycles
+    assert ids.count(0x215) == 21                      # every RPDO to valve 1 (start-up writes neutral once)
     assert ids.count(0x18E) >= 20 and ids.count(0x197) >= 20    # TPDOs received
     assert len(recorded) == ds.recorder.count

@@ -69,7 +69,7 @@ def test_start_up_and_cycles_across_processes(bus_and_rig, tmp_path):
         results = [cycle(ds, (0.05, 0.0, 0.0), STATE_ACTIVE) for _ in range(50)]
         assert all(ok for ok, _ in results)
         inp = results[-1][1]
-        assert inp.faults == () and inp.missing == ()
+        assert inp.faults == () and inp.missing == {}
         assert 1.1 < inp.values["q1_rad"] < 2.7 and 0.0 < inp.values["q3_m"] < 0.2
         assert ds.valve_states()["valve1"] == STATE_ACTIVE
         assert ds.stats.bad_frames == 0
@@ -110,10 +110,13 @@ def test_master_heartbeat_stop_puts_the_valves_in_fault_hold(bus_and_rig):
             return set(ds.valve_states().values()) == {STATE_FAULT_HOLD}
 
         assert wait_for(all_in_fault_hold)
-        inp = cycle(ds)[1]
-        for i in (1, 2, 3):
-            assert inp.values[f"spool{i}"] == pytest.approx(0.0, abs=0.01)   # neutral, reported by the valve
-        assert any("EMCY 0x8130" in f for f in inp.faults)
+
+        def neutral_and_reported() -> bool:       # the spools settle (80 Hz spool), the EMCY arrives
+            inp = cycle(ds)[1]
+            return (all(abs(inp.values[f"spool{i}"]) < 0.01 for i in (1, 2, 3))
+                    and any("EMCY 0x8130" in f for f in inp.faults))
+
+        assert wait_for(neutral_and_reported)
     finally:
         ds.close()
 

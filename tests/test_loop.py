@@ -129,7 +129,7 @@ def test_a_silent_device_puts_the_loop_in_the_safe_state():
         h.loop.cycle()
     assert not h.loop.safe                               # 4 missing cycles: tolerated
     h.loop.cycle()
-    assert h.loop.safe and h.loop.faults == ["encoder1 TPDO1: silent for 5 cycles"]
+    assert h.loop.safe and h.loop.faults == ["encoder1 TPDO1: silent for 10 ms (>= 5 cycles)"]
     assert not h.hw.active
 
 

@@ -323,10 +323,11 @@ def test_killed_client_does_not_disturb_the_others(make_server, clients):
 
 
 def test_stalled_client_drops_are_counted_and_nobody_else_loses(make_server, clients, raw_sockets):
-    # The stalled client's kernel buffers take ~1000 frames, then its queue fills. The
-    # good client may lag by up to a queue (1.5 s at 10 kframes/s) without a loss.
+    # With SO_SNDBUF pinned (else the kernel grows it to MBs) the stalled client's kernel
+    # buffers take ~2000 frames, then its queue fills. The good client may lag by up to a
+    # queue (1.5 s at 10 kframes/s) without a loss.
     q = 15000
-    srv = make_server(queue_frames=q)
+    srv = make_server(queue_frames=q, sndbuf=32768)
     stalled = raw_sockets(srv.port, rcvbuf=4096)
     raw_handshake(stalled)                            # then never reads again
     tx, good = clients(srv.port, "vcan0", "vcan0")
@@ -416,8 +417,10 @@ def test_stats_count_frames_bits_and_load(make_server, clients):
     assert c1["bits"] == 2 * frame_bits(1)
     assert st["bitrate"] == 500_000
     for c in (c0, c1):
-        assert c["frames_s"] >= 0 and c["bits_s"] >= 0
+        assert c["frames_s"] >= 0 and c["bits_s"] >= 0 and c["mean_frames_s"] > 0
         assert c["load_pct"] == pytest.approx(100 * c["bits_s"] / 500_000, abs=0.01)
+        assert c["mean_load_pct"] == pytest.approx(100 * c["bits"] / 500_000 * c["mean_frames_s"] / c["frames"],
+                                                   rel=0.01, abs=0.01)
     assert client_stats(srv, tx.peer)["frames_in"] == 18
     assert client_stats(srv, rx.peer)["frames_out"] == 18
     assert query_stats(port=srv.port)["channels"]["vcan0"]["frames"] == 18     # over TCP, too

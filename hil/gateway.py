@@ -1,0 +1,151 @@
+"""``hil run``: the control process. Joins the loop (hil.loop) with the CANopen device
+set (devices) and the Zenoh side (hil.zenoh_link): the one module that knows both
+the signal names of the rig configuration and the loop's measurements.
+
+    bus -> DeviceSet (start-up, identity checked) -> DeviceSetHardware -> ControlLoop
+    Zenoh: MRU subscriber -> MruFilter; telemetry and health publishers (never block);
+           command queryable -> ControlLoop.command; liveliness token.
+SIGINT, SIGTERM and any exception put the valves in the safe state (neutral,
+HOLD) before exit and flush every recording.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from devices.config import RigConfig
+from devices.deviceset import DeviceSet, FrameRecorder
+from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus
+from hil.loop import ControlLoop, Measurement
+from hil.mru import MruFilter
+from hil.params import Config
+
+__all__ = ["DeviceSetHardware", "live_config", "GatewayProcess"]
+
+_Q = ("q1_rad", "q2_rad", "q3_m")
+_PA = ("pa1_pa", "pa2_pa", "pa3_pa")
+_PB = ("pb1_pa", "pb2_pa", "pb3_pa")
+
+
+class DeviceSetHardware:
+    """The loop's Hardware protocol over a started :class:`DeviceSet`."""
+
+    def __init__(self, ds: DeviceSet) -> None:
+        self.ds = ds
+        self._status = tuple(v.dev.tpdos[0].signals[0].name for v in ds.valves)
+        self._spool = tuple(v.dev.tpdos[0].signals[1].name for v in ds.valves)
+
+    def start_cycle(self) -> None:
+        self.ds.sync()
+
+    def wait_inputs(self, timeout_s: float) -> bool:
+        return self.ds.wait(timeout_s)
+
+    def read(self) -> Measurement:
+        inp = self.ds.read()
+        v = inp.values
+        spool = tuple(v[n] for n in self._spool)
+        neutral = True
+        for n, s in zip(self._status, spool):
+            word = v[n]
+            state = ValveStatus(int(word)).state if math.isfinite(word) else "unknown"
+            if state not in (STATE_HOLD, STATE_FAULT_HOLD, "DISABLED") or not abs(s) < 0.01:
+                neutral = False
+        missing = inp.missing
+        return Measurement(tuple(v[n] for n in _Q), tuple(v[n] for n in _PA), tuple(v[n] for n in _PB),
+                           v.get("ps_pa", math.nan), spool, missing, inp.faults, neutral)
+
+    def write(self, u: tuple[float, float, float], active: bool) -> None:
+        self.ds.write(u, STATE_ACTIVE if active else STATE_HOLD)
+
+
+def live_config(cfg: Config, rig: RigConfig) -> Config:
+    """The loop runs at the rig's SYNC rate: gateway.rate_hz replaces controller.rate_hz."""
+    return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rig.gateway.rate_hz))
+
+
+class GatewayProcess:
+    """Everything ``hil run`` starts, in order, and stops in reverse (bounded in time)."""
+
+    def __init__(self, cfg: Config, rig: RigConfig, rig_name: str = "rig1", zenoh_config=None,
+                 record_path: str | Path | None = None) -> None:
+        self.cfg = live_config(cfg, rig)
+        self.rig = rig
+        self.rig_name = rig_name
+        self.zenoh_config = zenoh_config
+        self.record_path = record_path
+        self.ds: DeviceSet | None = None
+        self.loop: ControlLoop | None = None
+        self._closers: list = []
+
+    def start(self) -> None:
+        from hil import zenoh_link as zl
+
+        recorder = FrameRecorder(self.record_path) if self.record_path else None
+        self.ds = DeviceSet(self.rig, recorder=recorder)
+        self.ds.open()
+        self._closers.append(self._close_devices)
+        self.ds.start_up()
+        import zenoh
+
+        keys = zl.Keys(self.rig_name)
+        session = zenoh.open(self.zenoh_config if self.zenoh_config is not None else zl.make_config("client"))
+        self._closers.append(session.close)
+        mru = MruFilter(self.cfg.mru)
+        state_pub = zl.Publisher(session, keys.state)
+        health_pub = zl.Publisher(session, keys.health)
+        self._closers += [state_pub.close, health_pub.close]
+        self.loop = ControlLoop(self.cfg, DeviceSetHardware(self.ds), mru, publish=state_pub.put,
+                                publish_health=health_pub.put)
+        sub = zl.Subscriber(session, keys.mru, lambda d, info: mru.offer(d, time.monotonic()))
+        self._closers.append(sub.close)
+        cmd = zl.CommandServer(session, keys, lambda name, args: self.loop.command(name, args))
+        self._closers.append(cmd.close)
+        token = zl.declare_alive(session, keys)
+        self._closers.append(token.undeclare)
+        health_pub.put({"t_s": time.time(), "event": "started", "devices": [d.name for d in self.rig.devices]})
+
+    def _close_devices(self) -> None:
+        ds = self.ds
+        if ds is None:
+            return
+        try:
+            for _ in range(3):              # neutral, and confirmed on the bus by the valves' status
+                ds.sync()
+                ds.wait(0.01)
+                ds.neutral()
+        finally:
+            ds.close()
+
+    def run(self, duration_s: float | None = None) -> dict:
+        assert self.loop is not None
+        return self.loop.run(duration_s)
+
+    def stop(self) -> None:
+        if self.loop is not None:
+            self.loop.stop()
+
+    def close(self) -> None:
+        errors = []
+        for closer in reversed(self._closers):
+            try:
+                closer()
+            except Exception as exc:  # keep closing the rest
+                errors.append(exc)
+        self._closers.clear()
+        if errors:
+            print(f"hil run: while closing: {errors[0]}", file=sys.stderr)
+
+
+def install_signal_handlers(gw: GatewayProcess) -> None:
+    """SIGINT and SIGTERM end the loop; ``close()`` then puts the valves in the safe state."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: gw.stop())
