@@ -205,7 +205,10 @@ def _pdos(d: dict, key: str, where: str) -> tuple[Pdo, ...]:
         sigs = tuple(_signal(s, f"{w}.signals[{j}]") for j, s in enumerate(_req(p, "signals", w)))
         if not sigs:
             raise ConfigError(f"{w}.signals: must map at least one object")
-        pdo = Pdo(_int(p, "number", w, 1, 4), _int(p, "cob_id", w, 0x181, 0x57F), sigs)
+        cob = _int(p, "cob_id", w, 0, 0x7FF)
+        if cob <= 0x080:
+            raise ConfigError(f"{w}.cob_id: 0x{cob:03X} is NMT/SYNC space (PDOs use 0x081..0x7FF)")
+        pdo = Pdo(_int(p, "number", w, 1, 4), cob, sigs)
         if sum(s.bits for s in sigs) > 64:
             raise ConfigError(f"{w}.signals: {sum(s.bits for s in sigs)} bits exceed the 64 of one CAN frame")
         out.append(pdo)
@@ -295,6 +298,10 @@ def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
         if d.node_id in ids:
             raise ConfigError(f"devices.{d.name}.node_id: {d.node_id} is already used by {ids[d.node_id]}")
         ids[d.node_id] = f"devices.{d.name}"
+    for other in ids:
+        if gw.sync_cob_id in (0x80 + other, 0x580 + other, 0x600 + other, 0x700 + other):
+            raise ConfigError(f"gateway.sync_cob_id: 0x{gw.sync_cob_id:03X} collides with the EMCY/SDO/heartbeat "
+                              f"COB-ids of node {other}")
     cobs: dict[int, str] = {gw.sync_cob_id: "gateway.sync_cob_id"}
     names: dict[str, str] = {}
     for d in devices:
@@ -313,6 +320,13 @@ def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
                         raise ConfigError(f"devices.{d.name}.{kind}[{i}]: signal {s.name!r} is also mapped by "
                                           f"{names[s.name]}")
                     names[s.name] = f"devices.{d.name}"
+    for d in devices:
+        if d.profile == "cia408" and d.consumer_heartbeat_ms < 2 * gw.heartbeat_ms:
+            raise ConfigError(f"devices.{d.name}.consumer_heartbeat_ms: {d.consumer_heartbeat_ms} must be at least "
+                              f"twice gateway.heartbeat_ms = {gw.heartbeat_ms}, or the valve faults on one late beat")
+        if d.profile == "cia408" and d.setpoint_timeout_ms and d.setpoint_timeout_ms < 2000.0 / gw.rate_hz:
+            raise ConfigError(f"devices.{d.name}.setpoint_timeout_ms: {d.setpoint_timeout_ms} is shorter than two "
+                              f"control periods at gateway.rate_hz = {gw.rate_hz:g}")
     tpdo_names = {s.name for d in devices for p in d.tpdos for s in p.signals}
     rpdo_names = {s.name for d in devices for p in d.rpdos for s in p.signals}
     for n in REQUIRED_INPUTS:

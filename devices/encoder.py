@@ -1,9 +1,8 @@
 """Rotary encoder, CiA 406: position value 0x6004 (counts) in a synchronous TPDO.
 
-At start-up the driver also reads 0x6001 (measuring units per revolution) and
-refuses a configuration whose position scale is not 2 pi / (units per rev) rad
-per count (or its multiple for a geared joint is not supported: the scale must
-match exactly to 1e-9).
+Before writing anything the driver reads 0x6001 (measuring units per
+revolution) and refuses a configuration whose position scale is not
+2 pi / (units per rev) rad per count, to 1e-9 (a geared joint is not supported).
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ __all__ = ["EncoderDriver"]
 class EncoderDriver(DeviceDriver):
     profile = "cia406"
 
-    def configure_profile(self, sdo: SdoLike, master_node_id: int) -> None:
+    def check_profile(self, sdo: SdoLike) -> None:
         cpr = self._read(sdo, 0x6001, 0, "<I")
         sig = self.dev.tpdos[0].signals[0]
         if cpr == 0:

@@ -98,10 +98,14 @@ class DeviceDriver:
     def configure(self, sdo: SdoLike, master_node_id: int) -> None:
         """The whole SDO start-up sequence (the device must be PRE-OPERATIONAL)."""
         self.check_identity(sdo)
+        self.check_profile(sdo)
         self._write(sdo, 0x1017, 0, "<H", self.dev.heartbeat_ms)
         for p in self.dev.tpdos:
             self.configure_pdo(sdo, 0x1800 + p.number - 1, 0x1A00 + p.number - 1, p, TRANSMISSION_SYNC)
         self.configure_profile(sdo, master_node_id)
+
+    def check_profile(self, sdo: SdoLike) -> None:
+        """Profile-specific checks before anything is written; nothing for a plain sensor."""
 
     def configure_profile(self, sdo: SdoLike, master_node_id: int) -> None:
         """Profile-specific objects; nothing for a plain sensor."""

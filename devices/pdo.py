@@ -53,7 +53,10 @@ class PdoCodec:
                 r = 0
                 self.clipped += 1
             else:
-                r = round((v - o) / k)
+                f = (v - o) / k
+                if not math.isfinite(f):            # a finite v so large that v / scale overflows
+                    f = float(hi + 1) if f > 0 else float(lo - 1)
+                r = round(f)
                 if r < lo:
                     r = lo
                     self.clipped += 1

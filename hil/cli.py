@@ -6,6 +6,7 @@
     hil rig                the simulated rig (model + CANopen devices) on a CAN bus, in real time
     hil platform           the Stewart platform simulator: MRU samples on Zenoh
     hil run                the control process: devices over CAN, MRU over Zenoh, the law at a fixed rate
+    hil demo               all of the above on loopback, each its own process, with a summary and plots
 
 A configuration error prints one line naming the field and exits with code 2.
 """
@@ -113,6 +114,12 @@ def _add_zenoh_args(p: argparse.ArgumentParser, default_mode: str = "client") ->
     p.add_argument("--zenoh-mode", default=default_mode, choices=("client", "peer", "router"),
                    help=f"session mode on 127.0.0.1 (default {default_mode})")
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config for a lab network instead")
+
+
+def _cmd_demo(a: argparse.Namespace) -> int:
+    from hil.demo import main_demo
+
+    return main_demo(a.duration, a.out, a.json, not a.no_progress, a.config)
 
 
 def _cmd_router(a: argparse.Namespace) -> int:
@@ -372,6 +379,18 @@ def _parser() -> argparse.ArgumentParser:
     pf.add_argument("--duration", type=float, metavar="S")
     _add_zenoh_args(pf)
     pf.set_defaults(func=_cmd_platform)
+
+    de = sub.add_parser("demo", help="the closed-loop demo: bus, rig, platform and gateway processes on loopback",
+                        description="Starts, on 127.0.0.1, a Zenoh router, the virtual CAN bus, the simulated rig "
+                                    "with its CANopen devices, the Stewart platform simulator and the gateway, each "
+                                    "its own process; the gateway compensates for --duration seconds; prints the "
+                                    "summary and writes the plots; stops every process it started.")
+    de.add_argument("--duration", type=float, default=30.0, metavar="S", help="gateway run time (default 30 s)")
+    de.add_argument("--out", metavar="DIR", help="where to write telemetry, plots and summary (default: a temp dir)")
+    de.add_argument("--config", metavar="FILE", help="parameters over the defaults (as for hil sim)")
+    de.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    de.add_argument("--no-progress", action="store_true")
+    de.set_defaults(func=_cmd_demo)
 
     ro = sub.add_parser("router", help="a Zenoh router on 127.0.0.1 for the other processes to connect to",
                         description="A Zenoh session in router mode listening on tcp/127.0.0.1:PORT, multicast "

@@ -307,7 +307,11 @@ class ControlLoop:
     # ------------------------------------------------------------------ telemetry
 
     def telemetry(self, now: float, mru4) -> dict:
-        """The state sample published on hil/<rig>/state (field names carry units)."""
+        """The state sample published on hil/<rig>/state (field names carry units; a value
+        that is not available or not finite is null)."""
+        return _json_safe(self._telemetry(now, mru4))
+
+    def _telemetry(self, now: float, mru4) -> dict:
         m, law = self.last_m, self.law
         e = self.cfg.manipulator.base_offset_m
         x = law.tool_point(m.q) if m is not None else (math.nan, math.nan)
@@ -327,3 +331,14 @@ class ControlLoop:
             "mru_age_s": self.mru.age(now, time.monotonic()),
             "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "incomplete": self.stats.incomplete},
         }
+
+
+def _json_safe(obj):
+    """Replace non-finite floats by None, recursively (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj

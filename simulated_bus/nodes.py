@@ -62,7 +62,7 @@ class SimulatedNode:
         self.sent = 0
 
     def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
-        if 0x1400 <= index <= 0x1BFF:
+        if 0x1400 <= index <= 0x1BFF or index in (0x1016, 0x2000):
             self._dirty = True
 
     @property
@@ -116,7 +116,7 @@ class SimulatedNode:
 class SimulatedSensor(SimulatedNode):
     """Encoder or measuring amplifier: raw readings from the rig, TPDOs on SYNC."""
 
-    def __init__(self, dev: Device, network: canopen.Network, raw_source) -> None:
+    def __init__(self, dev: Device, network: canopen.Network, raw_source, sync_cob_id: int = 0x080) -> None:
         super().__init__(dev, network)
         self._raw_source = raw_source      # () -> flat tuple of raw readings
         self._wiring: dict[tuple[int, int], int] = {}
@@ -125,7 +125,7 @@ class SimulatedSensor(SimulatedNode):
                 if s.name not in SENSOR_WIRING:
                     raise ValueError(f"devices.{dev.name}: no rig reading is wired to signal {s.name!r}")
                 self._wiring[(s.index, s.subindex)] = SENSOR_WIRING[s.name]
-        network.subscribe(0x080, self.on_sync)
+        network.subscribe(sync_cob_id, self.on_sync)
         self.silent = False                # fault injection hook: stop answering
 
     def on_sync(self, can_id: int, data, timestamp: float) -> None:
@@ -139,7 +139,7 @@ class SimulatedSensor(SimulatedNode):
 class SimulatedValve(SimulatedNode):
     """CiA 408 valve: state machine, neutral on lost master heartbeat or setpoints."""
 
-    def __init__(self, dev: Device, network: canopen.Network, spool_actual) -> None:
+    def __init__(self, dev: Device, network: canopen.Network, spool_actual, sync_cob_id: int = 0x080) -> None:
         super().__init__(dev, network)
         self._spool_actual = spool_actual  # () -> spool position fraction of the rig
         self.state = STATE_DISABLED
@@ -155,7 +155,7 @@ class SimulatedValve(SimulatedNode):
         self._rpdo_cob = None
         self._master_cob = None
         self._master_id = 0
-        network.subscribe(0x080, self.on_sync)
+        network.subscribe(sync_cob_id, self.on_sync)
 
     # --- configuration read back from the OD
     def refresh_maps(self) -> None:
@@ -265,7 +265,7 @@ def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actu
     for d in rig.devices:
         if d.profile == "cia408":
             i = len(valves)
-            valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i)))
+            valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i), rig.gateway.sync_cob_id))
         else:
-            sensors.append(SimulatedSensor(d, network, raw_source))
+            sensors.append(SimulatedSensor(d, network, raw_source, rig.gateway.sync_cob_id))
     return sensors, valves

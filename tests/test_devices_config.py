@@ -338,17 +338,15 @@ def test_duplicate_cob_ids(raw, path, value, message):
     assert _error(_set(raw, path, value)).startswith(message)
 
 
-@pytest.mark.parametrize("cob", [0x08B, 0x0FF, 0x58B, 0x595, 0x60B, 0x615, 0x70B, 0x701],
+@pytest.mark.parametrize("cob", [0x000, 0x080, 0x08B, 0x58B, 0x595, 0x60B, 0x615, 0x70B, 0x701],
                          ids=lambda c: f"0x{c:03X}")
 def test_pdo_cob_id_in_a_node_service_range_is_refused(raw, cob):
     """EMCY 0x80+id, SDO 0x580+id / 0x600+id, heartbeat 0x700+id of any node (here 11, 21, the gateway 1)."""
     msg = _error(_set(raw, "devices.encoder1.tpdo[0].cob_id", cob))
     assert msg.startswith("devices.encoder1.tpdo[0].cob_id: ")
-    assert "outside" in msg or "collides with the EMCY/SDO/heartbeat" in msg
+    assert "NMT/SYNC space" in msg or "collides with the EMCY/SDO/heartbeat" in msg
 
 
-@pytest.mark.xfail(strict=True, reason="bug: gateway.sync_cob_id is not checked against the EMCY/SDO/heartbeat "
-                                       "COB-ids of the nodes (devices/config.py parse_rig_config cross-checks)")
 @pytest.mark.parametrize("cob", [0x08B, 0x70B, 0x595, 0x701])
 def test_sync_cob_id_in_a_node_service_range_is_refused(raw, cob):
     assert _error(_set(raw, "gateway.sync_cob_id", cob)).startswith("gateway.sync_cob_id: ")

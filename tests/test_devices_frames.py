@@ -227,8 +227,6 @@ def test_non_finite_encodes_as_raw_zero_and_is_counted(bad):
     assert offset.clipped == 1
 
 
-@pytest.mark.xfail(strict=True, reason="bug: PdoCodec.encode raises OverflowError for a finite value whose "
-                                       "(v - offset) / scale overflows to inf (devices/pdo.py encode)")
 def test_huge_finite_value_clips_instead_of_raising():
     codec = PdoCodec(_pdo("valve1", "rpdo", 1))
     assert codec.encode([7, 1.7e308]) == bytes.fromhex("0700ff7f")

@@ -160,7 +160,7 @@ def test_configure_writes_the_exact_sequence(name):
     assert sdo.writes == [W(s) for s in EXPECTED_WRITES[name]]
     if dev.profile == "cia406":
         assert sdo.reads == IDENTITY_READS + [(0x6001, 0)]
-        assert sdo.log[-1] == ("read", 0x6001, 0)
+        assert sdo.log[3] == ("read", 0x6001, 0)            # checked before anything is written
     else:
         assert sdo.reads == IDENTITY_READS
     assert sdo.log[:3] == [("read", i, s) for i, s in IDENTITY_READS]     # identity first, before any write
@@ -383,6 +383,7 @@ ENCODER1_WIRE = [
     (0x60B, "4018100100000000"), (0x58B, "43181001d2040000"),        # 0x1018:1 vendor-ID 0x4D2
     (0x60B, "4018100200000000"), (0x58B, "4318100206040000"),        # 0x1018:2 product code 0x406
     (0x60B, "4018100300000000"), (0x58B, "4318100300000100"),        # 0x1018:3 revision 0x00010000
+    (0x60B, "4001600000000000"), (0x58B, "4301600000000100"),        # 0x6001 = 65536 counts/rev, before any write
     (0x60B, "2b17100064000000"), (0x58B, "6017100000000000"),        # 0x1017 = 100 ms
     (0x60B, "230018018b010080"), (0x58B, "6000180100000000"),        # TPDO1 off, COB-id 0x18B
     (0x60B, "2f00180201000000"), (0x58B, "6000180200000000"),        # transmission type 1 (every SYNC)
@@ -390,7 +391,6 @@ ENCODER1_WIRE = [
     (0x60B, "23001a0120000460"), (0x58B, "60001a0100000000"),        # 0x6004:0, 32 bits
     (0x60B, "2f001a0001000000"), (0x58B, "60001a0000000000"),        # mapping count 1
     (0x60B, "230018018b010000"), (0x58B, "6000180100000000"),        # TPDO1 on
-    (0x60B, "4001600000000000"), (0x58B, "4301600000000100"),        # 0x6001 = 65536 counts/rev
 ]
 
 VALVE1_WIRE = [
