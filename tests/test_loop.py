@@ -124,12 +124,14 @@ def test_a_silent_device_puts_the_loop_in_the_safe_state():
     h.loop.command("mode", {"mode": "hold"})
     h.run(0.2)
     h.hw.silent = {"encoder1 TPDO1"}
-    for _ in range(4):
+    n = h.cfg.loop.missing_cycles_fault
+    for _ in range(n - 1):
         h.offer_mru()
         h.loop.cycle()
-    assert not h.loop.safe                               # 4 missing cycles: tolerated
+    assert not h.loop.safe                               # n - 1 silent cycles: tolerated
     h.loop.cycle()
-    assert h.loop.safe and h.loop.faults == ["encoder1 TPDO1: silent for 10 ms (>= 5 cycles)"]
+    ms = round(1e3 * n / h.cfg.controller.rate_hz)
+    assert h.loop.safe and h.loop.faults == [f"encoder1 TPDO1: silent for {ms} ms (>= {n} cycles)"]
     assert not h.hw.active
 
 
