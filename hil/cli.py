@@ -235,6 +235,9 @@ def _cmd_rig(a: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     runner = RigRunner(rig, params, platform=platform, epoch_s=a.epoch)
     runner.start()
+    from hil.gateway import realtime_tuning
+
+    realtime_tuning()
     tracker = None
     if a.tracker:
         tracker = _Tracker(runner, params, a)

@@ -37,14 +37,53 @@ def _free_port() -> int:
     return zl.free_tcp_port()
 
 
+def _demo_config(out: Path, user_config: str | None) -> Path:
+    """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``."""
+    import tomllib
+
+    from hil.params import merge_overrides, raw_defaults
+
+    base = tomllib.loads(resources.files("hil").joinpath("data", "demo.toml").read_text(encoding="utf-8"))
+    if user_config:
+        base = _deep_merge(base, tomllib.loads(Path(user_config).read_text(encoding="utf-8")))
+    merge_overrides(raw_defaults(), base)  # refuses unknown keys, naming them
+    path = out / "demo-config.toml"
+    path.write_text(_to_toml(base), encoding="utf-8")
+    return path
+
+
+def _deep_merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _to_toml(d: dict, prefix: str = "") -> str:
+    """Enough TOML for override tables of scalars and lists of numbers."""
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {json.dumps(v)}")
+    out = ""
+    if lines:
+        out += (f"[{prefix}]\n" if prefix else "") + "\n".join(lines) + "\n"
+    for k, v in tables:
+        out += _to_toml(v, f"{prefix}.{k}" if prefix else k)
+    return out
+
+
 def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progress: bool = True,
              config: str | None = None) -> dict:
-    cfg = load_config(config)
-    zport, bport = _free_port(), _free_port()
-    zargs = ["--zenoh-port", str(zport), "--rig-name", RIG_NAME]
-    cfg_args = ["--config", config] if config else []
     out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="hil-demo-"))
     out.mkdir(parents=True, exist_ok=True)
+    config_path = _demo_config(out, config)
+    cfg = load_config(config_path)
+    zport, bport = _free_port(), _free_port()
+    zargs = ["--zenoh-port", str(zport), "--rig-name", RIG_NAME]
+    cfg_args = ["--config", str(config_path)]
     rig_toml = out / "rig.toml"
     text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
     rig_toml.write_text(text.replace("port = 29536", f"port = {bport}"), encoding="utf-8")

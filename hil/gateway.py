@@ -110,6 +110,7 @@ class GatewayProcess:
         token = zl.declare_alive(session, keys)
         self._closers.append(token.undeclare)
         health_pub.put({"t_s": time.time(), "event": "started", "devices": [d.name for d in self.rig.devices]})
+        realtime_tuning()
 
     def _close_devices(self) -> None:
         ds = self.ds
@@ -141,6 +142,23 @@ class GatewayProcess:
         self._closers.clear()
         if errors:
             print(f"hil run: while closing: {errors[0]}", file=sys.stderr)
+
+
+def realtime_tuning(switch_interval_s: float = 0.0005) -> None:
+    """Make a Python process behave better next to a fixed-rate loop.
+
+    - the GIL switch interval drops from 5 ms to ``switch_interval_s``, so a thread
+      woken at its deadline waits at most that long for another thread (the CAN
+      notifier parsing a burst of frames) to hand over the interpreter;
+    - everything allocated during start-up is frozen out of the garbage
+      collector's reach (gc.freeze), so a full collection in the cycle scans only
+      what the cycle itself allocates.
+    """
+    import gc
+
+    sys.setswitchinterval(switch_interval_s)
+    gc.collect()
+    gc.freeze()
 
 
 def install_signal_handlers(gw: GatewayProcess) -> None:

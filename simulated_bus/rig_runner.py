@@ -47,6 +47,7 @@ class RigRunner:
         self.sensors = SensorModel(params.manipulator, seed=params.sim.seed + 1_000_003)
         self.platform = platform
         self.epoch_s = epoch_s
+        self._base_table = None
         self.tick_s = tick_s
         self.max_lag_s = max_lag_s
         self._bus = bus
@@ -61,6 +62,17 @@ class RigRunner:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
+
+    def _base_at(self, t_s: float):
+        """Base motion at platform time t, from a table computed 0.2 s at a time (one numpy call)."""
+        tab = self._base_table
+        if tab is None or not tab[0] <= t_s < tab[0] + 0.2 - 1e-3:
+            ts = t_s + np.arange(201) * 1e-3
+            p = self.platform.sample(ts)
+            tab = (t_s, list(zip(p.pitch_rad.tolist(), p.pitch_rate_rad_s.tolist(), p.pitch_acc_rad_s2.tolist(),
+                                 p.base_acc_x_m_s2.tolist(), p.base_acc_y_m_s2.tolist())))
+            self._base_table = tab
+        return tab[1][int((t_s - tab[0]) * 1e3)]
 
     def _read_raw(self) -> tuple[int, ...]:
         e1, e2, pot, pres = self.sensors.raw(self.x)
@@ -98,10 +110,7 @@ class RigRunner:
                 u = tuple(v.command for v in self.valve_nodes)
                 base = REST
                 if self.platform is not None and target > done:
-                    t_p = done * dt if self.epoch_s is None else time.time() - self.epoch_s
-                    p = self.platform.sample(np.array([t_p]))
-                    base = (float(p.pitch_rad[0]), float(p.pitch_rate_rad_s[0]), float(p.pitch_acc_rad_s2[0]),
-                            float(p.base_acc_x_m_s2[0]), float(p.base_acc_y_m_s2[0]))
+                    base = self._base_at(done * dt if self.epoch_s is None else time.time() - self.epoch_s)
                 x = self.x
                 step = self.model.step
                 while done < target:
