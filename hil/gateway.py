@@ -125,8 +125,12 @@ class GatewayProcess:
             ds.close()
 
     def run(self, duration_s: float | None = None) -> dict:
+        """Run the loop; the summary adds this process's CPU use (fraction of one core)."""
         assert self.loop is not None
-        return self.loop.run(duration_s)
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        summary = self.loop.run(duration_s)
+        summary["cpu_frac"] = (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)
+        return summary
 
     def stop(self) -> None:
         if self.loop is not None:
