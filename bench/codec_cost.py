@@ -71,7 +71,7 @@ def bench_canopen(rig, n: int) -> float:
         for m, data in maps:
             m.on_message(m.cob_id, data, 0.0)
             for var in m.map:
-                var.phys
+                _ = var.phys
         for m, ui in zip(rmaps, u):
             m.map[0].raw = 7
             m.map[1].raw = int(ui * 16384)

@@ -13,10 +13,12 @@ One cycle is the SYNC, every TPDO answering it, and every RPDO the gateway write
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from devices.config import RigConfig
+if TYPE_CHECKING:  # the virtual bus imports frame_bits without the configuration layer
+    from devices.config import RigConfig
 
-__all__ = ["frame_bits", "CycleFrame", "BusBudget", "cycle_budget"]
+__all__ = ["BusBudget", "CycleFrame", "cycle_budget", "frame_bits"]
 
 
 def frame_bits(dlc: int, extended: bool = False) -> int:

@@ -8,11 +8,27 @@ import struct
 from dataclasses import dataclass
 
 __all__ = [
-    "NMT_START", "NMT_STOP", "NMT_PRE_OPERATIONAL", "NMT_RESET_NODE", "NMT_RESET_COMMUNICATION",
-    "HB_BOOTUP", "HB_STOPPED", "HB_OPERATIONAL", "HB_PRE_OPERATIONAL", "HB_STATES",
-    "cob_emcy", "cob_heartbeat", "cob_sdo_tx", "cob_sdo_rx", "nmt_frame",
-    "Emcy", "decode_emcy", "encode_emcy", "decode_heartbeat", "FrameError",
     "EMCY_TEXT",
+    "HB_BOOTUP",
+    "HB_OPERATIONAL",
+    "HB_PRE_OPERATIONAL",
+    "HB_STATES",
+    "HB_STOPPED",
+    "NMT_PRE_OPERATIONAL",
+    "NMT_RESET_COMMUNICATION",
+    "NMT_RESET_NODE",
+    "NMT_START",
+    "NMT_STOP",
+    "Emcy",
+    "FrameError",
+    "cob_emcy",
+    "cob_heartbeat",
+    "cob_sdo_rx",
+    "cob_sdo_tx",
+    "decode_emcy",
+    "decode_heartbeat",
+    "encode_emcy",
+    "nmt_frame",
 ]
 
 NMT_START = 0x01

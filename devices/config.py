@@ -18,8 +18,18 @@ from typing import Any
 from hil.params import ConfigError
 
 __all__ = [
-    "ConfigError", "Signal", "Pdo", "Identity", "Device", "BusConfig", "GatewayConfig", "RigConfig",
-    "load_rig_config", "default_rig_config", "PROFILES", "TYPES",
+    "PROFILES",
+    "TYPES",
+    "BusConfig",
+    "ConfigError",
+    "Device",
+    "GatewayConfig",
+    "Identity",
+    "Pdo",
+    "RigConfig",
+    "Signal",
+    "default_rig_config",
+    "load_rig_config",
 ]
 
 PROFILES = ("cia406", "cia404", "cia408")

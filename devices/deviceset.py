@@ -26,15 +26,27 @@ import can
 import canopen
 
 from devices.analog import AnalogDriver
-from devices.cia301 import (HB_BOOTUP, HB_OPERATIONAL, HB_STATES, NMT_PRE_OPERATIONAL, NMT_START, FrameError,
-                            cob_emcy, cob_heartbeat, cob_sdo_tx, decode_emcy, decode_heartbeat, nmt_frame)
 from devices.busload import cycle_budget
+from devices.cia301 import (
+    HB_BOOTUP,
+    HB_OPERATIONAL,
+    HB_STATES,
+    NMT_PRE_OPERATIONAL,
+    NMT_START,
+    FrameError,
+    cob_emcy,
+    cob_heartbeat,
+    cob_sdo_tx,
+    decode_emcy,
+    decode_heartbeat,
+    nmt_frame,
+)
 from devices.config import ConfigError, Device, RigConfig
 from devices.encoder import EncoderDriver
 from devices.node import DeviceDriver, DeviceError
 from devices.valve import STATE_HOLD, ValveDriver, ValveStatus
 
-__all__ = ["DeviceSet", "CycleInputs", "BusStats", "FrameRecorder", "eds_path", "make_driver", "open_bus"]
+__all__ = ["BusStats", "CycleInputs", "DeviceSet", "FrameRecorder", "eds_path", "make_driver", "open_bus"]
 
 _EDS = {"cia406": "cia406_encoder.eds", "cia404": "cia404_analog.eds", "cia408": "cia408_valve.eds"}
 _DRIVERS = {"cia406": EncoderDriver, "cia404": AnalogDriver, "cia408": ValveDriver}
@@ -128,7 +140,7 @@ class CycleInputs:
 
 
 class _Slot:
-    __slots__ = ("label", "codec", "indices", "arrived", "stamp", "frame_time")
+    __slots__ = ("arrived", "codec", "frame_time", "indices", "label", "stamp")
 
     def __init__(self, label, codec, indices):
         self.label = label
@@ -174,6 +186,7 @@ class DeviceSet:
         self._hb_state: dict[int, int] = {}
         self._faults: list[str] = []
         self._running = False
+        self._inline = False
         self._hb_task = None
         self._known = set(self._slots)
         for d in rig.devices:
@@ -322,12 +335,47 @@ class DeviceSet:
         self.send(self.rig.gateway.sync_cob_id, b"")
         return self._sync_time
 
+    def receive_inline(self) -> None:
+        """Stop the notifier thread: from now on :meth:`wait` and :meth:`read` receive and
+        route the frames themselves, in the caller's thread.
+
+        For the control loop after start-up: one thread owns the bus, so the cycle
+        never waits for the interpreter while a notifier parses frames, and frames
+        are handled when the cycle needs them. Frames arriving between cycles
+        (heartbeats, late TPDOs) queue in the interface and are routed at the next
+        wait/read, so heartbeat ages are known to within a period.
+        """
+        if self.network.notifier is not None:
+            self.network.notifier.stop(2.0)
+            self.network.notifier = None
+        self._inline = True
+
+    def _pump(self, timeout_s: float) -> bool:
+        """Receive and route frames until every TPDO of the cycle arrived or ``timeout_s``."""
+        bus, listeners = self._bus, self.network.listeners
+        end = time.monotonic() + timeout_s
+        while True:
+            if self._got == self._n_slots:
+                timeout = 0.0                      # complete: only drain what is already there
+            else:
+                timeout = end - time.monotonic()
+                timeout = max(timeout, 0.0)
+            msg = bus.recv(timeout)
+            if msg is None:
+                return self._got == self._n_slots
+            for listener in listeners:
+                listener.on_message_received(msg)
+
     def wait(self, timeout_s: float) -> bool:
         """Wait until every TPDO of this cycle arrived, at most ``timeout_s``; True if all did."""
+        if self._inline:
+            return self._pump(timeout_s)
         return self._event.wait(timeout_s)
 
     def read(self) -> CycleInputs:
         """This cycle's values (the last received where a TPDO is missing), and faults."""
+        if self._inline:
+            self._pump(0.0)
         now = time.monotonic()
         with self._lock:
             self._reading_done = True

@@ -19,7 +19,7 @@ from typing import Protocol
 from devices.config import Device, Pdo
 from devices.pdo import PdoCodec
 
-__all__ = ["SdoLike", "DeviceError", "DeviceDriver", "PDO_DISABLED", "TRANSMISSION_SYNC", "TRANSMISSION_ASYNC"]
+__all__ = ["PDO_DISABLED", "TRANSMISSION_ASYNC", "TRANSMISSION_SYNC", "DeviceDriver", "DeviceError", "SdoLike"]
 
 PDO_DISABLED = 0x80000000
 TRANSMISSION_SYNC = 1        # synchronous, every SYNC

@@ -20,7 +20,7 @@ __all__ = ["PdoCodec"]
 class PdoCodec:
     """Decode a TPDO into SI values, or encode SI values into an RPDO."""
 
-    __slots__ = ("pdo", "names", "dlc", "_st", "_scale", "_offset", "_lo", "_hi", "clipped")
+    __slots__ = ("_hi", "_lo", "_offset", "_scale", "_st", "clipped", "dlc", "names", "pdo")
 
     def __init__(self, pdo: Pdo) -> None:
         self.pdo = pdo

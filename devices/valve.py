@@ -26,9 +26,25 @@ from dataclasses import dataclass
 
 from devices.node import TRANSMISSION_ASYNC, DeviceDriver, SdoLike
 
-__all__ = ["ValveDriver", "ValveStatus", "CW_ENABLE", "CW_HOLD", "CW_ACTIVE", "CW_RESET", "control_word",
-           "SW_FAULT", "SW_HB_LOST", "SW_SETPOINT_TIMEOUT", "SW_READY", "STATE_DISABLED", "STATE_HOLD",
-           "STATE_ACTIVE", "STATE_FAULT_HOLD", "status_word", "state_from_status"]
+__all__ = [
+    "CW_ACTIVE",
+    "CW_ENABLE",
+    "CW_HOLD",
+    "CW_RESET",
+    "STATE_ACTIVE",
+    "STATE_DISABLED",
+    "STATE_FAULT_HOLD",
+    "STATE_HOLD",
+    "SW_FAULT",
+    "SW_HB_LOST",
+    "SW_READY",
+    "SW_SETPOINT_TIMEOUT",
+    "ValveDriver",
+    "ValveStatus",
+    "control_word",
+    "state_from_status",
+    "status_word",
+]
 
 CW_ENABLE = 0x0001
 CW_HOLD = 0x0002

@@ -10,12 +10,12 @@ from __future__ import annotations
 from math import cos, isfinite, sin, sqrt
 
 __all__ = [
+    "clip_spool",
+    "cylinder_geometry",
     "cylinder_length",
     "lever_arm",
-    "cylinder_geometry",
-    "valve_feedforward",
-    "clip_spool",
     "pi_step",
+    "valve_feedforward",
 ]
 
 

@@ -25,10 +25,16 @@ from pathlib import Path
 from hil import zenoh_link as zl
 from hil.params import load_config
 from hil.progress import ProgressBar
-from hil.recording import TIMESERIES_COLUMNS, Recorder, load_recording, summarize, to_timeseries
+from hil.recording import (
+    TIMESERIES_COLUMNS,
+    Recorder,
+    load_recording,
+    summarize,
+    to_timeseries,
+)
 from simulated_bus.proc import python_cmd, run_process
 
-__all__ = ["run_demo", "format_demo_summary"]
+__all__ = ["format_demo_summary", "run_demo"]
 
 RIG_NAME = "demo"
 

@@ -26,7 +26,7 @@ from hil.loop import ControlLoop, Measurement
 from hil.mru import MruFilter
 from hil.params import Config
 
-__all__ = ["DeviceSetHardware", "live_config", "GatewayProcess"]
+__all__ = ["DeviceSetHardware", "GatewayProcess", "live_config"]
 
 _Q = ("q1_rad", "q2_rad", "q3_m")
 _PA = ("pa1_pa", "pa2_pa", "pa3_pa")

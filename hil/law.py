@@ -24,10 +24,14 @@ from __future__ import annotations
 from hil.actuator import lever_arm, pi_step, valve_feedforward
 from hil.kinematics import forward_kinematics, kinematics
 from hil.params import Controller, Manipulator
-from hil.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse, weighted_rates
+from hil.redundancy import (
+    joint_limit_gradient_coefficients,
+    velocity_weights_inverse,
+    weighted_rates,
+)
 from hil.reference import compensation_reference, tool_point_earth
 
-__all__ = ["ToolPointLaw", "COMPENSATE", "HOLD"]
+__all__ = ["COMPENSATE", "HOLD", "ToolPointLaw"]
 
 COMPENSATE = "compensate"
 """Global fixation: hold the tool point fixed in the earth frame (section 3.2)."""
@@ -46,8 +50,18 @@ class ToolPointLaw:
     """
 
     __slots__ = (
-        "_l1", "_l2", "_e", "_k",
-        "dt_s", "integral", "mode", "target", "_sig", "blend", "blend_rate_1_s", "hold_point",
+        "_e",
+        "_k",
+        "_l1",
+        "_l2",
+        "_sig",
+        "blend",
+        "blend_rate_1_s",
+        "dt_s",
+        "hold_point",
+        "integral",
+        "mode",
+        "target",
     )
 
     def __init__(self, manip: Manipulator, ctrl: Controller) -> None:
@@ -130,7 +144,7 @@ class ToolPointLaw:
                 xr1 = h1 + b * (xr1 - h1)
                 xr2 = h2 + b * (xr2 - h2)
                 b += rate * self.dt_s
-                self.blend = b if b < 1.0 else 1.0
+                self.blend = min(1.0, b)
         else:
             xr1, xr2 = self.target
             xdr1 = xdr2 = 0.0

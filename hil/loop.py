@@ -44,7 +44,7 @@ from hil.mru import MruFilter
 from hil.params import Config
 from hil.reference import tool_point_earth
 
-__all__ = ["Hardware", "Measurement", "ControlLoop", "LoopStats", "IDLE", "HOLD", "COMPENSATE", "MODES"]
+__all__ = ["COMPENSATE", "HOLD", "IDLE", "MODES", "ControlLoop", "Hardware", "LoopStats", "Measurement"]
 
 IDLE = "idle"
 MODES = (IDLE, HOLD, COMPENSATE)

@@ -23,7 +23,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-__all__ = ["MruLimits", "MruSample", "MruFilter", "FIELDS"]
+__all__ = ["FIELDS", "MruFilter", "MruLimits", "MruSample"]
 
 FIELDS = ("t_s", "seq", "heave_m", "heave_rate_m_s", "pitch_rad", "pitch_rate_rad_s")
 

@@ -18,10 +18,21 @@ from numpy.typing import ArrayLike, NDArray
 from hil.params import Controller, Manipulator
 
 __all__ = [
-    "forward_kinematics", "jacobian", "weight_matrix", "weighted_pinv", "null_space_projector",
-    "joint_limit_cost", "joint_limit_gradient", "lever_arm", "cylinder_matrix",
-    "valve_feedforward", "rotation_a", "rotation_b", "compensation_reference",
-    "tool_point_earth", "OracleLaw",
+    "OracleLaw",
+    "compensation_reference",
+    "cylinder_matrix",
+    "forward_kinematics",
+    "jacobian",
+    "joint_limit_cost",
+    "joint_limit_gradient",
+    "lever_arm",
+    "null_space_projector",
+    "rotation_a",
+    "rotation_b",
+    "tool_point_earth",
+    "valve_feedforward",
+    "weight_matrix",
+    "weighted_pinv",
 ]
 
 Array = NDArray[np.float64]

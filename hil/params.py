@@ -23,17 +23,17 @@ from typing import Any
 from hil.mru import MruLimits
 
 __all__ = [
+    "Config",
     "ConfigError",
-    "Lever",
-    "Cylinder",
-    "Manipulator",
     "Controller",
+    "Cylinder",
+    "Lever",
+    "LoopSettings",
+    "Manipulator",
     "SeaState",
     "SimSettings",
-    "LoopSettings",
-    "Config",
-    "load_config",
     "default_config",
+    "load_config",
 ]
 
 

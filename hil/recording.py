@@ -25,7 +25,7 @@ import numpy as np
 
 from hil import zenoh_link as zl
 
-__all__ = ["Recorder", "load_recording", "summarize", "to_timeseries", "TIMESERIES_COLUMNS"]
+__all__ = ["TIMESERIES_COLUMNS", "Recorder", "load_recording", "summarize", "to_timeseries"]
 
 
 class Recorder:

@@ -7,12 +7,12 @@ Everything on 2x3 / 3x2 matrices is written out in closed form on Python floats
 from __future__ import annotations
 
 __all__ = [
-    "velocity_weights_inverse",
-    "weighted_pinv",
-    "resolve_rates",
     "joint_limit_cost",
     "joint_limit_gradient",
     "joint_limit_gradient_coefficients",
+    "resolve_rates",
+    "velocity_weights_inverse",
+    "weighted_pinv",
     "weighted_rates",
 ]
 

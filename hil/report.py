@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_csv", "read_csv", "write_plots", "write_run", "format_summary"]
+__all__ = ["format_summary", "read_csv", "write_csv", "write_plots", "write_run"]
 
 
 def write_csv(path: Path, data: np.ndarray, columns: Sequence[str]) -> None:

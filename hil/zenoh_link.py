@@ -39,9 +39,23 @@ from typing import Any
 import zenoh
 
 __all__ = [
-    "DEFAULT_PORT", "MAX_PAYLOAD_BYTES", "JSON_ENCODING", "Keys", "make_config", "check_config",
-    "free_tcp_port", "encode_json", "decode_json", "SampleInfo", "Publisher", "Subscriber",
-    "CommandServer", "send_command", "declare_alive", "watch_alive", "AliveWatch",
+    "DEFAULT_PORT",
+    "JSON_ENCODING",
+    "MAX_PAYLOAD_BYTES",
+    "AliveWatch",
+    "CommandServer",
+    "Keys",
+    "Publisher",
+    "SampleInfo",
+    "Subscriber",
+    "check_config",
+    "declare_alive",
+    "decode_json",
+    "encode_json",
+    "free_tcp_port",
+    "make_config",
+    "send_command",
+    "watch_alive",
 ]
 
 DEFAULT_PORT = 7447

@@ -30,10 +30,19 @@ import canopen
 from devices.cia301 import HB_OPERATIONAL, cob_heartbeat, encode_emcy
 from devices.config import Device, RigConfig
 from devices.deviceset import eds_path
-from devices.valve import (CW_ACTIVE, CW_ENABLE, CW_HOLD, CW_RESET, STATE_ACTIVE, STATE_DISABLED,
-                           STATE_FAULT_HOLD, STATE_HOLD, status_word)
+from devices.valve import (
+    CW_ACTIVE,
+    CW_ENABLE,
+    CW_HOLD,
+    CW_RESET,
+    STATE_ACTIVE,
+    STATE_DISABLED,
+    STATE_FAULT_HOLD,
+    STATE_HOLD,
+    status_word,
+)
 
-__all__ = ["SimulatedNode", "SimulatedSensor", "SimulatedValve", "build_nodes", "SENSOR_WIRING", "SPOOL_FULL_SCALE"]
+__all__ = ["SENSOR_WIRING", "SPOOL_FULL_SCALE", "SimulatedNode", "SimulatedSensor", "SimulatedValve", "build_nodes"]
 
 SPOOL_FULL_SCALE = 16384  # CiA 408: 0x4000 = 100 %
 

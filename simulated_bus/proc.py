@@ -17,7 +17,7 @@ import sys
 import threading
 from collections.abc import Iterator, Sequence
 
-__all__ = ["ChildProcess", "run_process", "python_cmd"]
+__all__ = ["ChildProcess", "python_cmd", "run_process"]
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

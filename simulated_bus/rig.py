@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from math import cos, sin, sqrt, tanh
+from math import cos, sin, tanh
 
 import numpy as np
 from scipy.linalg import expm
@@ -65,7 +65,7 @@ from hil.actuator import cylinder_geometry, cylinder_length, lever_arm
 from hil.params import Manipulator
 from simulated_bus.hydraulics import valve_flows
 
-__all__ = ["RigModel", "BaseMotion", "STATE_SIZE", "GRAVITY_M_S2"]
+__all__ = ["GRAVITY_M_S2", "STATE_SIZE", "BaseMotion", "RigModel"]
 
 STATE_SIZE = 18
 GRAVITY_M_S2 = 9.81
@@ -253,7 +253,7 @@ class RigModel:
             pa, pb = x[6 + 2 * i], x[7 + 2 * i]
             qa, qb, sa, sb = valve_flows(opening[i], pa, pb, ps, pt, kv, gl, dptr)
             xi = xc[i]
-            xi = 0.0 if xi < 0.0 else (stroke if xi > stroke else xi)
+            xi = 0.0 if xi < 0.0 else (min(xi, stroke))
             out.append((pa * aa - pb * ab, qa - aa * vel[i], qb + ab * vel[i], sa, sb,
                         v0a + aa * xi, v0b + ab * (stroke - xi)))
         return out
@@ -333,8 +333,8 @@ class RigModel:
             cb = kb / vb
             pa = x[6 + 2 * i] + ca * qa / (1.0 - ca * sa)
             pb = x[7 + 2 * i] + cb * qb / (1.0 - cb * sb)
-            x[6 + 2 * i] = pa if pa > pcav else pcav
-            x[7 + 2 * i] = pb if pb > pcav else pcav
+            x[6 + 2 * i] = max(pcav, pa)
+            x[7 + 2 * i] = max(pcav, pb)
 
     # ------------------------------------------------------------------ diagnostics
 

@@ -147,7 +147,7 @@ class RigRunner:
         if self.error is not None:
             raise RuntimeError("rig runner thread failed") from self.error
 
-    def __enter__(self) -> "RigRunner":
+    def __enter__(self) -> RigRunner:
         self.start()
         return self
 

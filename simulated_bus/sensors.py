@@ -17,7 +17,7 @@ import numpy as np
 
 from hil.params import Manipulator
 
-__all__ = ["SensorModel", "INT16_FULL_SCALE"]
+__all__ = ["INT16_FULL_SCALE", "SensorModel"]
 
 INT16_FULL_SCALE = 32767
 

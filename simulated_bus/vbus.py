@@ -67,26 +67,37 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import errno
 import json
 import logging
-import os
-import re
 import selectors
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
 from collections import deque
-from typing import Any, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from typing import Any
+
+from devices.busload import (
+    frame_bits,  # worst-case bits of a frame: one definition for gateway and bus
+)
 
 __all__ = [
-    "DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_BITRATE", "DEFAULT_QUEUE_FRAMES",
-    "SOCKETCAND_LOGGER", "VirtualBusServer", "ServerProcess",
-    "frame_bits", "quiet_socketcand_logger", "query_stats", "run_server_process",
-    "add_arguments", "run", "main",
+    "DEFAULT_BITRATE",
+    "DEFAULT_HOST",
+    "DEFAULT_PORT",
+    "DEFAULT_QUEUE_FRAMES",
+    "SOCKETCAND_LOGGER",
+    "ServerProcess",
+    "VirtualBusServer",
+    "add_arguments",
+    "frame_bits",
+    "main",
+    "query_stats",
+    "quiet_socketcand_logger",
+    "run",
+    "run_server_process",
 ]
 
 DEFAULT_HOST = "127.0.0.1"
@@ -118,18 +129,6 @@ def quiet_socketcand_logger(level: int = logging.ERROR) -> None:
         logging.getLogger(name).setLevel(level)
 
 
-def frame_bits(dlc: int, extended: bool = False) -> int:
-    """Worst-case length of a classic CAN data frame on the wire, bits.
-
-    Standard: 47 + 8 dlc + floor((34 + 8 dlc - 1) / 4); extended: 67 + 8 dlc +
-    floor((54 + 8 dlc - 1) / 4) (the stuffable part, one stuff bit per 4 after the
-    first), including the 3-bit interframe space. 8 bytes: 135 and 160 bits.
-    """
-    if extended:
-        return 67 + 8 * dlc + (54 + 8 * dlc - 1) // 4
-    return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
-
-
 _BITS = (tuple(frame_bits(n, False) for n in range(9)), tuple(frame_bits(n, True) for n in range(9)))
 _HEX = b"0123456789abcdefABCDEF"
 # data-byte token (1-2 hex digits, either case) -> two upper-case hex digits
@@ -152,7 +151,7 @@ _STATE_NAMES = {_ST_HI: "handshake", _ST_OPEN: "open", _ST_RAW: "raw", _ST_CLOSI
 
 
 class _Channel:
-    __slots__ = ("name", "clients", "frames", "bits", "frames_ext", "snaps")
+    __slots__ = ("bits", "clients", "frames", "frames_ext", "name", "snaps")
 
     def __init__(self, name: str, t0: float) -> None:
         self.name = name
@@ -164,9 +163,27 @@ class _Channel:
 
 
 class _Client:
-    __slots__ = ("sock", "fd", "cid", "peer", "state", "channel", "inbuf", "discarding",
-                 "out", "out_off", "pending", "hold_until", "writing", "frames_in",
-                 "frames_out", "drops", "malformed", "since", "close_after_flush")
+    __slots__ = (
+        "channel",
+        "cid",
+        "close_after_flush",
+        "discarding",
+        "drops",
+        "fd",
+        "frames_in",
+        "frames_out",
+        "hold_until",
+        "inbuf",
+        "malformed",
+        "out",
+        "out_off",
+        "peer",
+        "pending",
+        "since",
+        "sock",
+        "state",
+        "writing",
+    )
 
     def __init__(self, sock: socket.socket, cid: int, peer: str) -> None:
         self.sock = sock
@@ -251,7 +268,7 @@ class VirtualBusServer:
         self._error: BaseException | None = None
 
     # ----------------------------------------------------------------- lifecycle
-    def start(self) -> "VirtualBusServer":
+    def start(self) -> VirtualBusServer:
         """Bind, listen and start the loop thread; returns when connections are accepted."""
         if self._thread is not None:
             raise RuntimeError("server already started")
@@ -302,7 +319,7 @@ class VirtualBusServer:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    def __enter__(self) -> "VirtualBusServer":
+    def __enter__(self) -> VirtualBusServer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -744,37 +761,25 @@ def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: flo
 
 
 class ServerProcess:
-    """A ``python -m simulated_bus.vbus`` subprocess (see :func:`run_server_process`)."""
+    """A ``python -m simulated_bus.vbus`` child (see :func:`run_server_process`)."""
 
-    def __init__(self, proc: subprocess.Popen, host: str, port: int, lines: list[str]) -> None:
-        self.proc = proc
+    def __init__(self, child, host: str, port: int) -> None:
+        self.child = child
+        self.proc = child.proc
         self.host = host
         self.port = port
-        self.lines = lines     # its stdout and stderr, line by line, as they come
+        self.lines = child.lines     # its stdout and stderr, line by line, as they come
 
     @property
     def pid(self) -> int:
-        return self.proc.pid
+        return self.child.pid
 
     def stats(self, timeout: float = 5.0) -> dict[str, Any]:
         return query_stats(self.host, self.port, timeout)
 
     def stop(self, timeout: float = 5.0) -> int | None:
         """SIGTERM, wait up to ``timeout``, then SIGKILL. Returns the exit code."""
-        p = self.proc
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    p.kill()
-                p.wait(timeout)
-        return p.returncode
-
-
-_READY = re.compile(r"listening on (\S+):(\d+)")
+        return self.child.stop(timeout)
 
 
 @contextlib.contextmanager
@@ -787,42 +792,12 @@ def run_server_process(port: int = 0, channels: Iterable[str] = ("vcan0",), host
     ``listen()``; with ``port=0`` that line gives the port). On exit the process is
     stopped by its pid: SIGTERM, then SIGKILL after ``stop_timeout``.
     """
-    cmd = [sys.executable, "-u", "-m", "simulated_bus.vbus", "--host", host, "--port", str(port),
-           "--channels", ",".join(channels), "--bitrate", str(bitrate), *extra_args]
-    env = dict(os.environ)
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env, text=True, bufsize=1)
-    lines: list[str] = []
-    ready = threading.Event()
-    found: list[tuple[str, int]] = []
+    from simulated_bus.proc import python_cmd, run_process
 
-    def drain() -> None:   # keeps the pipe from filling; records the ready line
-        for line in proc.stdout:
-            lines.append(line.rstrip("\n"))
-            if not found:
-                m = _READY.search(line)
-                if m:
-                    found.append((m.group(1), int(m.group(2))))
-                    ready.set()
-        ready.set()
-
-    reader = threading.Thread(target=drain, name="vbus-proc-reader", daemon=True)
-    reader.start()
-    handle = ServerProcess(proc, host, port, lines)
-    try:
-        ready.wait(start_timeout)
-        if not found:
-            raise RuntimeError(f"vbus server did not start within {start_timeout} s "
-                               f"(exit {proc.poll()}): {' | '.join(lines[-10:])}")
-        handle.host, handle.port = found[0]
-        yield handle
-    finally:
-        handle.stop(stop_timeout)
-        reader.join(2.0)
-        with contextlib.suppress(Exception):
-            proc.stdout.close()
+    cmd = python_cmd("-m", "simulated_bus.vbus", "--host", host, "--port", str(port),
+                     "--channels", ",".join(channels), "--bitrate", str(bitrate), *extra_args)
+    with run_process(cmd, r"listening on (\S+):(\d+)", start_timeout, stop_timeout) as child:
+        yield ServerProcess(child, child.match.group(1), int(child.match.group(2)))
 
 
 # --------------------------------------------------------------------- command line

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["pierson_moskowitz", "jonswap", "WaveSeries", "spectrum_for"]
+__all__ = ["WaveSeries", "jonswap", "pierson_moskowitz", "spectrum_for"]
 
 
 def pierson_moskowitz(omega_rad_s: np.ndarray, h13_m: float, tbar_s: float) -> np.ndarray:
@@ -74,7 +74,7 @@ class WaveSeries:
 
     @classmethod
     def from_spectrum(cls, spectrum, omega_min_rad_s: float, omega_max_rad_s: float,
-                      components: int, seed: int) -> "WaveSeries":
+                      components: int, seed: int) -> WaveSeries:
         """Draw w_n* uniformly in each bin and eps_n in [0, 2 pi) from a seeded generator."""
         rng = np.random.default_rng(seed)
         dw = (omega_max_rad_s - omega_min_rad_s) / components

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from hil import oracle
-from hil.actuator import clip_spool, cylinder_length, lever_arm, pi_step, valve_feedforward
+from hil.actuator import (
+    clip_spool,
+    cylinder_length,
+    lever_arm,
+    pi_step,
+    valve_feedforward,
+)
 from hil.params import default_config
 from simulated_bus.hydraulics import valve_flows
 

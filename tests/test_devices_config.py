@@ -18,7 +18,12 @@ from importlib import resources
 import pytest
 
 from devices.busload import cycle_budget, frame_bits
-from devices.config import (ConfigError, default_rig_config, load_rig_config, parse_rig_config)
+from devices.config import (
+    ConfigError,
+    default_rig_config,
+    load_rig_config,
+    parse_rig_config,
+)
 
 RIG_TOML = resources.files("hil").joinpath("data", "rig.toml")
 

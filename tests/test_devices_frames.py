@@ -16,15 +16,41 @@ import struct
 import canopen
 import pytest
 
-from devices.cia301 import (EMCY_TEXT, HB_BOOTUP, HB_OPERATIONAL, HB_PRE_OPERATIONAL, HB_STOPPED, NMT_PRE_OPERATIONAL,
-                            NMT_RESET_COMMUNICATION, NMT_RESET_NODE, NMT_START, NMT_STOP, FrameError, cob_emcy,
-                            cob_heartbeat, cob_sdo_rx, cob_sdo_tx, decode_emcy, decode_heartbeat, encode_emcy,
-                            nmt_frame)
+from devices.cia301 import (
+    EMCY_TEXT,
+    HB_BOOTUP,
+    HB_OPERATIONAL,
+    HB_PRE_OPERATIONAL,
+    HB_STOPPED,
+    NMT_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
+    NMT_START,
+    NMT_STOP,
+    FrameError,
+    cob_emcy,
+    cob_heartbeat,
+    cob_sdo_rx,
+    cob_sdo_tx,
+    decode_emcy,
+    decode_heartbeat,
+    encode_emcy,
+    nmt_frame,
+)
 from devices.config import Pdo, Signal, default_rig_config
 from devices.deviceset import eds_path, make_driver
 from devices.pdo import PdoCodec
-from devices.valve import (STATE_ACTIVE, STATE_DISABLED, STATE_FAULT_HOLD, STATE_HOLD, ValveDriver, ValveStatus,
-                           control_word, state_from_status, status_word)
+from devices.valve import (
+    STATE_ACTIVE,
+    STATE_DISABLED,
+    STATE_FAULT_HOLD,
+    STATE_HOLD,
+    ValveDriver,
+    ValveStatus,
+    control_word,
+    state_from_status,
+    status_word,
+)
 
 RIG = default_rig_config()
 RAD_PER_COUNT = 2 * math.pi / 65536       # 16-bit single-turn encoder

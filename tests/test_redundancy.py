@@ -6,8 +6,13 @@ import pytest
 from hil import oracle
 from hil.kinematics import jacobian
 from hil.params import default_config
-from hil.redundancy import (joint_limit_cost, joint_limit_gradient, resolve_rates,
-                            velocity_weights_inverse, weighted_pinv)
+from hil.redundancy import (
+    joint_limit_cost,
+    joint_limit_gradient,
+    resolve_rates,
+    velocity_weights_inverse,
+    weighted_pinv,
+)
 
 CFG = default_config()
 M, C = CFG.manipulator, CFG.controller

@@ -24,7 +24,12 @@ import can
 import pytest
 
 from simulated_bus import vbus
-from simulated_bus.vbus import VirtualBusServer, frame_bits, query_stats, run_server_process
+from simulated_bus.vbus import (
+    VirtualBusServer,
+    frame_bits,
+    query_stats,
+    run_server_process,
+)
 
 HELPER = Path(__file__).with_name("vbus_client.py")
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +66,7 @@ class Client:
             raise AssertionError(f"client {self.proc.pid} exited ({self.proc.poll()}): {err[-2000:]}")
         return json.loads(line)
 
-    def ready(self, timeout: float = 20.0) -> "Client":
+    def ready(self, timeout: float = 20.0) -> Client:
         r = self.reply(timeout)
         assert r.get("ready"), r
         self.sockname = tuple(r["sockname"])

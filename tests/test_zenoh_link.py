@@ -19,8 +19,19 @@ import pytest
 import zenoh
 
 from hil.zenoh_link import (
-    MAX_PAYLOAD_BYTES, CommandServer, Keys, Publisher, Subscriber, check_config, declare_alive,
-    decode_json, encode_json, free_tcp_port, make_config, send_command, watch_alive,
+    MAX_PAYLOAD_BYTES,
+    CommandServer,
+    Keys,
+    Publisher,
+    Subscriber,
+    check_config,
+    declare_alive,
+    decode_json,
+    encode_json,
+    free_tcp_port,
+    make_config,
+    send_command,
+    watch_alive,
 )
 from simulated_bus.proc import python_cmd, run_process
 

@@ -29,7 +29,7 @@ import time
 import can
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-from simulated_bus.vbus import quiet_socketcand_logger  # noqa: E402
+from simulated_bus.vbus import quiet_socketcand_logger
 
 quiet_socketcand_logger()
 
