@@ -75,13 +75,18 @@ def system(tmp_path_factory):
     zport = zl.free_tcp_port()
     zargs = ["--zenoh-port", str(zport), "--rig-name", RIG]
     cfg = tmp / "cfg.toml"
-    cfg.write_text("[mru]\nstale_s = 0.15\n", encoding="utf-8")     # the VM stalls up to ~35 ms
+    # this tests function, not timing: thresholds far above the VM's stalls (up to ~35 ms, more
+    # while the rest of the suite has just run), so a stall cannot trip the safe state
+    cfg.write_text("[mru]\nstale_s = 0.3\n[loop]\nmissing_cycles_fault = 150\n", encoding="utf-8")
     epoch = time.time() + 2.0
     with run_process(python_cmd("-m", "hil", "router", *zargs), r"hil router:") as router, \
             run_server_process(channels=("vcan0",)) as bus:
         rig_toml = tmp / "rig.toml"
         text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-        rig_toml.write_text(text.replace("port = 29536", f"port = {bus.port}"), encoding="utf-8")
+        text = text.replace("port = 29536", f"port = {bus.port}")
+        text = text.replace("setpoint_timeout_ms = 100", "setpoint_timeout_ms = 400")
+        text = text.replace("consumer_heartbeat_ms = 200", "consumer_heartbeat_ms = 600")
+        rig_toml.write_text(text, encoding="utf-8")
         op = Operator(zport)
         try:
             with run_process(python_cmd("-m", "hil", "rig", "--rig", str(rig_toml), "--platform", "--epoch",
