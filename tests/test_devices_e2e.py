@@ -24,8 +24,12 @@ _channels = itertools.count()
 
 
 def virtual_rig(channel: str):
+    """The default rig on a python-can virtual channel, valve watchdogs well above the VM's stalls."""
     rig = default_rig_config()
-    return dataclasses.replace(rig, bus=dataclasses.replace(rig.bus, interface="virtual", channel=channel, options={}))
+    devs = tuple(dataclasses.replace(d, consumer_heartbeat_ms=400, setpoint_timeout_ms=400)
+                 if d.profile == "cia408" else d for d in rig.devices)
+    return dataclasses.replace(rig, devices=devs,
+                               bus=dataclasses.replace(rig.bus, interface="virtual", channel=channel, options={}))
 
 
 def wait_for(cond, timeout_s: float = 3.0) -> bool:

@@ -27,6 +27,9 @@ def rig_file(tmp_path: Path, port: int | None = None, interface: str | None = No
     text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
     if port is not None:
         text = text.replace("port = 29536", f"port = {port}")
+    # function, not timing: valve watchdogs well above the VM's stalls (the heartbeat test stops the beat)
+    text = text.replace("setpoint_timeout_ms = 100", "setpoint_timeout_ms = 400")
+    text = text.replace("consumer_heartbeat_ms = 200", "consumer_heartbeat_ms = 400")
     if interface == "socketcan":
         text = text.replace('interface = "socketcand"', 'interface = "socketcan"')
         text = text.replace('host = "127.0.0.1"\nport = 29536\n', "")
