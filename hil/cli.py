@@ -7,6 +7,8 @@
     hil platform           the Stewart platform simulator: MRU samples on Zenoh
     hil run                the control process: devices over CAN, MRU over Zenoh, the law at a fixed rate
     hil demo               all of the above on loopback, each its own process, with a summary and plots
+    hil monitor            a live terminal view of a running gateway over Zenoh
+    hil record / report    telemetry to a file; the summary and plots from such a file
 
 A configuration error prints one line naming the field and exits with code 2.
 """
@@ -120,6 +122,65 @@ def _cmd_demo(a: argparse.Namespace) -> int:
     from hil.demo import main_demo
 
     return main_demo(a.duration, a.out, a.json, not a.no_progress, a.config)
+
+
+def _cmd_monitor(a: argparse.Namespace) -> int:
+    import zenoh
+
+    from hil.monitor import run_monitor
+
+    session = zenoh.open(_zenoh_config(a))
+    try:
+        return run_monitor(session, a.rig_name, a.interval, a.once, a.duration)
+    finally:
+        session.close()
+
+
+def _cmd_record(a: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from hil import zenoh_link as zl
+    from hil.recording import Recorder
+
+    session = zenoh.open(_zenoh_config(a))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rec = Recorder(session, zl.Keys(a.rig_name), a.out)
+    print(f"hil record: hil/{a.rig_name}/... -> {a.out}; Ctrl-C stops", file=sys.stderr, flush=True)
+    try:
+        stop.wait(a.duration)
+    finally:
+        rec.close()
+        session.close()
+    print(f"hil record: {rec.count} samples", file=sys.stderr)
+    return 0
+
+
+def _cmd_report(a: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.recording import TIMESERIES_COLUMNS, load_recording, summarize, to_timeseries
+    from hil.report import write_csv, write_plots
+
+    cfg = load_config(a.config)
+    try:
+        rec = load_recording(a.file)
+    except OSError as exc:
+        raise ConfigError(f"{a.file}: cannot read ({exc.strerror})") from None
+    m = cfg.manipulator
+    s = summarize(rec, m.q_min, m.q_max, cfg.loop.ramp_s)
+    out = Path(a.out) if a.out else Path(a.file).with_suffix("")
+    data = to_timeseries(rec)
+    if len(data):
+        out.mkdir(parents=True, exist_ok=True)
+        write_csv(out / "timeseries.csv", data, TIMESERIES_COLUMNS)
+        s["plots"] = [str(p) for p in write_plots(out, data, TIMESERIES_COLUMNS, m.q_min, m.q_max)]
+    print(json.dumps(s) if a.json else json.dumps(s, indent=2))
+    return 0 if "error" not in s else 1
 
 
 def _cmd_router(a: argparse.Namespace) -> int:
@@ -394,6 +455,26 @@ def _parser() -> argparse.ArgumentParser:
     de.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     de.add_argument("--no-progress", action="store_true")
     de.set_defaults(func=_cmd_demo)
+
+    mo = sub.add_parser("monitor", help="live terminal view of a running gateway over Zenoh")
+    mo.add_argument("--interval", type=float, default=0.5, metavar="S", help="redraw period (default 0.5 s)")
+    mo.add_argument("--once", action="store_true", help="print one view and exit")
+    mo.add_argument("--duration", type=float, metavar="S")
+    _add_zenoh_args(mo)
+    mo.set_defaults(func=_cmd_monitor)
+
+    rc = sub.add_parser("record", help="record a gateway's telemetry (state, health, MRU, tracker) to a file")
+    rc.add_argument("--out", required=True, metavar="FILE", help="JSON-lines recording to write")
+    rc.add_argument("--duration", type=float, metavar="S")
+    _add_zenoh_args(rc)
+    rc.set_defaults(func=_cmd_record)
+
+    rp = sub.add_parser("report", help="summary and plots (Fig. 7, 9, 10, 11) from a recording")
+    rp.add_argument("file", metavar="FILE", help="a recording of hil record or hil demo (telemetry.jsonl)")
+    rp.add_argument("--out", metavar="DIR", help="where to write the plots (default: next to FILE)")
+    rp.add_argument("--config", metavar="FILE", help="parameters over the defaults (joint limits, ramp)")
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(func=_cmd_report)
 
     ro = sub.add_parser("router", help="a Zenoh router on 127.0.0.1 for the other processes to connect to",
                         description="A Zenoh session in router mode listening on tcp/127.0.0.1:PORT, multicast "

@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from importlib import resources
@@ -28,6 +30,7 @@ class Operator:
     """A Zenoh client: sends commands, keeps the last state, every health event and tracker sample."""
 
     def __init__(self, port: int) -> None:
+        self.port = port
         self.session = zenoh.open(zl.make_config("client", port=port))
         self.keys = zl.Keys(RIG)
         self.lock = threading.Lock()
@@ -134,6 +137,10 @@ def test_compensation_within_a_loose_bound(system):
     assert max(heave) > 0.005                        # the platform moves
     rms = math.sqrt(sum(e * e for e in err) / len(err))
     assert rms < 5e-3, f"tool-point error RMS {1e3 * rms:.2f} mm"
+    mon = subprocess.run([sys.executable, "-m", "hil", "monitor", "--once", "--rig-name", RIG,
+                          "--zenoh-port", str(op.port)], capture_output=True, text=True, timeout=60)
+    assert mon.returncode == 0, mon.stderr
+    assert "gateway ALIVE" in mon.stdout and "mode compensate" in mon.stdout and "error earth" in mon.stdout
 
 
 def test_stop_latches_until_reset(system):
