@@ -3,7 +3,8 @@ through the virtual bus between processes), with the python-can `virtual` bus in
 one process as the baseline.
 
 Cross-process: `hil bus` (socketcand server) and `hil rig` (the simulated rig and
-its CANopen devices) as child processes, the gateway's DeviceSet in this one,
+its CANopen devices) as child processes, the gateway's DeviceSet in this one
+receiving inline in the cycle's thread as `hil run` does,
 --cycles SYNC cycles at --rate Hz with absolute deadlines. Latency of a cycle =
 arrival of its last TPDO (sensors and valves, 8 frames) - SYNC sent, both
 time.monotonic() in this process. Prints median, p99 and max over all cycles of
@@ -85,6 +86,7 @@ def cross_process(cycles: int, repeats: int, rate: float) -> float:
                 try:
                     ds.open()
                     ds.start_up()
+                    ds.receive_inline()          # as hil run does: the cycle's thread owns the bus
                     runs.append(run_cycles(ds, cycles, rate))
                 finally:
                     ds.neutral()
@@ -98,16 +100,20 @@ def in_process(cycles: int, repeats: int, rate: float) -> float:
         ch = f"bench{k}"
         rig = default_rig_config()
         rig = dataclasses.replace(rig, bus=dataclasses.replace(rig.bus, interface="virtual", channel=ch, options={}))
-        runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
-        ds = DeviceSet(rig, bus=can.Bus(interface="virtual", channel=ch))
+        runner_bus, ds_bus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+        runner = RigRunner(rig, default_config(), bus=runner_bus)
+        ds = DeviceSet(rig, bus=ds_bus)
         try:
             runner.start()
             ds.open()
             ds.start_up()
+            ds.receive_inline()
             runs.append(run_cycles(ds, cycles, rate))
         finally:
             ds.close()
             runner.stop()
+            for b in (runner_bus, ds_bus):
+                b.shutdown()
     return report("python-can virtual, 1 process", runs)
 
 

@@ -75,6 +75,16 @@ def open_bus(rig: RigConfig) -> can.BusABC:
     return can.Bus(interface=rig.bus.interface, channel=rig.bus.channel, **kwargs)
 
 
+def disconnect(network: canopen.Network, own_bus: can.BusABC | None) -> None:
+    """Stop a network's notifier (bounded) and shut ``own_bus`` down if we opened it."""
+    if network.notifier is not None:
+        network.notifier.stop(2.0)
+        network.notifier = None
+    if own_bus is not None:
+        own_bus.shutdown()
+    network.bus = None
+
+
 class FrameRecorder(can.Listener):
     """Record every frame to a python-can log file (.blf, .asc, .log, ...) from a writer
     thread: ``on_message_received`` and ``record_sent`` only enqueue, so recording
@@ -427,13 +437,8 @@ class DeviceSet:
         if self._hb_task is not None:
             self._hb_task.stop()
             self._hb_task = None
-        if self.network.notifier is not None:
-            self.network.notifier.stop(2.0)
-            self.network.notifier = None
-        if self._own_bus and self._bus is not None:
-            self._bus.shutdown()
+        disconnect(self.network, self._bus if self._own_bus else None)
         self._bus = None
-        self.network.bus = None
         if self.recorder is not None:
             self.recorder.stop()
 

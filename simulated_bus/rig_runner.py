@@ -24,7 +24,7 @@ import canopen
 import numpy as np
 
 from devices.config import RigConfig
-from devices.deviceset import open_bus
+from devices.deviceset import disconnect, open_bus
 from hil.params import Config
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
@@ -137,13 +137,8 @@ class RigRunner:
             self._thread.join(timeout=2.0)
         for n in self.nodes:
             n.node.nmt.stop_heartbeat()
-        if self.network.notifier is not None:
-            self.network.notifier.stop(2.0)
-            self.network.notifier = None
-        if self._own_bus and self._bus is not None:
-            self._bus.shutdown()
+        disconnect(self.network, self._bus if self._own_bus else None)
         self._bus = None
-        self.network.bus = None
         if self.error is not None:
             raise RuntimeError("rig runner thread failed") from self.error
 
