@@ -92,7 +92,11 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     cfg_args = ["--config", str(config_path)]
     rig_toml = out / "rig.toml"
     text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-    rig_toml.write_text(text.replace("port = 29536", f"port = {bport}"), encoding="utf-8")
+    text = text.replace("port = 29536", f"port = {bport}")
+    # valve watchdogs to match the demo's tolerance of VM stalls (see hil/data/demo.toml)
+    text = text.replace("setpoint_timeout_ms = 100", "setpoint_timeout_ms = 400")
+    text = text.replace("consumer_heartbeat_ms = 200", "consumer_heartbeat_ms = 600")
+    rig_toml.write_text(text, encoding="utf-8")
     epoch = time.time() + 3.0
     recording = out / "telemetry.jsonl"
     gw_lines: list[str] = []
