@@ -75,6 +75,21 @@ def open_bus(rig: RigConfig) -> can.BusABC:
     return can.Bus(interface=rig.bus.interface, channel=rig.bus.channel, **kwargs)
 
 
+def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, bytes]]) -> None:
+    """Send standard-id frames back to back. On socketcand they go out in one TCP write
+    (the protocol allows several ``< send ... >`` in a row): one system call, and the
+    virtual bus and its other clients see them in one read. Elsewhere one send each."""
+    from can.interfaces.socketcand.socketcand import SocketCanDaemonBus, convert_can_message_to_ascii_message
+
+    msgs = [can.Message(arbitration_id=c, data=d, is_extended_id=False) for c, d in frames]
+    with lock:
+        if isinstance(bus, SocketCanDaemonBus) and len(msgs) > 1:
+            bus._tcp_send("".join(convert_can_message_to_ascii_message(m) for m in msgs))
+        else:
+            for m in msgs:
+                bus.send(m)
+
+
 def disconnect(network: canopen.Network, own_bus: can.BusABC | None) -> None:
     """Stop a network's notifier (bounded) and shut ``own_bus`` down if we opened it."""
     if network.notifier is not None:
@@ -409,8 +424,13 @@ class DeviceSet:
 
     def write(self, spool_frac: tuple[float, ...], state: str) -> None:
         """One RPDO per valve: control word for ``state`` and its spool setpoint (fraction)."""
-        for v, u in zip(self.valves, spool_frac):
-            self.send(v.dev.rpdos[0].cob_id, v.encode_command(state, u))
+        frames = [(v.dev.rpdos[0].cob_id, v.encode_command(state, u)) for v, u in zip(self.valves, spool_frac)]
+        send_frames(self._bus, self.network.send_lock, frames)
+        if self.recorder is not None:
+            now = time.time()
+            for cob, data in frames:
+                self.recorder.record_sent(can.Message(arbitration_id=cob, data=data, is_extended_id=False,
+                                                      timestamp=now))
 
     def neutral(self, state: str = STATE_HOLD) -> None:
         """Safe state: every valve to HOLD (neutral spool)."""

@@ -29,7 +29,7 @@ import canopen
 
 from devices.cia301 import HB_OPERATIONAL, cob_heartbeat, encode_emcy
 from devices.config import Device, RigConfig
-from devices.deviceset import eds_path
+from devices.deviceset import eds_path, send_frames
 from devices.valve import (
     CW_ACTIVE,
     CW_ENABLE,
@@ -110,12 +110,12 @@ class SimulatedNode:
                     self._tpdos.append(m)
         self._dirty = False
 
-    def send_tpdos(self, value_of) -> None:
-        """Send every enabled TPDO with ``value_of((index, sub)) -> raw int``."""
+    def collect_tpdos(self, value_of, out: list[tuple[int, bytes]]) -> None:
+        """Append every enabled TPDO, packed with ``value_of((index, sub)) -> raw int``, to ``out``."""
         if self._dirty:
             self.refresh_maps()
         for cob, st, objs in self._tpdos:
-            self.network.send_message(cob, st.pack(*[value_of(o) for o in objs]))
+            out.append((cob, st.pack(*[value_of(o) for o in objs])))
             self.sent += 1
 
     def emcy(self, code: int, register: int = 0x11) -> None:
@@ -125,7 +125,7 @@ class SimulatedNode:
 class SimulatedSensor(SimulatedNode):
     """Encoder or measuring amplifier: raw readings from the rig, TPDOs on SYNC."""
 
-    def __init__(self, dev: Device, network: canopen.Network, raw_source, sync_cob_id: int = 0x080) -> None:
+    def __init__(self, dev: Device, network: canopen.Network, raw_source) -> None:
         super().__init__(dev, network)
         self._raw_source = raw_source      # () -> flat tuple of raw readings
         self._wiring: dict[tuple[int, int], int] = {}
@@ -134,21 +134,20 @@ class SimulatedSensor(SimulatedNode):
                 if s.name not in SENSOR_WIRING:
                     raise ValueError(f"devices.{dev.name}: no rig reading is wired to signal {s.name!r}")
                 self._wiring[(s.index, s.subindex)] = SENSOR_WIRING[s.name]
-        network.subscribe(sync_cob_id, self.on_sync)
         self.silent = False                # fault injection hook: stop answering
 
-    def on_sync(self, can_id: int, data, timestamp: float) -> None:
+    def on_sync(self, out: list[tuple[int, bytes]]) -> None:
         if self.silent or not self.operational:
             return
         raw = self._raw_source()
         wiring = self._wiring
-        self.send_tpdos(lambda o: raw[wiring[o]] if o in wiring else 0)
+        self.collect_tpdos(lambda o: raw[wiring[o]] if o in wiring else 0, out)
 
 
 class SimulatedValve(SimulatedNode):
     """CiA 408 valve: state machine, neutral on lost master heartbeat or setpoints."""
 
-    def __init__(self, dev: Device, network: canopen.Network, spool_actual, sync_cob_id: int = 0x080) -> None:
+    def __init__(self, dev: Device, network: canopen.Network, spool_actual) -> None:
         super().__init__(dev, network)
         self._spool_actual = spool_actual  # () -> spool position fraction of the rig
         self.state = STATE_DISABLED
@@ -164,7 +163,6 @@ class SimulatedValve(SimulatedNode):
         self._rpdo_cob = None
         self._master_cob = None
         self._master_id = 0
-        network.subscribe(sync_cob_id, self.on_sync)
 
     # --- configuration read back from the OD
     def refresh_maps(self) -> None:
@@ -255,17 +253,35 @@ class SimulatedValve(SimulatedNode):
     def status(self) -> int:
         return status_word(self.state, self.hb_lost, self.setpoint_timeout)
 
-    def on_sync(self, can_id: int, data, timestamp: float) -> None:
+    def on_sync(self, out: list[tuple[int, bytes]]) -> None:
         if not self.operational:
             return
         actual = round(self._spool_actual() * SPOOL_FULL_SCALE)
         actual = max(-32768, min(32767, actual))
         status = self.status
-        self.send_tpdos(lambda o: status if o == (0x6041, 0) else (actual if o == (0x6301, 1) else 0))
+        self.collect_tpdos(lambda o: status if o == (0x6041, 0) else (actual if o == (0x6301, 1) else 0), out)
+
+
+class SyncResponder:
+    """Answers each SYNC for every node at once: the nodes' synchronous TPDOs are packed
+    and sent back to back (one TCP write on socketcand: see devices.deviceset.send_frames)."""
+
+    def __init__(self, network: canopen.Network, nodes, sync_cob_id: int) -> None:
+        self.network = network
+        self.nodes = nodes
+        network.subscribe(sync_cob_id, self.on_sync)
+
+    def on_sync(self, can_id: int, data, timestamp: float) -> None:
+        out: list[tuple[int, bytes]] = []
+        for n in self.nodes:
+            n.on_sync(out)
+        if out:
+            send_frames(self.network.bus, self.network.send_lock, out)
 
 
 def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actual):
-    """Simulated nodes for every configured device: (sensors, valves in configuration order).
+    """Simulated nodes for every configured device: (sensors, valves in configuration order),
+    answering the configured SYNC together.
 
     ``raw_source()`` gives the rig's flat raw reading tuple (see SENSOR_WIRING);
     ``spool_actual(i)`` the spool position fraction of valve i (0-based).
@@ -274,7 +290,8 @@ def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actu
     for d in rig.devices:
         if d.profile == "cia408":
             i = len(valves)
-            valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i), rig.gateway.sync_cob_id))
+            valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i)))
         else:
-            sensors.append(SimulatedSensor(d, network, raw_source, rig.gateway.sync_cob_id))
+            sensors.append(SimulatedSensor(d, network, raw_source))
+    SyncResponder(network, [*sensors, *valves], rig.gateway.sync_cob_id)
     return sensors, valves

@@ -33,7 +33,7 @@ from devices.deviceset import eds_path, make_driver
 from devices.encoder import EncoderDriver
 from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, ValveDriver
-from simulated_bus.nodes import SimulatedSensor, SimulatedValve
+from simulated_bus.nodes import SimulatedSensor, SimulatedValve, SyncResponder
 
 RIG_TOML = resources.files("hil").joinpath("data", "rig.toml")
 MASTER_ID = 1
@@ -305,6 +305,7 @@ class Wire:
             net.NOTIFIER_CYCLE = 0.01           # notifier threads stop promptly at teardown
         self.capture = self._bus()
         self.sims: list = []
+        SyncResponder(self.device, self.sims, 0x080)   # answers SYNC for every node added below
         self.remotes: dict[int, canopen.RemoteNode] = {}
         self._connected = False
         self.raw = (16384, 32768, 8192, 100, 200, 300, 400, 500, 600, 700)
