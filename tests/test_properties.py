@@ -1,0 +1,103 @@
+"""Property tests: every decoder and validator on the input paths gives a value or a
+counted rejection for any input, never an exception that would escape into the loop."""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import given
+from hypothesis import strategies as st
+
+from devices.cia301 import FrameError, decode_emcy, decode_heartbeat
+from devices.config import default_rig_config
+from devices.deviceset import DeviceSet
+from devices.pdo import PdoCodec
+from hil import zenoh_link as zl
+from hil.loop import ControlLoop
+from hil.mru import FIELDS, MruFilter
+from hil.params import default_config
+from hil.sim import SimHardware
+
+RIG = default_rig_config()
+CODECS = [PdoCodec(p) for d in RIG.devices for p in (*d.tpdos, *d.rpdos)]
+CFG = default_config()
+
+json_scalars = st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan=True), st.text(max_size=8))
+json_values = st.recursive(json_scalars, lambda c: st.one_of(st.lists(c, max_size=3),
+                                                             st.dictionaries(st.text(max_size=6), c, max_size=3)),
+                           max_leaves=8)
+
+
+@given(st.integers(0, len(CODECS) - 1), st.binary(max_size=12))
+def test_pdo_decode_gives_values_or_frame_error(i, data):
+    codec = CODECS[i]
+    try:
+        vals = codec.decode(data)
+    except FrameError:
+        assert len(data) != codec.dlc
+        return
+    assert len(data) == codec.dlc and len(vals) == len(codec.names)
+    assert all(math.isfinite(v) for v in vals)
+
+
+@given(st.integers(0, len(CODECS) - 1), st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=1,
+                                                  max_size=4))
+def test_pdo_encode_always_gives_a_frame(i, values):
+    codec = CODECS[i]
+    values = (values * 4)[: len(codec.names)]
+    assert len(codec.encode(values)) == codec.dlc
+
+
+@given(st.binary(max_size=10))
+def test_emcy_and_heartbeat_decoders(data):
+    for decode in (decode_emcy, decode_heartbeat):
+        try:
+            decode(data)
+        except FrameError:
+            pass
+
+
+@given(st.one_of(json_values, st.fixed_dictionaries({f: json_scalars for f in FIELDS})))
+def test_mru_offer_accepts_or_counts(d):
+    f = MruFilter(CFG.mru)
+    ok, why = f.offer(d, 0.0)
+    assert isinstance(ok, bool) and isinstance(why, str)
+    assert f.accepted + sum(f.rejected.values()) == 1
+    if ok:
+        assert all(math.isfinite(getattr(f.last, k)) for k in ("heave_m", "heave_rate_m_s", "pitch_rad",
+                                                                "pitch_rate_rad_s"))
+
+
+_LOOP = ControlLoop(CFG, SimHardware(CFG), MruFilter(CFG.mru))
+
+
+@given(st.text(max_size=12), json_values)
+def test_commands_always_get_a_reply(name, args):
+    r = _LOOP.command(name, args)
+    assert isinstance(r.get("accepted"), bool)
+    if not r["accepted"]:
+        assert isinstance(r.get("reason"), str) and r["reason"]
+
+
+@given(st.binary(max_size=300), st.sampled_from(["application/json", "text/plain", "zenoh/bytes", ""]))
+def test_json_payloads_decode_or_raise_value_error(payload, encoding):
+    try:
+        d = zl.decode_json(payload, encoding)
+    except ValueError:
+        return
+    assert isinstance(d, dict)
+
+
+_DS = DeviceSet(RIG)   # never opened: the receive callbacks are exercised directly
+
+
+@given(st.sampled_from(sorted(_DS._slots) + [0x70B, 0x715, 0x08B, 0x095]), st.binary(max_size=10))
+def test_device_set_receive_path_counts_bad_frames(cob, data):
+    before = _DS.stats.bad_frames
+    if cob >= 0x700:
+        _DS._on_heartbeat(cob, bytearray(data), 0.0)
+    elif cob < 0x100:
+        _DS._on_emcy(cob, bytearray(data), 0.0)
+    else:
+        _DS._on_tpdo(cob, bytearray(data), 0.0)
+    assert _DS.stats.bad_frames in (before, before + 1)
