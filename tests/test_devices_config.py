@@ -118,7 +118,7 @@ def test_default_gateway_and_bus():
     assert rig.bus.bitrate == 1_000_000
     assert rig.bus.max_load_frac == 0.8
     assert rig.bus.interface == "socketcand" and rig.bus.channel == "vcan0"
-    assert rig.bus.options == {"host": "127.0.0.1", "port": 29536}
+    assert rig.bus.options == {"host": "127.0.0.1", "port": 29536, "tcp_tune": True}
 
 
 def test_default_signals_mapping_entries_and_formats():
