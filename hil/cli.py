@@ -195,11 +195,16 @@ def _cmd_router(a: argparse.Namespace) -> int:
         cfg = zl.make_config("router", port=a.zenoh_port) if not a.zenoh_config else _zenoh_config(a)
     except ValueError as exc:
         raise ConfigError(f"zenoh: {exc}") from None
-    session = zenoh.open(cfg)
+    zenoh.init_log_from_env_or("error")      # RUST_LOG=...access_control=trace shows refusals
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh: the router did not start: {exc}") from None
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"hil router: Zenoh router on tcp/127.0.0.1:{a.zenoh_port}", file=sys.stderr, flush=True)
+    endpoints = cfg.get_json("listen/endpoints")
+    print(f"hil router: Zenoh router listening on {endpoints}", file=sys.stderr, flush=True)
     try:
         stop.wait(a.duration)
     finally:
