@@ -104,7 +104,7 @@ def _zenoh_config(a: argparse.Namespace):
 
     try:
         if a.zenoh_config:
-            return zl.make_config(config_file=a.zenoh_config)
+            return zl.make_config(config_file=a.zenoh_config, allow_non_loopback=a.zenoh_allow_non_loopback)
         return zl.make_config(a.zenoh_mode, port=a.zenoh_port)
     except ValueError as exc:
         raise ConfigError(f"zenoh: {exc}") from None
@@ -116,6 +116,8 @@ def _add_zenoh_args(p: argparse.ArgumentParser, default_mode: str = "client") ->
     p.add_argument("--zenoh-mode", default=default_mode, choices=("client", "peer", "router"),
                    help=f"session mode on 127.0.0.1 (default {default_mode})")
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config for a lab network instead")
+    p.add_argument("--zenoh-allow-non-loopback", action="store_true",
+                   help="let --zenoh-config listen on a non-loopback address (refused otherwise)")
 
 
 def _cmd_demo(a: argparse.Namespace) -> int:
