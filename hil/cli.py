@@ -9,6 +9,7 @@
     hil demo               all of the above on loopback, each its own process, with a summary and plots
     hil monitor            a live terminal view of a running gateway over Zenoh
     hil record / report    telemetry to a file; the summary and plots from such a file
+    hil tune               tune the controller's gains on the rig model; a [controller] fragment for --config
 
 A configuration error prints one line naming the field and exits with code 2.
 """
@@ -118,6 +119,12 @@ def _add_zenoh_args(p: argparse.ArgumentParser, default_mode: str = "client") ->
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config for a lab network instead")
     p.add_argument("--zenoh-allow-non-loopback", action="store_true",
                    help="let --zenoh-config listen on a non-loopback address (refused otherwise)")
+
+
+def _cmd_tune(a: argparse.Namespace) -> int:
+    from hil.tune import main_tune
+
+    return main_tune(a)
 
 
 def _cmd_demo(a: argparse.Namespace) -> int:
@@ -462,6 +469,17 @@ def _parser() -> argparse.ArgumentParser:
     de.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     de.add_argument("--no-progress", action="store_true")
     de.set_defaults(func=_cmd_demo)
+
+    from hil.tune import add_tune_arguments
+
+    tu = sub.add_parser("tune", help="tune the controller's gains on the rig model over sea states and seeds",
+                        description="Optimises the gains on the model (parallel pattern search over several sea "
+                                    "states and seeds, with gain-margin runs), compares them with the starting "
+                                    "gains on held-out seeds and writes a [controller] TOML fragment for "
+                                    "hil sim/run --config. Exit: 0 better on the held-out seeds, 1 not better, "
+                                    "2 configuration error.")
+    add_tune_arguments(tu)
+    tu.set_defaults(func=_cmd_tune)
 
     mo = sub.add_parser("monitor", help="live terminal view of a running gateway over Zenoh")
     mo.add_argument("--interval", type=float, default=0.5, metavar="S", help="redraw period (default 0.5 s)")

@@ -5,23 +5,35 @@ What it does
     the actuator PI's proportional and integral gain per joint, the null-space
     gain and the feed-forward weighting), the objective
 
-        J = mean over scenarios s of  c_s,
-        c_s = min(error_rms / heave_rms, 1)                               the earth-frame
-                                                                           tool-point error
-            + w_sat  * max(0, spool_saturated_frac - max_saturation)       spool saturation bound
-            + w_lim  * sum_i max(0, m_i - min_limit_margin_i) / m_i        margin to the limits
+        J = mean over the tuning runs s of c_s  +  w_rob x mean over the gain-margin runs r of c_r
+        c  = min(error_rms / heave_rms, 1)                                the earth-frame
+                                                                          tool-point error
+           + w_sat * max(0, spool_saturated_frac - max_saturation)        spool saturation bound
+           + w_lim * sum_i max(0, m_i - min_limit_margin_i) / m_i         margin to the limits
 
-    where a scenario is (sea state, seed, duration) run in closed loop on the
-    model (:func:`hil.sim.run_sim`), m_i the required margin to joint i's limits
-    (default: ``loop.limit_margin``, the margin at which the live loop faults) and a
-    run that fails (non-finite result, or an exception from the model) costs
-    :data:`FAILED_COST`. The penalties are large against the error term (a good
-    run has c_s of a few 1e-3), so they act as constraints; an unstable candidate
-    (the lightly damped oil-column modes go unstable at high Kp, Kd or PI gains)
-    shows as a large error ratio, saturation or a limit hit, and is simply a bad
-    point, never an exception. The same seeds are used for every candidate (common
-    random numbers), so J is deterministic, but rough: quantised sensors, noise and
-    stability cliffs make it non-smooth.
+    A tuning run is (sea state, seed, duration) in closed loop on the model
+    (:func:`hil.sim.run_sim`); m_i is the required margin to joint i's limits
+    (default ``loop.limit_margin``, where the live loop faults); a run that fails
+    (non-finite figures, or an exception from the model) costs :data:`FAILED_COST`.
+    The penalties are large against the error term (a good run has c of a few
+    1e-3), so they act as constraints. An unstable candidate (the lightly damped
+    oil-column modes go unstable at high Kp, Kd or PI gains) shows as a large
+    error ratio, saturation or a limit hit: a bad point, never an exception.
+
+    Gain margin (``--gain-margin``, default 1.5; ``w_rob`` = ``--robust-weight``, 0.5):
+    the gain-margin runs repeat one seed per sea state with every feedback gain
+    (Kp, Kd, PI) of the candidate multiplied by the margin. Without them the
+    search walks up to the stability boundary of the operating points the short
+    tuning runs visit, and a longer run elsewhere in the workspace (where the
+    valve's flow gain, which goes with sqrt(dp), is higher) breaks into a 7 Hz
+    oscillation: measured, the first default search without this term tuned Kp
+    to 9.6, twice as good on the tuning runs, no better on held-out 60 s runs
+    (one sea state 2x worse), and unstable with its gains x1.5. The shipped gains
+    are stable at x1.5 and marginal at x2.
+
+    The same seeds are used for every candidate (common random numbers), so J is
+    deterministic, but rough: quantised sensors, noise and stability cliffs make
+    it non-smooth.
 
 Method: parallel coordinate pattern search in normalised gain space
     Each gain is mapped to [0, 1] between its bounds, in log space for the positive
@@ -30,8 +42,12 @@ Method: parallel coordinate pattern search in normalised gain space
     the 2n points x +- h_i e_i, plus the Hooke-Jeeves pattern point x + (x - x_prev)
     after a successful move and the sum of the last poll's other improving steps,
     all evaluated at once; it moves to the best point if it lowers J by more than
-    a relative tolerance, and halves h_i of every coordinate whose two polls did not
-    improve. Bounds are honoured by clipping.
+    a relative tolerance (0.2 %), and halves h_i of every coordinate whose two polls
+    did not improve. Bounds are honoured by clipping; evaluated points are cached.
+    It stops when every h_i is below 1/128 (from 1/8), after ``--iterations``, or
+    before an iteration would end past ``--max-time``. The default search (10
+    gains, 9 runs of 20 s per candidate) converged in 12 iterations, about 230
+    candidates, in about 4 minutes here.
     Why this and not scipy's Nelder-Mead / Powell / differential evolution:
     - it needs no gradient and no smoothness (J is piecewise flat at the
       quantisation level and has cliffs where the loop goes unstable); a poll that
@@ -54,10 +70,13 @@ Evaluation in parallel, two ways (``--backend``; ``bench/tune.py`` measures both
               law, rig integrator) written over numpy arrays with one element per
               (candidate, scenario), split over the same worker processes. Every
               element of a batch must share the manipulator, rate and duration; the
-              gains, sea state and seed may differ. It reproduces ``run_sim`` to the
-              last bits of floating point (tested: the summaries agree closely),
-              and its cost per cycle is nearly flat in the batch size, so it wins
-              when a batch is large (an iteration is (2n + 2) x scenarios runs).
+              gains, sea state and seed may differ. Same equations, same order, same
+              sensor noise stream as ``run_sim``; only the rounding of numpy's
+              transcendental functions and a few reassociated sums differ, so the
+              summaries agree to about 6 digits (tested to 1e-4, unstable runs
+              too). Its cost per cycle is nearly flat in the batch size, so it
+              wins when a batch is large (an iteration is about (2n + 2) x runs
+              per candidate).
     The held-out evaluation at the end always uses ``run_sim`` itself.
 
 After the search
@@ -71,11 +90,9 @@ After the search
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -93,13 +110,18 @@ __all__ = [
     "Gain",
     "Scenario",
     "TuneResult",
+    "FEEDBACK_KEYS",
     "add_tune_arguments",
     "batch_run",
+    "controller_overrides",
     "evaluate_gains",
     "gain_space",
+    "gains_from_raw",
     "main_tune",
+    "make_objective",
     "pattern_search",
     "scenario_cost",
+    "scenario_raw",
     "scenarios_for",
     "write_fragment",
 ]
@@ -231,10 +253,16 @@ class Scenario:
     sea: tuple[tuple[str, Any], ...]
     seed: int
     duration_s: float
+    gain_scale: float = 1.0
+    """Every feedback gain (FEEDBACK_KEYS) of the candidate times this: the gain-margin runs."""
 
     @property
     def label(self) -> str:
-        return sea_label(dict(self.sea))
+        return sea_label(dict(self.sea)) + (f" gains x{self.gain_scale:g}" if self.gain_scale != 1.0 else "")
+
+
+FEEDBACK_KEYS = ("kp_task_1_s", "kd_task", "pi_kp_1_m_s", "pi_ki_1_m")
+"""The feedback gains a gain-margin run scales (not the feed-forward or the null-space gain)."""
 
 
 DEFAULT_SEAS: tuple[dict[str, Any], ...] = (
@@ -280,13 +308,23 @@ def parse_ints(text: str, what: str) -> list[int]:
     return vals
 
 
-def scenarios_for(seas: Sequence[dict[str, Any]], seeds: Sequence[int], duration_s: float) -> list[Scenario]:
+def scenarios_for(seas: Sequence[dict[str, Any]], seeds: Sequence[int], duration_s: float,
+                  gain_scale: float = 1.0) -> list[Scenario]:
     """Every (sea state, seed) pair, sea-state-major."""
-    return [Scenario(tuple(sorted(sea.items())), int(seed), float(duration_s)) for sea in seas for seed in seeds]
+    return [Scenario(tuple(sorted(sea.items())), int(seed), float(duration_s), float(gain_scale))
+            for sea in seas for seed in seeds]
 
 
 def scenario_raw(raw: dict[str, Any], sc: Scenario) -> dict[str, Any]:
-    return merge_overrides(raw, {"sea": dict(sc.sea), "sim": {"seed": sc.seed, "duration_s": sc.duration_s}})
+    """The raw configuration of one run: sea state, seed, duration, and the gain-margin scaling."""
+    over: dict[str, Any] = {"sea": dict(sc.sea), "sim": {"seed": sc.seed, "duration_s": sc.duration_s}}
+    if sc.gain_scale != 1.0:
+        c = raw["controller"]
+        g = sc.gain_scale
+        over["controller"] = {
+            "kp_task_1_s": g * c["kp_task_1_s"], "kd_task": min(1.0, g * c["kd_task"]),
+            "pi_kp_1_m_s": [g * v for v in c["pi_kp_1_m_s"]], "pi_ki_1_m": [g * v for v in c["pi_ki_1_m"]]}
+    return merge_overrides(raw, over)
 
 
 def scenario_cost(summary: dict | None, margin_m: Sequence[float], max_saturation: float,
@@ -312,22 +350,23 @@ def scenario_cost(summary: dict | None, margin_m: Sequence[float], max_saturatio
 # --------------------------------------------------------------------------- the vectorised closed loop
 
 
-def batch_run(cfgs: Sequence[Config]) -> list[dict]:
+def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None = None) -> list[dict]:
     """:func:`hil.sim.run_sim` for many configurations at once, vectorised with numpy.
 
     Every configuration must share the manipulator, the controller rate, the rig
     step, the duration and q0; gains, sea state and seed may differ. Returns one
     summary per configuration with the keys of :func:`hil.sim.summarize` (no
-    time series). Same models, same order of operations, same sensor noise stream
+    time series); ``progress`` gets the fraction done once per simulated second. Same
+    models, same order of operations, same sensor noise stream
     as ``run_sim``; only the floating point of numpy's transcendental functions and
     a few reassociated sums differ. A diverging element gives non-finite figures,
     never an exception.
     """
     import numpy as np
 
+    from hil.kinematics import forward_kinematics
     from hil.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse
     from hil.reference import tool_point_earth
-    from hil.kinematics import forward_kinematics
     from simulated_bus.platform import PlatformMotion
     from simulated_bus.rig import GRAVITY_M_S2, RigModel
     from simulated_bus.sensors import INT16_FULL_SCALE
@@ -486,13 +525,15 @@ def batch_run(cfgs: Sequence[Config]) -> list[dict]:
     sat_valve = np.zeros((3, n))
     sum_ph2 = np.zeros(n)
 
+    mini, maxi = np.minimum, np.maximum  # ufuncs: np.clip costs ~10x more on small arrays
+
     def measure(k_meas: int):
         nz = noise[noise_idx, k_meas, :].T  # (8, n)
         qm = np.empty((3, n))
         qm[0:2] = np.rint(q[0:2] / rpc) * rpc
-        qm[2] = np.clip(np.rint((q[2] + m.pot_noise_m * nz[0]) / m_lsb), lo_raw, hi_raw) * m_lsb
-        pam = np.clip(np.rint((pa + m.pressure_noise_pa * nz[1:7:2]) / pa_lsb), lo_raw, hi_raw) * pa_lsb
-        pbm = np.clip(np.rint((pb + m.pressure_noise_pa * nz[2:7:2]) / pa_lsb), lo_raw, hi_raw) * pa_lsb
+        qm[2] = mini(maxi(np.rint((q[2] + m.pot_noise_m * nz[0]) / m_lsb), lo_raw), hi_raw) * m_lsb
+        pam = mini(maxi(np.rint((pa + m.pressure_noise_pa * nz[1:7:2]) / pa_lsb), lo_raw), hi_raw) * pa_lsb
+        pbm = mini(maxi(np.rint((pb + m.pressure_noise_pa * nz[2:7:2]) / pa_lsb), lo_raw), hi_raw) * pa_lsb
         return qm, pam, pbm
 
     with np.errstate(all="ignore"):
@@ -550,14 +591,14 @@ def batch_run(cfgs: Sequence[Config]) -> list[dict]:
                 den = np.where(pos, aa * (ps_ - pam) + ab * (pbm - pt_), aa * (pam - pt_) + ab * (ps_ - pbm))
                 den = np.where(np.isfinite(den), den, ff_fallback)
                 den = np.where(den >= ff_floor, den, ff_floor)
-                uff = np.clip(vr / kv * np.sqrt(ff_num / den), -1.0, 1.0)
+                uff = mini(maxi(vr / kv * np.sqrt(ff_num / den), -1.0), 1.0)
                 uff = wff * np.where(np.isnan(uff), 0.0, uff)
                 # Fig. 5 PI with conditional integration
                 err = vr - levm * qd_est
                 u_raw = uff + pkp * err + pki * integ
                 frozen = ((u_raw >= 1.0) & (err > 0.0)) | ((u_raw <= -1.0) & (err < 0.0))
                 integ = np.where(frozen, integ, integ + err * dt_c)
-                u = np.clip(uff + pkp * err + pki * integ, -1.0, 1.0)
+                u = mini(maxi(uff + pkp * err + pki * integ, -1.0), 1.0)
                 u = np.where(np.isnan(u), 0.0, u)
                 # statistics on the true state at the start of the cycle
                 cph, sph = np.cos(ph), np.sin(ph)
@@ -636,7 +677,7 @@ def batch_run(cfgs: Sequence[Config]) -> list[dict]:
                         - np.where(hi_hit, kst * levr * pen_hi + cst * vel, 0.0)
                     slope = slope + np.where(lo_hit | hi_hit, cst, 0.0)
                     dsl = levr * levr * slope
-                    opening = np.clip(xs, -1.0, 1.0)
+                    opening = mini(maxi(xs, -1.0), 1.0)
                     tau = levr * fc
                     tau[0] += f1
                     tau[1] += f2
@@ -647,7 +688,10 @@ def batch_run(cfgs: Sequence[Config]) -> list[dict]:
                     a22 = m22 + dt * dsl[1]
                     a33 = m33 + dt * dsl[2]
                     y1 = (b0 - m12 * b1_ / a22 - m13 * b2_ / a33) / (a11 - m12 * m12 / a22 - m13 * m13 / a33)
-                    qd = qd + np.stack((y1, (b1_ - m12 * y1) / a22, (b2_ - m13 * y1) / a33))
+                    qd = qd.copy()
+                    qd[0] += y1
+                    qd[1] += (b1_ - m12 * y1) / a22
+                    qd[2] += (b2_ - m13 * y1) / a33
                     # 3. positions
                     q = q + dt * qd
                     # 4. pressures, linearly implicit
@@ -655,7 +699,7 @@ def batch_run(cfgs: Sequence[Config]) -> list[dict]:
                     xn[0:2] = np.sqrt(rr_dd - two_rd * np.cos(psi)) - lmin
                     xn[2] = q[2] - qmin[2]
                     velc = (xn - xc) * (1.0 / dt)
-                    xi = np.clip(0.5 * (xn + xc), 0.0, stroke)
+                    xi = mini(maxi(0.5 * (xn + xc), 0.0), stroke)
                     # valve flows per metering edge (simulated_bus.hydraulics)
                     posv = opening >= 0.0
                     kk_ = kv * np.abs(opening)
@@ -678,12 +722,14 @@ def batch_run(cfgs: Sequence[Config]) -> list[dict]:
                     pa = np.maximum(pcav, pa + cva * qa / (1.0 - cva * sa))
                     pb = np.maximum(pcav, pb + cvb * qb / (1.0 - cvb * sb))
             k = kn
+            if progress is not None:
+                progress(k / n_cycles)
 
     wall = time.perf_counter() - wall0
     out = []
     for j in range(n):
         u = scen_idx[j]
-        hr = heave_rms[u]
+        hr = float(heave_rms[u])
         err_rms = math.sqrt((sum_ex2[j] + sum_ey2[j]) / n_cycles)
         s = {
             "duration_s": float(n_cycles * dt_c),
@@ -709,3 +755,633 @@ def batch_run(cfgs: Sequence[Config]) -> list[dict]:
             s["error_ratio"] = math.nan
         out.append(s)
     return out
+
+
+# --------------------------------------------------------------------------- parallel evaluation
+
+_SHARED_DONE = None  # per worker process: multiprocessing.Value counting simulated seconds done
+
+
+def _worker_init(done) -> None:
+    global _SHARED_DONE
+    _SHARED_DONE = done
+
+
+def _count(seconds: float) -> None:
+    if _SHARED_DONE is not None:
+        with _SHARED_DONE.get_lock():
+            _SHARED_DONE.value += seconds
+
+
+def _trim(s: dict) -> dict:
+    keep = ("duration_s", "error_rms_mm", "error_peak_mm", "heave_rms_mm", "error_ratio", "min_limit_margin",
+            "final_limit_margin", "spool_saturated_frac", "spool_saturated_frac_per_valve", "realtime_factor",
+            "wall_s", "seed")
+    return {k: s[k] for k in keep if k in s}
+
+
+def _run_one(cfg: Config) -> dict | None:
+    """One run_sim, its summary, or None if the model raised (an unstable candidate is bad, not fatal)."""
+    from hil.sim import run_sim
+
+    d = cfg.sim.duration_s
+    last = [0.0]
+
+    def prog(frac: float) -> None:
+        _count((frac - last[0]) * d)
+        last[0] = frac
+
+    try:
+        return _trim(run_sim(cfg, progress=prog).summary)
+    except (ArithmeticError, ValueError, OverflowError):
+        return None
+
+
+def _run_batch(cfgs: list[Config]) -> list[dict | None]:
+    """batch_run, falling back to one run_sim each if the batch itself raises."""
+    total = sum(c.sim.duration_s for c in cfgs)
+    last = [0.0]
+
+    def prog(frac: float) -> None:
+        _count((frac - last[0]) * total)
+        last[0] = frac
+
+    try:
+        return [_trim(s) for s in batch_run(cfgs, prog)]
+    except (ArithmeticError, ValueError, OverflowError):
+        _count(-last[0] * total)
+        return [_run_one(c) for c in cfgs]
+
+
+class Evaluator:
+    """Runs many closed-loop configurations, in parallel.
+
+    ``backend="process"``: one :func:`hil.sim.run_sim` per configuration in a process
+    pool; ``"vector"``: :func:`batch_run` over the configurations, split into
+    ``workers`` batches run in the pool. ``workers=1`` runs in this process.
+    Worker processes are spawned once (single-threaded BLAS) and reused. Use as a
+    context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, backend: str = "vector", workers: int = 2) -> None:
+        if backend not in ("process", "vector"):
+            raise ConfigError(f"tune.backend: {backend!r} must be 'process' or 'vector'")
+        if workers < 1:
+            raise ConfigError(f"tune.workers: {workers} must be >= 1")
+        self.backend = backend
+        self.workers = workers
+        self._pool = None
+        self._done = None
+        self.runs = 0
+        self.sim_s = 0.0
+
+    def __enter__(self) -> Evaluator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def start(self) -> None:
+        """Start the worker processes now (otherwise at the first parallel run)."""
+        if self.workers > 1:
+            self._ensure_pool()
+
+    def _ensure_pool(self):
+        if self._pool is None:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            ctx = mp.get_context("spawn")
+            self._done = ctx.Value("d", 0.0)
+            # one thread per worker: numpy's BLAS would otherwise start its own per core
+            saved = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+            for k in saved:
+                os.environ[k] = "1"
+            try:
+                self._pool = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_worker_init,
+                                                 initargs=(self._done,))
+                # start the workers now, while the environment says one thread
+                list(self._pool.map(_noop, range(self.workers)))
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+        return self._pool
+
+    def _done_s(self) -> float:
+        global _SHARED_DONE
+        if self._done is not None:
+            return self._done.value
+        return _SHARED_DONE.value if _SHARED_DONE is not None else 0.0
+
+    def run(self, cfgs: Sequence[Config], progress: Callable[[float], None] | None = None,
+            backend: str | None = None) -> list[dict | None]:
+        """One summary per configuration (None: the run failed), in order; ``backend`` overrides this once."""
+        backend = backend or self.backend
+        cfgs = list(cfgs)
+        if not cfgs:
+            return []
+        total = sum(c.sim.duration_s for c in cfgs)
+        self.runs += len(cfgs)
+        self.sim_s += total
+        if backend == "vector":
+            groups: dict[Any, list[int]] = {}
+            for i, c in enumerate(cfgs):
+                key = (c.manipulator, c.controller.rate_hz, c.sim.rig_step_s, c.sim.duration_s, c.sim.q0)
+                groups.setdefault(key, []).append(i)
+            jobs = []
+            for idx in groups.values():
+                parts = min(self.workers, len(idx))
+                for p in range(parts):
+                    part = idx[p::parts]
+                    jobs.append((part, [cfgs[i] for i in part]))
+            fn, items = _run_batch, [j[1] for j in jobs]
+        else:
+            jobs = [([i], c) for i, c in enumerate(cfgs)]
+            fn, items = _run_one, [j[1] for j in jobs]
+        results: list[Any] = [None] * len(jobs)
+        if self.workers == 1:
+            global _SHARED_DONE
+            if _SHARED_DONE is None:
+                _SHARED_DONE = _Counter()
+            start = _SHARED_DONE.value
+            for k, item in enumerate(items):
+                results[k] = fn(item)
+                if progress is not None:
+                    progress(min(1.0, (_SHARED_DONE.value - start) / total))
+        else:
+            from concurrent.futures import FIRST_COMPLETED, wait
+
+            pool = self._ensure_pool()
+            start = self._done_s()
+            futs = {pool.submit(fn, item): k for k, item in enumerate(items)}
+            pending = set(futs)
+            while pending:
+                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                for f in done:
+                    results[futs[f]] = f.result()
+                if progress is not None:
+                    progress(min(1.0, (self._done_s() - start) / total))
+        out: list[dict | None] = [None] * len(cfgs)
+        for (idx, _), res in zip(jobs, results):
+            if backend == "vector":
+                for i, s in zip(idx, res):
+                    out[i] = s
+            else:
+                out[idx[0]] = res
+        return out
+
+
+def _noop(_: int) -> int:
+    return 0
+
+
+class _Counter:
+    """In-process stand-in for a multiprocessing.Value (workers=1)."""
+
+    def __init__(self) -> None:
+        self.value = 0.0
+
+    def get_lock(self):
+        import contextlib
+
+        return contextlib.nullcontext()
+
+
+def evaluate_gains(raw: dict[str, Any], space: Sequence[Gain], candidates: Sequence[Sequence[float]],
+                   scenarios: Sequence[Scenario], evaluator: Evaluator,
+                   progress: Callable[[float], None] | None = None,
+                   backend: str | None = None) -> list[list[dict | None]]:
+    """Summaries for every (candidate, scenario): ``out[c][s]``.
+
+    A candidate whose gains fail the configuration's own validation gets None everywhere.
+    """
+    cfgs: list[Config] = []
+    where: list[tuple[int, int]] = []
+    out: list[list[dict | None]] = [[None] * len(scenarios) for _ in candidates]
+    for ci, values in enumerate(candidates):
+        try:
+            base = merge_overrides(raw, controller_overrides(raw, space, values))
+        except ConfigError:
+            continue
+        for si, sc in enumerate(scenarios):
+            try:
+                cfgs.append(build_config(scenario_raw(base, sc)))
+            except ConfigError:
+                continue
+            where.append((ci, si))
+    for (ci, si), s in zip(where, evaluator.run(cfgs, progress, backend)):
+        out[ci][si] = s
+    return out
+
+
+# --------------------------------------------------------------------------- the search
+
+
+@dataclass
+class TuneResult:
+    """What :func:`pattern_search` found."""
+
+    space: list[Gain]
+    start: list[float]
+    values: list[float]
+    start_cost: float
+    cost: float
+    iterations: int
+    candidates: int
+    history: list[tuple[int, float, int]]  # (iteration, best cost, candidates so far)
+    stopped: str
+    wall_s: float
+
+    def gains(self) -> dict[str, float]:
+        return {g.name: v for g, v in zip(self.space, self.values)}
+
+
+def pattern_search(objective: Callable[[list[list[float]], Callable[[float], None] | None], list[float]],
+                   space: Sequence[Gain], start: Sequence[float], *, iterations: int = 20,
+                   step0: float = 0.125, step_min: float = 1.0 / 128.0, rel_tol: float = 2e-3,
+                   max_time_s: float | None = None, progress: Callable[[float], None] | None = None,
+                   on_iteration: Callable[[int, float], None] | None = None) -> TuneResult:
+    """Parallel coordinate pattern search (module docstring) of ``objective`` over ``space``.
+
+    ``objective(candidates, progress)`` maps a list of gain vectors (physical units)
+    to their costs; it is called once per iteration with the whole poll.
+    """
+    space = list(space)
+    n = len(space)
+    t0 = time.perf_counter()
+    u = [g.to_unit(v) for g, v in zip(space, start)]
+    start_values = [g.from_unit(x) for g, x in zip(space, u)]
+    h = [step0] * n
+    cache: dict[tuple[float, ...], float] = {}
+    key = lambda y: tuple(round(v, 12) for v in y)  # noqa: E731
+    fx = math.inf
+    prev_move: list[float] | None = None
+    combo: list[float] | None = None
+    history: list[tuple[int, float, int]] = []
+    stopped = f"{iterations} iterations"
+    it_wall: list[float] = []
+    start_cost = math.inf
+    it = 0
+    for it in range(iterations):
+        ti = time.perf_counter()
+        polls: list[tuple[list[float], Any]] = []
+        if it == 0:
+            polls.append((list(u), ("start",)))
+        for i in range(n):
+            for sgn in (1.0, -1.0):
+                y = list(u)
+                y[i] = min(1.0, max(0.0, u[i] + sgn * h[i]))
+                if y[i] != u[i]:
+                    polls.append((y, ("poll", i, sgn)))
+        for extra, tag in ((prev_move, "pattern"), (combo, "combo")):
+            if extra is not None:
+                y = [min(1.0, max(0.0, a + b)) for a, b in zip(u, extra)]
+                if y != u:
+                    polls.append((y, (tag,)))
+        uniq: dict[tuple[float, ...], list[float]] = {}
+        for y, _ in polls:
+            kk = key(y)
+            if kk not in cache:
+                uniq.setdefault(kk, y)
+        todo = list(uniq.items())
+        if todo:
+            def sub(frac: float, _it=it) -> None:
+                if progress is not None:
+                    progress((_it + frac) / iterations)
+            costs = objective([[g.from_unit(x) for g, x in zip(space, y)] for _, y in todo], sub)
+            for (kk, _), c in zip(todo, costs):
+                cache[kk] = c if math.isfinite(c) else FAILED_COST
+        if it == 0:
+            fx = start_cost = cache[key(u)]
+        results = [(cache[key(y)], y, tag) for y, tag in polls if tag[0] != "start"]
+        thresh = fx - rel_tol * abs(fx)
+        improved = [False] * n
+        best_step: dict[int, tuple[float, float]] = {}
+        for c, y, tag in results:
+            if tag[0] == "poll" and c < thresh:
+                i = tag[1]
+                improved[i] = True
+                if i not in best_step or c < best_step[i][0]:
+                    best_step[i] = (c, y[i] - u[i])
+        best = min(results, key=lambda r: r[0]) if results else None
+        if best is not None and best[0] < thresh:
+            move = [a - b for a, b in zip(best[1], u)]
+            rest = {i: d for i, (_, d) in best_step.items() if move[i] == 0.0}
+            combo = [rest.get(i, 0.0) for i in range(n)] if rest else None
+            prev_move = move
+            u = best[1]
+            fx = best[0]
+        else:
+            prev_move = combo = None
+        for i in range(n):
+            if not improved[i]:
+                h[i] *= 0.5
+        history.append((it + 1, fx, len(cache)))
+        it_wall.append(time.perf_counter() - ti)
+        if on_iteration is not None:
+            on_iteration(it + 1, fx)
+        if progress is not None:
+            progress((it + 1) / iterations)
+        if max(h) < step_min:
+            stopped = f"every step below {step_min:g} after {it + 1} iterations"
+            break
+        elapsed = time.perf_counter() - t0
+        if max_time_s is not None and it + 1 < iterations and elapsed + max(it_wall[-3:]) > max_time_s:
+            stopped = f"time budget {max_time_s:g} s after {it + 1} iterations"
+            break
+    return TuneResult(space, start_values, [g.from_unit(x) for g, x in zip(space, u)], start_cost, fx,
+                      len(history), len(cache), history, stopped, time.perf_counter() - t0)
+
+
+def make_objective(raw: dict[str, Any], space: Sequence[Gain], scenarios: Sequence[Scenario],
+                   evaluator: Evaluator, margin_m: Sequence[float], max_saturation: float,
+                   robust: Sequence[Scenario] = (), robust_weight: float = 0.5):
+    """objective(candidates, progress) -> J per candidate (module docstring).
+
+    J = mean of the scenario costs over ``scenarios`` + ``robust_weight`` x the mean over
+    ``robust`` (the gain-margin runs), all run in one batch.
+    """
+    nom, rob = list(scenarios), list(robust)
+
+    def objective(cands: list[list[float]], progress=None) -> list[float]:
+        summ = evaluate_gains(raw, space, cands, nom + rob, evaluator, progress)
+        out = []
+        for row in summ:
+            c = [scenario_cost(s, margin_m, max_saturation) for s in row]
+            j = sum(c[:len(nom)]) / len(nom)
+            if rob:
+                j += robust_weight * sum(c[len(nom):]) / len(rob)
+            out.append(j)
+        return out
+
+    return objective
+
+
+# --------------------------------------------------------------------------- output
+
+
+def write_fragment(path: str | Path, raw: dict[str, Any], space: Sequence[Gain], values: Sequence[float],
+                   comment: Sequence[str] = ()) -> Path:
+    """Write the tuned gains as a TOML fragment with a ``[controller]`` table (per-joint keys whole)."""
+    ov = controller_overrides(raw, space, values)["controller"]
+    lines = [f"# {c}" if c else "#" for c in comment]
+    lines.append("[controller]")
+    for k, v in ov.items():
+        if isinstance(v, list):
+            lines.append(f"{k} = [{', '.join(repr(float(x)) for x in v)}]")
+        else:
+            lines.append(f"{k} = {float(v)!r}")
+    p = Path(path)
+    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return p
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}"
+
+
+def _held_out_table(seas, seeds, before, after) -> tuple[list[str], dict]:
+    """Per sea state: mean error RMS (mm) and ratio over the held-out seeds, before and after."""
+    rows = []
+    data = {"sea_states": []}
+    k = 0
+    all_b, all_a = [], []
+    for sea in seas:
+        b = before[k:k + len(seeds)]
+        a = after[k:k + len(seeds)]
+        k += len(seeds)
+        ok = all(s is not None for s in b + a)
+        entry: dict[str, Any] = {"sea": sea, "label": sea_label(sea), "seeds": list(seeds)}
+        if ok:
+            mb = sum(s["error_rms_mm"] for s in b) / len(b)
+            ma = sum(s["error_rms_mm"] for s in a) / len(a)
+            rb = sum(s["error_ratio"] for s in b) / len(b)
+            ra = sum(s["error_ratio"] for s in a) / len(a)
+            all_b += [s["error_ratio"] for s in b]
+            all_a += [s["error_ratio"] for s in a]
+            sat = max(s["spool_saturated_frac"] for s in a)
+            marg = [min(s["min_limit_margin"][i] for s in a) for i in range(3)]
+            pkb = max(s["error_peak_mm"] for s in b)
+            pka = max(s["error_peak_mm"] for s in a)
+            entry.update(before_error_rms_mm=mb, after_error_rms_mm=ma, before_error_ratio=rb,
+                         before_error_peak_mm=pkb, after_error_peak_mm=pka,
+                         after_error_ratio=ra, factor=mb / ma if ma > 0 else math.inf,
+                         after_spool_saturated_frac=sat, after_min_limit_margin=marg,
+                         per_seed_factor=[x["error_rms_mm"] / y["error_rms_mm"] for x, y in zip(b, a)])
+            rows.append(f"  {sea_label(sea):22s} {mb:9.4f} ({100 * rb:6.3f} %)  {ma:9.4f} ({100 * ra:6.3f} %)"
+                        f"  {mb / ma:5.2f}x  {pkb:8.3f} -> {pka:6.3f}    {100 * sat:5.2f} %   "
+                        + "/".join(f"{v:.3f}" for v in marg))
+        else:
+            entry["failed"] = True
+            rows.append(f"  {sea_label(sea):22s} a held-out run failed")
+        data["sea_states"].append(entry)
+    if all_b and all_a and len(all_b) == len(seas) * len(seeds):
+        fb, fa = sum(all_b) / len(all_b), sum(all_a) / len(all_a)
+        data["before_error_ratio"] = fb
+        data["after_error_ratio"] = fa
+        data["factor"] = fb / fa if fa > 0 else math.inf
+        per = [x / y for x, y in zip(all_b, all_a)]
+        data["per_run_factor_min"] = min(per)
+        data["per_run_factor_max"] = max(per)
+    return rows, data
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def add_tune_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``hil tune`` (no heavy imports: the CLI builds every parser)."""
+    p.add_argument("--config", metavar="FILE", help="the model and starting gains (TOML over the defaults, e.g. "
+                                                   "a calibrated model)")
+    p.add_argument("--out", metavar="FILE", default="tuned_gains.toml",
+                   help="where to write the tuned [controller] fragment (default tuned_gains.toml)")
+    p.add_argument("--gains", default=",".join(DEFAULT_GAINS), metavar="LIST",
+                   help="comma-separated [controller] keys to tune; pi_kp_1_m_s / pi_ki_1_m tune all three "
+                        "joints, pi_ki_1_m[1] one (default: %(default)s; also velocity_filter_hz)")
+    p.add_argument("--bounds", action="append", default=[], metavar="KEY=LO:HI",
+                   help="search bounds of a key (repeatable), e.g. kp_task_1_s=1:20")
+    p.add_argument("--seas", default=",".join(f"{s['significant_height_m']:g}:{s['mean_period_s']:g}:"
+                                              f"{s['spectrum']}" for s in DEFAULT_SEAS),
+                   metavar="H:T[:SPEC],...", help="sea states (m, s, pm|jonswap; default %(default)s)")
+    p.add_argument("--seeds", default="0,1", metavar="LIST", help="seeds tuned on (default 0,1)")
+    p.add_argument("--holdout-seeds", default="100,101,102", metavar="LIST",
+                   help="seeds for the before/after comparison, never tuned on (default 100,101,102)")
+    p.add_argument("--duration", type=float, default=20.0, metavar="S",
+                   help="simulated time of each tuning run (default 20 s)")
+    p.add_argument("--eval-duration", type=float, default=60.0, metavar="S",
+                   help="simulated time of each held-out run (default 60 s)")
+    p.add_argument("--iterations", type=int, default=16, metavar="N", help="pattern-search iterations (default 16)")
+    p.add_argument("--step", type=float, default=0.125, metavar="U",
+                   help="initial step, a fraction of each gain's (log) range (default 0.125)")
+    p.add_argument("--max-time", type=float, default=420.0, metavar="S",
+                   help="stop the search before an iteration would end past this (default 420 s)")
+    p.add_argument("--gain-margin", type=float, default=1.5, metavar="X",
+                   help="gain-margin runs: every feedback gain x X, one seed per sea state; 1 turns them off "
+                        "(default 1.5)")
+    p.add_argument("--robust-weight", type=float, default=0.5, metavar="W",
+                   help="weight of the gain-margin runs in the objective (default 0.5)")
+    p.add_argument("--max-saturation", type=float, default=0.01, metavar="FRAC",
+                   help="share of cycles with a saturated spool allowed before the penalty (default 0.01)")
+    p.add_argument("--min-margin", type=float, nargs=3, metavar=("RAD", "RAD", "M"),
+                   help="required margin to the joint limits (default: loop.limit_margin)")
+    p.add_argument("--backend", default="vector", choices=("vector", "process"),
+                   help="vector: numpy over (candidate, scenario) in each worker; process: one run_sim per "
+                        "worker task (default vector: faster here, see bench/tune.py)")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="worker processes (default 2)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _load_raw(path: str | None) -> dict[str, Any]:
+    import tomllib
+
+    raw = raw_defaults()
+    if path is None:
+        return raw
+    p = Path(path)
+    try:
+        user = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    raw = merge_overrides(raw, user)
+    build_config(raw)  # validate now, naming the field
+    return raw
+
+
+def _parse_bounds(items: Sequence[str]) -> dict[str, tuple[float, float]]:
+    out = {}
+    for it in items:
+        key, _, rng = it.partition("=")
+        lo, _, hi = rng.partition(":")
+        try:
+            out[key.strip()] = (float(lo), float(hi))
+        except ValueError:
+            raise ConfigError(f"tune.bounds: {it!r} must be KEY=LO:HI") from None
+        if key.strip() not in GAIN_BOUNDS:
+            raise ConfigError(f"tune.bounds: {key!r} is not tunable (known: {', '.join(GAIN_BOUNDS)})")
+    return out
+
+
+def main_tune(a: argparse.Namespace) -> int:
+    """``hil tune``: search, held-out comparison, fragment. Exit 0 if the tuned gains are better on the
+    held-out seeds, 1 if not (the fragment is still written, and says so)."""
+    from hil.progress import ProgressBar
+
+    wall0 = time.perf_counter()
+    raw = _load_raw(a.config)
+    space = gain_space(a.gains.split(","), _parse_bounds(a.bounds))
+    seas = parse_seas(a.seas)
+    seeds = parse_ints(a.seeds, "seeds")
+    holdout = parse_ints(a.holdout_seeds, "holdout_seeds")
+    if set(seeds) & set(holdout):
+        raise ConfigError(f"tune.holdout_seeds: {sorted(set(seeds) & set(holdout))} also tuned on")
+    for name, v in (("duration", a.duration), ("eval_duration", a.eval_duration)):
+        if not v > 0.0:
+            raise ConfigError(f"tune.{name}: {v} must be > 0")
+    if a.iterations < 1:
+        raise ConfigError(f"tune.iterations: {a.iterations} must be >= 1")
+    if not 0.0 < a.step <= 0.5:
+        raise ConfigError(f"tune.step: {a.step} must be in (0, 0.5]")
+    base_cfg = build_config(raw)
+    margin = tuple(a.min_margin) if a.min_margin is not None else base_cfg.loop.limit_margin
+    if not a.gain_margin >= 1.0:
+        raise ConfigError(f"tune.gain_margin: {a.gain_margin} must be >= 1")
+    if not a.robust_weight >= 0.0:
+        raise ConfigError(f"tune.robust_weight: {a.robust_weight} must be >= 0")
+    scen = scenarios_for(seas, seeds, a.duration)
+    robust = (scenarios_for(seas, seeds[:1], a.duration, a.gain_margin)
+              if a.gain_margin > 1.0 and a.robust_weight > 0.0 else [])
+    start = gains_from_raw(raw, space)
+    say = (lambda *x: None) if a.json else (lambda *x: print(*x, flush=True))
+    say(f"hil tune: {len(space)} gains, {len(seas)} sea states x seeds {','.join(map(str, seeds))} x "
+        f"{a.duration:g} s + {len(robust)} runs with the feedback gains x{a.gain_margin:g} "
+        f"({len(scen) + len(robust)} runs per candidate), backend {a.backend} x {a.workers} workers")
+    with Evaluator(a.backend, a.workers) as ev:
+        bar = ProgressBar("hil tune: search", enabled=not a.no_progress)
+
+        def on_it(i: int, fx: float) -> None:
+            bar.label = f"hil tune: search it {i}/{a.iterations} J {fx:.4g}"
+
+        try:
+            res = pattern_search(make_objective(raw, space, scen, ev, margin, a.max_saturation, robust,
+                                                a.robust_weight), space, start,
+                                 iterations=a.iterations, step0=a.step, max_time_s=a.max_time, progress=bar,
+                                 on_iteration=on_it)
+        finally:
+            bar.close()
+        tuned = [round_sig(v) for v in res.values]
+        # held-out: the reference model (run_sim), start and tuned gains, seeds never tuned on
+        hold = scenarios_for(seas, holdout, a.eval_duration)
+        t_hold = time.perf_counter()
+        bar = ProgressBar("hil tune: held-out", enabled=not a.no_progress)
+        try:
+            both = evaluate_gains(raw, space, [res.start, tuned], hold, ev, bar, backend="process")
+        finally:
+            bar.close()
+        hold_wall = time.perf_counter() - t_hold
+    rows, table = _held_out_table(seas, holdout, both[0], both[1])
+    factor = table.get("factor", math.nan)
+    better = math.isfinite(factor) and factor > 1.0
+    wall = time.perf_counter() - wall0
+    src = f"the model of {a.config}" if a.config else "the shipped model"
+    comment = [
+        f"Controller gains tuned by `hil tune` on {src} ({time.strftime('%Y-%m-%d %H:%M')}).",
+        "Read by hil sim --config FILE and hil run --config FILE (any subset of control.toml)."
+        + (f" Tuned on {a.config}: use with its parameters." if a.config else ""),
+        f"Objective: mean over {len(scen)} runs ({'; '.join(sea_label(s) for s in seas)}; seeds "
+        f"{','.join(map(str, seeds))}; {a.duration:g} s) of error_rms / heave_rms,",
+        f"  spool saturation <= {100 * a.max_saturation:g} %, limit margin >= {list(margin)}, "
+        f"+ {a.robust_weight:g} x the same at feedback gains x{a.gain_margin:g}. J {res.start_cost:.5g} -> {res.cost:.5g}.",
+        f"Held-out seeds {','.join(map(str, holdout))} x {a.eval_duration:g} s: error / heave "
+        f"{100 * table.get('before_error_ratio', math.nan):.4g} % -> {100 * table.get('after_error_ratio', math.nan):.4g} %"
+        f" (factor {factor:.3g})" + ("" if better else ": NOT AN IMPROVEMENT"),
+    ]
+    for e in table["sea_states"]:
+        if "factor" in e:
+            comment.append(f"  {e['label']}: {e['before_error_rms_mm']:.4g} mm -> {e['after_error_rms_mm']:.4g} mm "
+                           f"({e['factor']:.3g}x)")
+    out = write_fragment(a.out, raw, space, tuned, comment)
+    result = {
+        "gains": {g.name: v for g, v in zip(space, tuned)},
+        "start_gains": {g.name: v for g, v in zip(space, res.start)},
+        "objective_start": res.start_cost, "objective_tuned": res.cost,
+        "iterations": res.iterations, "candidates": res.candidates, "stopped": res.stopped,
+        "history": res.history, "held_out": table, "factor": factor, "improved": better,
+        "search_wall_s": res.wall_s, "held_out_wall_s": hold_wall, "wall_s": wall,
+        "backend": a.backend, "workers": a.workers, "out": str(out),
+    }
+    if a.json:
+        print(json.dumps(result))
+        return 0 if better else 1
+    say(f"search: {res.iterations} iterations, {res.candidates} candidates x {len(scen) + len(robust)} runs, "
+        f"J {res.start_cost:.5g} -> {res.cost:.5g} ({res.stopped}), {res.wall_s:.0f} s")
+    say("tuned gains (start -> tuned):")
+    for g, s0, v in zip(space, res.start, tuned):
+        say(f"  {g.name:22s} {_fmt(s0):>10s} -> {_fmt(v)}")
+    say(f"held-out seeds {','.join(map(str, holdout))}, {a.eval_duration:g} s each (hil.sim.run_sim), "
+        "mean over seeds:")
+    say(f"  {'sea state':22s} {'start RMS mm (ratio)':>20s}  {'tuned RMS mm (ratio)':>20s}  factor  "
+        "peak mm start -> tuned  tuned sat  tuned min margin (rad/rad/m)")
+    for r in rows:
+        say(r)
+    if math.isfinite(factor):
+        say(f"  {'all (mean ratio)':22s} {'':9s} ({100 * table['before_error_ratio']:6.3f} %)  {'':9s} "
+            f"({100 * table['after_error_ratio']:6.3f} %)  {factor:5.2f}x  (per run {table['per_run_factor_min']:.2f}x"
+            f" .. {table['per_run_factor_max']:.2f}x)")
+    if better:
+        say(f"the tuned gains lower the error RMS of the start gains by {factor:.2f}x on held-out seeds")
+    else:
+        say(f"the tuned gains do NOT lower the error on held-out seeds (factor {factor:.3g}); keep the start gains")
+    say(f"wrote {out}  (hil sim --config {out}; hil run --config {out})")
+    say(f"wall time {wall:.0f} s (search {res.wall_s:.0f} s, held-out {hold_wall:.0f} s)")
+    return 0 if better else 1
