@@ -24,38 +24,50 @@ Method
   recorded: they come from a Savitzky-Golay derivative of the recorded rates (21
   samples, cubic), which on the shipped sea states is exact to ~1e-5. The spool
   positions are the valves' modelled response to u (their dynamics are not
-  fitted); the recorded ``qd`` and ``spool`` columns are not used.
+  fitted) from the first recorded spool position; the recorded ``qd`` columns are
+  not used.
 * Multiple shooting on short segments. An open-loop replay of a hydraulic arm
   drifts (the joints integrate the valve flow), so the recording is cut into
   segments of ``segment_s`` (default 1 s) and each is replayed from its own initial
-  state. Those initial states (q, q_dot and the six pressures, 12 per segment) are
-  unknowns of the fit alongside the parameters, starting from the measured values
-  (q_dot from a smoothing derivative of q): the measurements at every sample anchor
-  them, so no continuity constraint between segments is needed, and an error in a
-  noisy initial sample cannot leak into the parameters.
+  state (q, q_dot and the six pressures, 12 per segment). Those initial states are
+  unknowns too, started from the measured values (q_dot from a smoothing
+  derivative of q): the measurements at every sample anchor them, so no continuity
+  constraint between segments is needed, and the noise of an initial sample cannot
+  leak into the parameters. They are solved inside each evaluation (variable
+  projection): for given parameters, Gauss-Newton on all segments at once,
+  warm-started, with a weak prior on the initial velocities (1-sigma 3 mm/s or
+  mrad/s; some are barely observable once the oil column has taken over).
 * The model is :class:`simulated_bus.rig.RigModel`'s fixed-step integrator, run by
-  :class:`BatchRig` over all segments and all finite-difference perturbations at
+  :class:`BatchRig` over all segments and all forward-difference perturbations at
   once (numpy arrays instead of Python floats; the same operations, equal to
-  ``RigModel.step`` to ~1e-13, tested). One Jacobian is one batched replay of a
-  segment's length: the segments run side by side.
-* ``scipy.optimize.least_squares`` (trust-region reflective, bounds, sparse
-  Jacobian with lsmr) on residuals divided by each sensor's noise: the encoder
-  quantisation step / sqrt(12) for q1, q2; the potentiometer noise and step for
-  q3; the pressure transducers' noise and step for the pressures (from
-  ``[sensors]`` of the start configuration). Residuals are dimensionless and,
-  with the right parameters, have RMS about 1. Parameters are fitted as ratios to
-  their start values, bounded to [1/10, 10] (friction and payload down to 0).
-* 1-sigma confidence: from the Jacobian at the solution, the parameters' block of
-  (J^T J)^-1 (the segments' initial states eliminated by their Schur complement),
-  scaled by the residual variance per degree of freedom.
+  ``RigModel.step`` to ~1e-12 relative, tested). One replay, of one segment's
+  length with the segments side by side, gives the residual and the Jacobian in
+  the parameters and in every segment's initial state.
+* ``scipy.optimize.least_squares`` (trust-region reflective, bounds) sees the
+  parameters only: its Jacobian is the parameters' columns projected orthogonally
+  to each segment's initial-state columns (Kaufman's variable projection). The
+  residuals are divided by each sensor's 1-sigma: the encoder quantisation step /
+  sqrt(12) for q1, q2; the potentiometer noise and step for q3; the pressure
+  transducers' noise and step for the pressures (``[sensors]`` of the start
+  configuration), so they are dimensionless and, with the right parameters, have
+  RMS about 1. Parameters are fitted as ratios to their start values, bounded to
+  [1/10, 10] (friction and payload down to 0).
+* 1-sigma confidence: from the projected Jacobian at the solution, J^T J of which
+  is the parameters' information with the initial states eliminated (the Schur
+  complement of the full J^T J), inverted and scaled by the residual variance per
+  degree of freedom.
 * Refusal. Before fitting, the recording's excitation is checked directly (a valve
   never commanded, a joint that does not move, pressures that never change), then
   the Jacobian at the start values predicts every parameter's 1-sigma at the
-  sensor noise: a parameter whose 1-sigma would exceed ``max_rel_sigma`` (default
-  2 %) of its value is not identifiable from this recording. Either way
+  sensor noise (the information matrix with the initial states eliminated; a
+  parameter without effect on the signals has a zero column there): a parameter
+  whose predicted 1-sigma exceeds 5 x ``max_rel_sigma`` is refused before the fit
+  (the prediction is made at values that may be 30 % off), and after the fit one
+  whose 1-sigma, at the fitted values and the actual residual level, exceeds
+  ``max_rel_sigma`` (default 2 % of its value). Either way
   :class:`CalibrationError` (a :class:`hil.params.ConfigError`) names each such
-  parameter and the reason, and nothing is fitted; the same check runs at the
-  solution with the actual residual level.
+  parameter, its TOML key and the reason (with the parameter it trades off
+  against, if any), and no parameter file is written.
 
 Outputs (in ``out_dir``): ``manipulator_calibrated.toml`` (every table and key of
 ``hil/data/manipulator.toml``, the fitted ones replaced, with their 1-sigma and
@@ -121,7 +133,10 @@ SIGNALS: tuple[str, ...] = ("q1_rad", "q2_rad", "q3_m", "pa1_pa", "pb1_pa", "pa2
 _BASE_COLUMNS = ("t_s", "heave_m", "pitch_rad", "u1_cmd", "u2_cmd", "u3_cmd")
 _H_THETA = 1e-6       # finite-difference step of the parameter ratios
 _H_STATE = 1e-3       # ... and of the initial states, in units of their scale
-_V_SCALE = 1e-3       # scale of the initial velocities (rad/s, rad/s, m/s)
+_V_SCALE = 3e-3       # scale and prior 1-sigma of the initial velocities (rad/s, rad/s, m/s)
+_PREFIT_FACTOR = 5.0  # before the fit, refuse a parameter whose predicted 1-sigma exceeds this x the limit
+_Z_ITER = 5           # at most this many replays to solve the initial states per evaluation
+_Z_TOL = 1e-2         # the initial states are solved when their Gauss-Newton step is below this (scaled)
 _MOVE_MIN = 30.0      # a joint "moves" if its range exceeds this many sensor sigmas
 _PRESSURE_MIN = 10.0  # pressures are "excited" if some chamber's range exceeds this many sigmas
 _U_MIN = 1e-3         # a valve is "commanded" if |u| exceeds this somewhere
@@ -256,6 +271,8 @@ class BatchRig:
         self.qhi = col(m.q_max)
         self.stroke = col(stroke)
         self.leak0 = self.gl * (m.supply_pa + m.tank_pa)
+        # per lever: R^2 + d^2, 2 R d, cos(psi0), sin(psi0)
+        self._trig = [(r * r + d * d, 2.0 * r * d, math.cos(p0), math.sin(p0)) for r, d, p0 in self.lev]
 
     def spool_coefficients(self) -> list[tuple[float, ...]]:
         """The exact ZOH discretisation of each spool (as ``RigModel``): e00, e01, e02, e10, e11, e12."""
@@ -290,9 +307,9 @@ class BatchRig:
         q1, q2, q3 = q[0], q[1], q[2]
         w1, w2r, w3 = w[0], w[1], w[2]
         c1, s1 = np.cos(q1), np.sin(q1)
-        d12 = q1 - q2
-        c12, s12 = np.cos(d12), np.sin(d12)
         cq2, sq2 = np.cos(q2), np.sin(q2)
+        c12 = c1 * cq2 + s1 * sq2          # cos(q1 - q2)
+        s12 = s1 * cq2 - c1 * sq2          # sin(q1 - q2)
         iz = i2 + i3
         s3 = lc3 + q3
         s4 = l2 + q3
@@ -321,11 +338,12 @@ class BatchRig:
         m33 = d0
         # cylinders: geometry, friction, end stops (cylinder coordinates)
         (ra, da, pa0), (rb, db, pb0) = self.lev
-        psa, psb = q1 + pa0, q2 + pb0
-        la = np.sqrt(ra * ra + da * da - 2.0 * ra * da * np.cos(psa))
-        lb = np.sqrt(rb * rb + db * db - 2.0 * rb * db * np.cos(psb))
-        ca = ra * da * np.sin(psa) / la
-        cb = rb * db * np.sin(psb) / lb
+        ka, kb_ = self._trig
+        # cos and sin of psi = q + psi0 by angle addition
+        la = np.sqrt(ka[0] - ka[1] * (c1 * ka[2] - s1 * ka[3]))
+        lb = np.sqrt(kb_[0] - kb_[1] * (cq2 * kb_[2] - sq2 * kb_[3]))
+        ca = 0.5 * ka[1] * (s1 * ka[2] + c1 * ka[3]) / la
+        cb = 0.5 * kb_[1] * (sq2 * kb_[2] + cq2 * kb_[3]) / lb
         xc = np.stack([la - self.lmin[0], lb - self.lmin[1], q3 - m.q_min[2]])
         lever = np.stack([ca, cb, np.ones_like(ca)])
         vel = lever * w
@@ -539,16 +557,25 @@ def make_recording(cfg: Config, duration_s: float, seed: int, out_csv: str | Pat
 
 
 class _Problem:
-    """Residuals and sparse Jacobian of the multiple-shooting fit.
+    """Residuals and Jacobian of the multiple-shooting fit, by variable projection.
 
-    Unknowns x = [theta (ng): parameter / scale, z (S x 12): initial states of the
-    segments as (state - measured) / zscale]. Residual rows ordered (segment, sample,
-    signal); each row depends on theta and its own segment's 12 states only.
+    Unknowns: theta (ng), the parameters over their scale (start values), and per
+    segment its initial state z (12: q, q_dot, the six pressures), as (state -
+    measured) / z_scale. Residual rows are ordered (segment, sample, signal); a
+    segment's rows depend on theta and on its own z only. For each theta the
+    segments' z are solved by Gauss-Newton (small, nearly linear, all segments at
+    once), so the outer problem, the one ``least_squares`` sees, has the ng
+    parameters only; its Jacobian is the parameters' columns projected orthogonally
+    to the segment's state columns (Kaufman's variable projection), and J^T J of it
+    is the parameters' information with the initial states eliminated.
+    Every replay is one :class:`BatchRig` run of all segments and all forward-
+    difference perturbations (1 + ng + 12 trajectories per segment).
     """
 
     def __init__(self, manip: Manipulator, specs: list[ParamSpec], rec: Recording, rig_dt_s: float,
-                 segment_rows: int, n_segments: int) -> None:
+                 segment_rows: int, n_segments: int, ftol: float = 1e-6) -> None:
         self.m = manip
+        self.ftol = ftol
         self.specs = specs
         self.ng = len(specs)
         self.L = segment_rows
@@ -579,8 +606,13 @@ class _Problem:
             "coul": np.array(manip.coulomb_n, dtype=float),
             "payload": manip.payload_kg,
         }
-        self.n_eval = 0
+        self.n_replays = 0
         self.sim_s = 0.0
+        self.inner: list[int] = []   # Gauss-Newton iterations of the initial states per evaluation
+        self.z_warm = np.zeros((self.S, 12))
+        self._theta_warm: np.ndarray | None = None
+        self._dz_dtheta: np.ndarray | None = None
+        self._best = math.inf
         self._cache: dict[str, Any] = {}
 
     def _scale(self, s: ParamSpec) -> float:
@@ -617,7 +649,7 @@ class _Problem:
 
     def simulate(self, theta_phys: np.ndarray, z_state: np.ndarray) -> np.ndarray:
         """Replay every segment for every parameter row: theta_phys (P, ng), z_state (P, S, 12)
-        -> outputs (L, 9, P, S) at the segment's rows."""
+        (physical initial states) -> outputs (L, 9, P, S) at the segment's rows."""
         t0 = time.perf_counter()
         kv, beta, visc, coul, payload = self._param_arrays(theta_phys)
         zs = np.moveaxis(z_state, 2, 0)                   # (12, P, S)
@@ -638,70 +670,123 @@ class _Problem:
             base = (b[0], b[1], b[2], b[3], b[4])
             for j in range(n_sub):
                 step(q, w, pa, pb, self.op[k, j], base, kv, beta, visc, coul, payload)
-        self.n_eval += 1
+        self.n_replays += 1
         self.sim_s += time.perf_counter() - t0
         return out
 
-    def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        theta = x[:self.ng] * self.scale
-        z = self.z_ref + x[self.ng:].reshape(self.S, 12) * self.z_scale
-        return theta, z
+    def states(self, z: np.ndarray) -> np.ndarray:
+        """Physical initial states (S, 12) from normalised z."""
+        return self.z_ref + z * self.z_scale
 
-    def outputs(self, x: np.ndarray) -> np.ndarray:
-        """Model outputs (S, L, 9) at x."""
-        theta, z = self.split(x)
-        return self.simulate(theta[None, :], z[None])[:, :, 0, :].transpose(2, 0, 1)
-
-    def _residual_of(self, y: np.ndarray) -> np.ndarray:
-        return ((y - self.meas) / self.sigma).ravel()
-
-    def fun(self, x: np.ndarray) -> np.ndarray:
-        key = x.tobytes()
-        if self._cache.get("x") != key:
-            self._cache = {"x": key, "r": self._residual_of(self.outputs(x))}
-        return self._cache["r"]
-
-    def jac(self, x: np.ndarray):
-        """Sparse Jacobian by forward differences, every column group in one batched replay."""
-        from scipy.sparse import csr_matrix
-
-        key = x.tobytes()
-        if self._cache.get("x") == key and "J" in self._cache:
-            return self._cache["J"]
+    def _linearise(self, theta: np.ndarray, z: np.ndarray):
+        """One batched replay at (theta, z): residual r (S, L*9) and the forward-difference
+        Jacobians Jt (S, L*9, ng) in theta and Jz (S, L*9, 12) in z."""
         ng, S, L = self.ng, self.S, self.L
-        theta, z = self.split(x)
         P = 1 + ng + 12
-        th = np.repeat(theta[None, :], P, axis=0)
+        th = np.repeat((theta * self.scale)[None, :], P, axis=0)
         th[1:ng + 1] += np.diag(_H_THETA * self.scale)
-        zz = np.repeat(z[None], P, axis=0)
+        zz = np.repeat(self.states(z)[None], P, axis=0)
         for c in range(12):
             zz[1 + ng + c, :, c] += _H_STATE * self.z_scale[c]
-        y = self.simulate(th, zz)                              # (L, 9, P, S)
-        y0 = y[:, :, 0, :].transpose(2, 0, 1)                  # (S, L, 9)
+        y = self.simulate(th, zz)                                          # (L, 9, P, S)
+        r = ((y[:, :, 0, :].transpose(2, 0, 1) - self.meas) / self.sigma).reshape(S, L * 9)
         h = np.concatenate([[_H_THETA] * ng, [_H_STATE] * 12])
         d = (y[:, :, 1:, :] - y[:, :, :1, :]) / h[None, None, :, None] / self.sigma[None, :, None, None]
-        d = d.transpose(3, 0, 1, 2).reshape(S * L * 9, ng + 12)  # rows (s, l, signal), cols [theta, z_s]
-        nrows = S * L * 9
-        seg = np.repeat(np.arange(S), L * 9)
-        cols = np.empty((nrows, ng + 12), dtype=np.int32)
-        cols[:, :ng] = np.arange(ng)
-        cols[:, ng:] = ng + 12 * seg[:, None] + np.arange(12)
-        J = csr_matrix((d.ravel(), cols.ravel(), np.arange(nrows + 1, dtype=np.int64) * (ng + 12)),
-                       shape=(nrows, ng + 12 * S))
-        self._cache = {"x": key, "r": self._residual_of(y0), "J": J, "blocks": d}
-        return J
+        d = d.transpose(3, 0, 1, 2).reshape(S, L * 9, ng + 12)
+        return r, d[:, :, :ng], d[:, :, ng:]
 
-    def information(self, x: np.ndarray) -> np.ndarray:
-        """The parameters' information matrix (ng x ng) in units of theta, the segments'
-        initial states eliminated (Schur complement of J^T J, per segment)."""
-        self.jac(x)
-        d = self._cache["blocks"].reshape(self.S, self.L * 9, self.ng + 12)
-        jg, jl = d[:, :, :self.ng], d[:, :, self.ng:]
-        a = np.einsum("srg,srh->gh", jg, jg)
-        b = np.einsum("srg,srl->sgl", jg, jl)
-        c = np.einsum("srl,srm->slm", jl, jl)
-        c += np.eye(12) * 1e-12 * np.trace(c, axis1=1, axis2=2)[:, None, None]
-        return a - np.einsum("sgl,slh->gh", b, np.linalg.solve(c, b.transpose(0, 2, 1)))
+    def evaluate(self, theta: np.ndarray) -> dict[str, Any]:
+        """Solve the segments' initial states for theta and return the residual, the projected
+        Jacobian and the states; cached per theta.
+
+        Gauss-Newton over all segments at once, warm-started from the best states so far,
+        each segment backtracking on its own when a step does not lower its cost. The
+        initial velocities carry a weak prior (their smoothed-derivative estimate, 1-sigma
+        _V_SCALE): over a segment some are barely observable (the telescope's, once the
+        oil column has taken over), and the prior keeps them from wandering through the
+        Coulomb friction's tanh. The prior's rows are part of the residual.
+        """
+        key = theta.tobytes()
+        if self._cache.get("key") == key:
+            return self._cache
+        S = self.S
+        prior = np.zeros(12)
+        prior[3:6] = 1.0
+        jprior = np.broadcast_to(np.diag(prior), (S, 12, 12))
+
+        def linearise(z):
+            r, jt, jz = self._linearise(theta, z)
+            if not (np.all(np.isfinite(r)) and np.all(np.isfinite(jt)) and np.all(np.isfinite(jz))):
+                raise CalibrationError("the model replay diverged (non-finite states): start values too far "
+                                       "off, or a recording of another rig")
+            r = np.concatenate([r, z * prior], axis=1)
+            jt = np.concatenate([jt, np.zeros((S, 12, self.ng))], axis=1)
+            jz = np.concatenate([jz, jprior], axis=1)
+            return r, jt, jz, 0.5 * np.sum(r * r, axis=1)
+
+        # warm start: the best states so far, moved to first order with theta
+        # (dz/dtheta = -(Jz^T Jz)^-1 Jz^T Jt at that point)
+        z = self.z_warm.copy()
+        if self._dz_dtheta is not None:
+            z += self._dz_dtheta @ (theta - self._theta_warm)
+        r, jt, jz, cost = linearise(z)
+        alpha = np.ones(S)
+        for it in range(_Z_ITER):
+            # normal equations per segment (12 x 12, well scaled; LAPACK's QR on stacked
+            # matrices is pathologically slow under OpenBLAS threading on a busy machine)
+            gram = _gram(jz)
+            g = (r[:, None, :] @ jz)[:, 0, :]                              # J^T r, (S, 12)
+            dz = -np.linalg.solve(gram, g[:, :, None])[:, :, 0]
+            pred = -0.5 * np.sum(g * dz, axis=1)
+            # solved when a full step would lower the cost by well under the outer tolerance
+            # (or by a few hundredths of the noise level: the projected Jacobian is
+            # orthogonal to the states, so what is left of them does not bias the
+            # parameters' step), or after two failed backtracks
+            todo = ((pred > 0.05 / S + 0.1 * self.ftol * cost) & (np.max(np.abs(dz), axis=1) > _Z_TOL)
+                    & (alpha > 0.1))
+            if not todo.any() or it == _Z_ITER - 1:
+                break
+            zt = z + np.where(todo, alpha, 0.0)[:, None] * dz
+            rt, jtt, jzt, ct = linearise(zt)
+            better = todo & (ct < cost)
+            z[better], r[better], jt[better], jz[better], cost[better] = (
+                zt[better], rt[better], jtt[better], jzt[better], ct[better])
+            alpha = np.where(better, 1.0, np.where(todo, 0.25 * alpha, alpha))
+        self.inner.append(it + 1)
+        sens = np.linalg.solve(gram, jz.transpose(0, 2, 1) @ jt)              # (S, 12, ng)
+        jp = jt - jz @ sens
+        total = float(np.sum(cost))
+        if total < self._best:
+            self._best = total
+            self.z_warm = z + dz   # with the pending step: a warm start for the next theta
+            self._theta_warm = theta.copy()
+            self._dz_dtheta = -sens
+        self._cache = {"key": key, "r": r.ravel(), "J": jp.reshape(-1, self.ng), "z": z.copy(), "cost": total}
+        return self._cache
+
+    def fun(self, theta: np.ndarray) -> np.ndarray:
+        return self.evaluate(theta)["r"]
+
+    def jac(self, theta: np.ndarray) -> np.ndarray:
+        return self.evaluate(theta)["J"]
+
+    def information(self, theta: np.ndarray) -> np.ndarray:
+        """The parameters' information matrix (ng x ng, theta units), initial states eliminated."""
+        j = self.jac(theta)
+        return j.T @ j
+
+    def outputs(self, theta: np.ndarray) -> np.ndarray:
+        """Model outputs (S, L, 9) at theta (with its solved initial states)."""
+        z = self.evaluate(theta)["z"]
+        y = self.simulate((theta * self.scale)[None, :], self.states(z)[None])
+        return y[:, :, 0, :].transpose(2, 0, 1)
+
+
+def _gram(j: np.ndarray) -> np.ndarray:
+    """J^T J per segment, with a relative ridge of 1e-12 against exact singularity."""
+    g = j.transpose(0, 2, 1) @ j
+    n = g.shape[-1]
+    return g + np.eye(n) * (1e-12 * np.trace(g, axis1=1, axis2=2) / n + 1e-300)[:, None, None]
 
 
 def _covariance(info: np.ndarray) -> np.ndarray:
@@ -771,9 +856,10 @@ def _refuse(problems: dict[str, str], specs: list[ParamSpec], rec: Recording) ->
     by_name = {s.name: s for s in specs}
     lines = [f"{by_name[n].path} ({n}): {why}" for n, why in problems.items()]
     keep = [s.name for s in specs if s.name not in problems]
-    hint = (f"fit the others only (--fit {','.join(keep)})" if keep else "record with more excitation")
+    hint = (f"record with more excitation, or fit the others only (--fit {','.join(keep)})" if keep
+            else "record with more excitation")
     msg = (f"{rec.path}: cannot identify {len(problems)} parameter(s) from this recording: "
-           + "; ".join(lines) + f". Drop them from the fit or record with more excitation; e.g. {hint}")
+           + "; ".join(lines) + f". Nothing was fitted: {hint}")
     return CalibrationError(msg, list(problems))
 
 
@@ -865,42 +951,54 @@ def _round(v: float, sd: float) -> float:
 
 def write_calibrated_toml(path: Path, raw: dict[str, Any], res: CalibrationResult, specs: list[ParamSpec],
                           header: Sequence[str]) -> None:
-    """The manipulator tables of ``raw`` with the fitted values, in manipulator.toml's shape."""
-    shape = tomllib.loads(resources.files("hil").joinpath("data", "manipulator.toml").read_text(encoding="utf-8"))
+    """hil/data/manipulator.toml, line by line, with the values of ``raw`` (the start
+    configuration) and the fitted ones replaced: same tables, keys and comments, so the
+    file reads like the shipped one and loads wherever a ``--config`` file does."""
+    text = resources.files("hil").joinpath("data", "manipulator.toml").read_text(encoding="utf-8")
+    shipped = tomllib.loads(text)
     fitted: dict[tuple[str, str], list[ParamSpec]] = {}
     for s in specs:
         fitted.setdefault((s.table, s.key), []).append(s)
     out = [f"# {h}" if h else "#" for h in header]
-
-    def table(prefix: str, tmpl: dict[str, Any], vals: dict[str, Any]) -> None:
-        scalars = [(k, v) for k, v in tmpl.items() if not isinstance(v, dict)]
-        if scalars:
-            out.append("")
-            out.append(f"[{prefix}]")
-        for k, _ in scalars:
-            v = vals[k]
-            comment = ""
-            fs = fitted.get((prefix, k))
-            if fs:
-                v = list(v) if isinstance(v, list) else v
-                notes = []
-                for s in fs:
-                    fv, sd, st = res.fitted[s.name], res.sigma[s.name], res.start[s.name]
-                    if s.index is None:
-                        v = _round(fv, sd)
-                    else:
-                        v[s.index] = _round(fv, sd)
-                    where = "" if s.index is None else f"[{s.index}] "
-                    rel = f" ({100 * sd / abs(fv):.2g} %)" if fv else ""
-                    notes.append(f"{where}1-sigma {sd:.2g}{rel}, start {st:.6g}")
-                comment = "   # fitted: " + "; ".join(notes)
-            out.append(f"{k} = {_fmt(v)}{comment}")
-        for k, sub in tmpl.items():
-            if isinstance(sub, dict):
-                table(f"{prefix}.{k}" if prefix else k, sub, vals[k])
-
-    for name, tmpl in shape.items():
-        table(name, tmpl, raw[name])
+    table: list[str] = []
+    line_re = re.compile(r"^(\s*)([A-Za-z_][A-Za-z_0-9]*)(\s*=\s*)([^#]*?)(\s*)(#.*)?$")
+    for line in text.splitlines():
+        head = re.match(r"^\s*\[([^\]]+)\]", line)
+        if head:
+            table = head.group(1).strip().split(".")
+            out.append(line)
+            continue
+        mt = line_re.match(line)
+        if not mt or not table:
+            out.append(line)
+            continue
+        indent, key, eq, value_text, gap, comment = mt.groups()
+        tname = ".".join(table)
+        sv, rv = shipped, raw
+        for t in table:
+            sv, rv = sv[t], rv[t]
+        new = rv[key]
+        fs = fitted.get((tname, key))
+        notes = []
+        if fs:
+            new = list(new) if isinstance(new, list) else new
+            for s in fs:
+                fv, sd, st = res.fitted[s.name], res.sigma[s.name], res.start[s.name]
+                if s.index is None:
+                    new = _round(fv, sd)
+                else:
+                    new[s.index] = _round(fv, sd)
+                where = "" if s.index is None else f"[{s.index}] "
+                rel = f" ({100 * sd / abs(fv):.2g} %)" if fv else ""
+                notes.append(f"{where}1-sigma {sd:.2g}{rel}, start {st:.6g}")
+        vtext = value_text if new == sv[key] and not fs else _fmt(new)
+        if fs:
+            was = (comment or "").lstrip("#").strip()
+            comment = "# fitted by hil calibrate: " + "; ".join(notes) + (f" | shipped: {was}" if was else "")
+            gap = "   "
+        elif new != sv[key] and comment:
+            comment = comment + " (value from the start configuration)"
+        out.append(f"{indent}{key}{eq}{vtext}{gap if comment else ''}{comment or ''}")
     path.write_text("\n".join(out) + "\n", encoding="utf-8")
 
 
@@ -925,7 +1023,17 @@ def _write_plots(out: Path, t: np.ndarray, meas: np.ndarray, fit: np.ndarray, st
         for tb in seg_t[1:]:
             a.axvline(tb, color="0.85", linewidth=0.5, zorder=0)
 
-    fig, ax = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
+    sig = sensor_sigma(m)
+
+    def residual_panel(a, ks, labels) -> None:
+        bounds(a)
+        for k, lab in zip(ks, labels):
+            a.plot(t, (meas[:, k] - fit[:, k]) / sig[k], linewidth=0.5, label=lab)
+        a.axhline(0.0, color="k", linewidth=0.5)
+        a.set_ylabel("recorded - model\n(sensor sigmas)")
+        a.legend(loc="upper right", fontsize=7, ncol=len(ks))
+
+    fig, ax = plt.subplots(4, 1, sharex=True, figsize=(9, 9), gridspec_kw={"height_ratios": [3, 3, 3, 2]})
     for i in range(3):
         a = ax[i]
         bounds(a)
@@ -937,11 +1045,12 @@ def _write_plots(out: Path, t: np.ndarray, meas: np.ndarray, fit: np.ndarray, st
                    label=f"{lab} model, calibrated")
         a.set_ylabel(f"cylinder {i + 1} (bar)")
     ax[0].legend(loc="upper right", fontsize=7, ncol=2)
-    ax[2].set_xlabel("time (s)")
+    residual_panel(ax[3], range(3, 9), [n[:3] for n in SIGNALS[3:]])
+    ax[3].set_xlabel("time (s)")
     ax[0].set_title("Chamber pressures: recording vs model (cf. Fig. 9); grey lines: segment starts")
     save(fig, "fig9_pressures_fit.png")
 
-    fig, ax = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
+    fig, ax = plt.subplots(4, 1, sharex=True, figsize=(9, 9), gridspec_kw={"height_ratios": [3, 3, 3, 2]})
     names = ("q1 (rad)", "q2 (rad)", "q3 (m)")
     for i in range(3):
         a = ax[i]
@@ -957,7 +1066,8 @@ def _write_plots(out: Path, t: np.ndarray, meas: np.ndarray, fit: np.ndarray, st
         a.set_ylim(lo - pad, hi + pad)
         a.set_ylabel(names[i])
     ax[0].legend(loc="upper right", fontsize=7)
-    ax[2].set_xlabel("time (s)")
+    residual_panel(ax[3], range(3), ["q1", "q2", "q3"])
+    ax[3].set_xlabel("time (s)")
     ax[0].set_title("Joint positions: recording vs model (cf. Fig. 10); grey lines: segment starts")
     save(fig, "fig10_joints_fit.png")
     return paths
@@ -987,7 +1097,7 @@ def _start_raw(start: Any) -> dict[str, Any]:
 def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,
                   params_to_fit: Sequence[str] | str = DEFAULT_PARAMS,
                   start: str | Path | dict[str, Any] | None = None, *,
-                  segment_s: float = 1.0, max_rel_sigma: float = 0.02, max_nfev: int = 60,
+                  segment_s: float = 1.0, max_rel_sigma: float = 0.02, max_nfev: int = 30, ftol: float = 1e-6,
                   plots: bool = True, verbose: bool = True,
                   log: Callable[[str], None] | None = None) -> CalibrationResult:
     """Fit ``params_to_fit`` to the recording, starting from ``start``; see the module docstring.
@@ -1031,46 +1141,43 @@ def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,
     if problems:
         raise _refuse(problems, specs, rec)
 
-    prob = _Problem(m, specs, rec, rig_dt, L, S)
+    prob = _Problem(m, specs, rec, rig_dt, L, S, ftol)
     ng = len(specs)
-    x0 = np.concatenate([np.ones(ng), np.zeros(12 * S)])
     start_vals = np.array([s.get(m) for s in specs])
-    x0[:ng] = start_vals / prob.scale
-    say(f"hil calibrate: {ng} parameters, {S} segments x {L} rows, {12 * S} initial states")
+    # parameters in units of their start value, within [1/10, 10] (friction and payload down to 0)
+    lo = np.array([0.0 if s.may_be_zero else 0.1 for s in specs])
+    hi = np.full(ng, 10.0)
+    x0 = np.clip(start_vals / prob.scale, lo, hi)
+    say(f"hil calibrate: {ng} parameters, {S} segments x {L} rows ({12 * S} initial states solved per evaluation)")
     # identifiability at the start values, at the sensor noise
     info0 = prob.information(x0)
-    cov0 = _covariance(info0)
-    problems = _sigma_problems(specs, start_vals, cov0, prob.scale, info0, max_rel_sigma,
-                               "predicted at the start values and the sensor noise")
+    # (a prediction at parameters that may be 30 % off: refuse only gross cases here, the
+    # check at the solution below applies the limit itself)
+    problems = _sigma_problems(specs, start_vals, _covariance(info0), prob.scale, info0,
+                               _PREFIT_FACTOR * max_rel_sigma, "predicted at the start values and the sensor noise")
     if problems:
         raise _refuse(problems, specs, rec)
     y_start = prob.outputs(x0)
-    r0 = prob.fun(x0)
-    say(f"  start: cost {0.5 * float(r0 @ r0):.6g}, residual RMS {math.sqrt(float(r0 @ r0) / len(r0)):.4g} sigma")
-
-    # parameters (in units of their start value) within [1/10, 10], friction and payload down to 0
-    lo = np.concatenate([[0.0 if s.may_be_zero else 0.1 for s in specs], np.full(12 * S, -np.inf)])
-    hi = np.concatenate([np.full(ng, 10.0), np.full(12 * S, np.inf)])
-    x0[:ng] = np.clip(x0[:ng], lo[:ng], hi[:ng])
+    say(f"  start: cost {prob.evaluate(x0)['cost']:.6g} ({prob.n_replays} replays, {time.perf_counter() - wall0:.1f} s)")
     n_jac = [0]
 
     def jac(x):
         n_jac[0] += 1
-        J = prob.jac(x)
-        r = prob.fun(x)
-        say(f"  Jacobian {n_jac[0]}: cost {0.5 * float(r @ r):.6g}, parameters / start "
-            + " ".join(f"{v:.4f}" for v in x[:ng]))
-        return J
+        ev = prob.evaluate(x)
+        say(f"  iteration {n_jac[0]}: cost {ev['cost']:.6g}, parameters / start "
+            + " ".join(f"{v:.4f}" for v in x) + f"  ({time.perf_counter() - wall0:.1f} s)")
+        return ev["J"]
 
-    sol = least_squares(prob.fun, x0, jac=jac, bounds=(lo, hi), method="trf", tr_solver="lsmr",
-                        x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev)
+    sol = least_squares(prob.fun, x0, jac=jac, bounds=(lo, hi), method="trf", tr_solver="exact",
+                        x_scale="jac", ftol=ftol, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
     x = sol.x
-    r = prob.fun(x)
+    ev = prob.evaluate(x)
+    r = ev["r"]
     info = prob.information(x)
-    dof = max(1, len(r) - len(x))
+    dof = max(1, S * L * 9 + 3 * S - ng - 12 * S)   # data rows + velocity priors - unknowns
     s2 = float(r @ r) / dof
     cov = _covariance(info) * s2
-    values = x[:ng] * prob.scale
+    values = x * prob.scale
     problems = _sigma_problems(specs, values, cov, prob.scale, info, max_rel_sigma,
                                "at the fitted values and the actual residuals")
     if problems:
@@ -1100,7 +1207,7 @@ def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,
         pressure_rms_start_pa=float(np.sqrt(np.mean(rms_start[3:] ** 2))),
         manipulator=_with_values(m, specs, values),
         n_segments=S, segment_s=L * rec.dt_s, rows_used=S * L, rows_total=n_rows,
-        nfev=int(sol.nfev), njev=int(sol.njev or 0), model_replays=prob.n_eval,
+        nfev=int(sol.nfev), njev=int(sol.njev or 0), model_replays=prob.n_replays,
         status=sol.message, at_bound=at_bound,
     )
     if out_dir is not None:
@@ -1131,7 +1238,7 @@ def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,
     res.wall_s = time.perf_counter() - wall0
     if verbose:
         print(format_result(res))
-        for k, p in res.files.items():
+        for p in res.files.values():
             print(f"wrote {p}")
     return res
 
@@ -1160,7 +1267,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--segment", type=float, default=1.0, metavar="S", help="shooting segment length (default 1 s)")
     p.add_argument("--max-rel-sigma", type=float, default=0.02, metavar="X",
                    help="refuse a parameter whose 1-sigma exceeds this fraction of its value (default 0.02)")
-    p.add_argument("--max-nfev", type=int, default=60, metavar="N", help="evaluation budget (default 60)")
+    p.add_argument("--max-nfev", type=int, default=30, metavar="N", help="evaluation budget of the outer fit (default 30)")
     p.add_argument("--no-plots", action="store_true", help="do not write the PNG plots")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

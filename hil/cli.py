@@ -10,6 +10,7 @@
     hil monitor            a live terminal view of a running gateway over Zenoh
     hil record / report    telemetry to a file; the summary and plots from such a file
     hil tune               tune the controller's gains on the rig model; a [controller] fragment for --config
+    hil calibrate REC      fit the rig model's uncertain parameters to a recording (calibrated TOML, Fig. 9/10 plots)
 
 A configuration error prints one line naming the field and exits with code 2.
 """
@@ -119,6 +120,12 @@ def _add_zenoh_args(p: argparse.ArgumentParser, default_mode: str = "client") ->
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config for a lab network instead")
     p.add_argument("--zenoh-allow-non-loopback", action="store_true",
                    help="let --zenoh-config listen on a non-loopback address (refused otherwise)")
+
+
+def _cmd_calibrate(a: argparse.Namespace) -> int:
+    from hil.calibrate import main_calibrate
+
+    return main_calibrate(a)
 
 
 def _cmd_tune(a: argparse.Namespace) -> int:
@@ -412,6 +419,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="DIR", help="write timeseries.csv, summary.json and PNG plots here")
     s.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     s.set_defaults(func=_cmd_sim)
+
+    from hil.calibrate import DESCRIPTION as CALIBRATE_DESCRIPTION
+    from hil.calibrate import add_arguments as add_calibrate_arguments
+
+    ca = sub.add_parser("calibrate", help="fit the rig model's uncertain parameters to a recording (Figs. 9-10)",
+                        description=CALIBRATE_DESCRIPTION)
+    add_calibrate_arguments(ca)
+    ca.set_defaults(func=_cmd_calibrate)
 
     b = sub.add_parser("busload", help="frames of one control cycle and the CAN bus load",
                        description="Each frame of the cycle (SYNC, TPDOs, RPDOs) with its worst-case bits "
