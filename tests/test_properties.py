@@ -8,7 +8,7 @@ import math
 from hypothesis import given
 from hypothesis import strategies as st
 
-from devices.cia301 import FrameError, decode_emcy, decode_heartbeat
+from devices.cia301 import HB_STATES, FrameError, decode_emcy, decode_heartbeat
 from devices.config import default_rig_config
 from devices.deviceset import DeviceSet
 from devices.pdo import PdoCodec
@@ -50,11 +50,16 @@ def test_pdo_encode_always_gives_a_frame(i, values):
 
 @given(st.binary(max_size=10))
 def test_emcy_and_heartbeat_decoders(data):
-    for decode in (decode_emcy, decode_heartbeat):
-        try:
-            decode(data)
-        except FrameError:
-            pass
+    try:
+        e = decode_emcy(data)
+        assert len(data) == 8 and 0 <= e.code <= 0xFFFF and e.text.startswith("EMCY 0x")
+    except FrameError:
+        assert len(data) != 8
+    try:
+        state = decode_heartbeat(data)
+        assert len(data) == 1 and state in HB_STATES
+    except FrameError:
+        assert len(data) != 1 or (data[0] & 0x7F) not in HB_STATES
 
 
 @given(st.one_of(json_values, st.fixed_dictionaries({f: json_scalars for f in FIELDS})))

@@ -429,6 +429,7 @@ def test_liveliness_follows_gateway_session(clients, keys, closer) -> None:
     for log in (early, late):
         wait_until(lambda: log.events == [True, False, True, False],  # noqa: B023 - called at once
                    lambda: f"alive=False after close: {log.events}")  # noqa: B023
+    assert early.events == late.events == [True, False, True, False]
 
 
 CHILD = """
