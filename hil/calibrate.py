@@ -99,7 +99,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.params import Config, ConfigError, Manipulator, build_config, merge_overrides, raw_defaults
+from hil.params import Config, ConfigError, Manipulator, build_config, merge_overrides, raw_defaults, read_toml
 
 __all__ = [
     "DEFAULT_PARAMS",
@@ -1082,16 +1082,7 @@ def _start_raw(start: Any) -> dict[str, Any]:
         return raw_defaults()
     if isinstance(start, dict):
         return merge_overrides(raw_defaults(), start)
-    p = Path(start)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
-    try:
-        user = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-    return merge_overrides(raw_defaults(), user)
+    return merge_overrides(raw_defaults(), read_toml(start))
 
 
 def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,

@@ -365,7 +365,7 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
     import numpy as np
 
     from hil.kinematics import forward_kinematics
-    from hil.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse
+    from hil.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse, weighted_rates
     from hil.reference import tool_point_earth
     from simulated_bus.platform import PlatformMotion
     from simulated_bus.rig import GRAVITY_M_S2, RigModel
@@ -567,25 +567,15 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
                 xc1 = xdr1 + kp * (xr1 - x1) + kd * (xdr1 - xd1)
                 xc2 = xdr2 + kp * (xr2 - x2) + kd * (xdr2 - xd2)
                 # (11)-(16): weighted rates with the null-space term
-                o1, o2, o3 = ncoef * (qm - centre_c)
-                e1 = xc1 - (j11 * o1 + j12 * o2 + j13 * o3)
-                e2 = xc2 - (j21 * o1 + j22 * o2 + j23 * o3)
-                w1, w2, w3 = winv
-                a1, b1 = w1 * j11, w1 * j21
-                a2, b2 = w2 * j12, w2 * j22
-                a3, b3 = w3 * j13, w3 * j23
-                s11 = j11 * a1 + j12 * a2 + j13 * a3
-                s12 = j11 * b1 + j12 * b2 + j13 * b3
-                s22 = j21 * b1 + j22 * b2 + j23 * b3
-                det = s11 * s22 - s12 * s12
-                y1 = (s22 * e1 - s12 * e2) / det
-                y2 = (s11 * e2 - s12 * e1) / det
+                # weighted_rates is plain arithmetic: it broadcasts over the batch's arrays
+                r1, r2, r3 = weighted_rates((j11, j12, j13, j21, j22, j23), winv, xc1, xc2,
+                                            tuple(ncoef * (qm - centre_c)))
                 psi = qm[0:2] + psi0
                 levm[0:2] = rd * np.sin(psi) / np.sqrt(rr_dd - two_rd * np.cos(psi))
                 vr = np.empty((3, n))
-                vr[0] = levm[0] * (a1 * y1 + b1 * y2 + o1)
-                vr[1] = levm[1] * (a2 * y1 + b2 * y2 + o2)
-                vr[2] = a3 * y1 + b3 * y2 + o3
+                vr[0] = levm[0] * r1
+                vr[1] = levm[1] * r2
+                vr[2] = r3
                 # (19)-(23) feed-forward, two-chamber, with its guards
                 pos = vr >= 0.0
                 den = np.where(pos, aa * (ps_ - pam) + ab * (pbm - pt_), aa * (pam - pt_) + ab * (ps_ - pbm))
