@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import signal
 import sys
 import threading
@@ -92,6 +93,7 @@ class GatewayProcess:
         self.ds.open()
         self._closers.append(self._close_devices)
         self.ds.start_up()
+        self.ds.receive_inline()            # from here the cycle's thread owns the bus
         import zenoh
 
         keys = zl.Keys(self.rig_name)
@@ -110,7 +112,9 @@ class GatewayProcess:
         token = zl.declare_alive(session, keys)
         self._closers.append(token.undeclare)
         health_pub.put({"t_s": time.time(), "event": "started", "devices": [d.name for d in self.rig.devices]})
-        realtime_tuning()
+        note = realtime_tuning(rt_priority=self.cfg.loop.rt_priority)
+        if note:
+            print(f"hil run: {note}", file=sys.stderr, flush=True)
 
     def _close_devices(self) -> None:
         ds = self.ds
@@ -148,21 +152,36 @@ class GatewayProcess:
             print(f"hil run: while closing: {errors[0]}", file=sys.stderr)
 
 
-def realtime_tuning(switch_interval_s: float = 0.0005) -> None:
-    """Make a Python process behave better next to a fixed-rate loop.
+def realtime_tuning(switch_interval_s: float = 0.0005, rt_priority: int = 0) -> str | None:
+    """Make a Python process behave better next to a fixed-rate loop; returns a note
+    if the real-time priority could not be had (None otherwise).
 
+    - with ``rt_priority`` > 0 the calling thread (the cycle's; call this after every
+      other thread is started, so none inherits it) runs SCHED_FIFO at that
+      priority, as ros2_control's controller manager does: it preempts every normal
+      process the moment its deadline comes, instead of queueing behind the
+      simulated rig or a compiler on a busy core. The kernel's RT throttling
+      (``sched_rt_runtime_us``) still leaves the rest of the machine 5 %;
     - the GIL switch interval drops from 5 ms to ``switch_interval_s``, so a thread
-      woken at its deadline waits at most that long for another thread (the CAN
-      notifier parsing a burst of frames) to hand over the interpreter;
+      woken at its deadline waits at most that long for another thread (a Zenoh
+      callback, the telemetry encoder) to hand over the interpreter;
     - everything allocated during start-up is frozen out of the garbage
       collector's reach (gc.freeze), so a full collection in the cycle scans only
       what the cycle itself allocates.
     """
     import gc
 
+    note = None
+    if rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except (OSError, AttributeError) as exc:
+            note = (f"loop.rt_priority = {rt_priority}: not permitted here ({exc}); running at normal priority "
+                    "(grant CAP_SYS_NICE or an rtprio limit, or set loop.rt_priority = 0)")
     sys.setswitchinterval(switch_interval_s)
     gc.collect()
     gc.freeze()
+    return note
 
 
 def install_signal_handlers(gw: GatewayProcess) -> None:

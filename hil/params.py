@@ -177,6 +177,7 @@ class LoopSettings:
     missing_cycles_fault: int
     limit_margin: tuple[float, float, float]
     ramp_s: float
+    rt_priority: int                  # SCHED_FIFO priority of the cycle's thread (1-99), 0 = normal scheduling
 
 
 @dataclass(frozen=True, slots=True)
@@ -260,6 +261,14 @@ def _check(where: str, value: float, lo: float | None = None, hi: float | None =
             raise ConfigError(f"{where}: {value!r} must be >= {lo}")
     if hi is not None and not value <= hi:
         raise ConfigError(f"{where}: {value!r} must be <= {hi}")
+    return value
+
+
+def _int_in(where: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{where}: {value!r} must be an integer")
+    if not lo <= value <= hi:
+        raise ConfigError(f"{where}: {value} must be in [{lo}, {hi}]")
     return value
 
 
@@ -442,6 +451,7 @@ def _loop(raw: dict[str, Any]) -> LoopSettings:
         missing_cycles_fault=int(n),
         limit_margin=_pos3(t, "loop", "limit_margin", allow_zero=True),
         ramp_s=_pos(t, "loop", "ramp_s", allow_zero=True),
+        rt_priority=_int_in("loop.rt_priority", t["rt_priority"], 0, 99),
     )
 
 
