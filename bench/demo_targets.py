@@ -5,9 +5,10 @@ Runs `hil demo` --repeats times for --duration s and prints, per run and as
 medians (min..max): loop lateness p99 (target <= 300 us), overruns (<= 0.5 % of
 cycles), compute p99 (<= 200 us), earth-frame error / heave (<= 5 %), gateway CPU
 (<= 40 % of one core), MRU age at use p99 (<= 20 ms at 100 Hz).
-Baseline: a bare Python loop sleeping to 1 ms deadlines for --baseline-s, alone on
-the machine, before the demos: its p99 lateness and its count of gaps over 10 ms
-say how much of the above is the VM rather than the gateway.
+Baseline: before the demos, a bare Python loop with the gateway's period, timing
+rule (sleep, spin, skip missed deadlines) and scheduling priority, doing nothing,
+alone on the machine for --baseline-s: its lateness p99 and overrun fraction are
+the floor of this machine, what no program could beat here.
 
     python bench/demo_targets.py [--duration 30] [--repeats 3] [--baseline-s 10]
 """
@@ -15,12 +16,14 @@ say how much of the above is the VM rather than the gateway.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
 import numpy as np
 
 from hil.demo import run_demo
+from hil.params import load_config
 
 TARGETS = [  # key, label, scale, unit, limit (<=)
     ("loop_lateness_p99_us", "loop lateness p99", 1.0, "us", 300.0),
@@ -32,25 +35,42 @@ TARGETS = [  # key, label, scale, unit, limit (<=)
 ]
 
 
-def baseline(seconds: float) -> tuple[float, int, float]:
-    """(p99 lateness us, gaps > 10 ms, max lateness ms) of a bare 1 kHz sleep-to-deadline loop."""
-    late = []
-    period = 0.001
-    t = time.monotonic() + period
+def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
+             rt_priority: int = 0) -> dict:
+    """The VM's own floor: a bare loop with the gateway's timing rule (sleep to ``spin_s``
+    before each absolute deadline, spin, count and skip missed deadlines) and nothing
+    to do, at the gateway's period and scheduling, alone on the machine.
+
+    Returns lateness p99 (us), overrun fraction (skipped deadlines / all deadlines),
+    gaps over 10 ms and the longest gap (ms)."""
+    note = ""
+    if rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except OSError as exc:
+            note = f"not RT ({exc})"
+    late, overruns = [], 0
+    t = time.monotonic() + period_s
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         while True:
             rem = t - time.monotonic()
             if rem <= 0:
                 break
-            if rem > 0.0003:
-                time.sleep(rem - 0.0003)
+            if rem > spin_s:
+                time.sleep(rem - spin_s)
         late.append(time.monotonic() - t)
-        t += period
-        if time.monotonic() > t:
-            t = time.monotonic() + period
+        t += period_s
+        behind = time.monotonic() - t
+        if behind > 0.0:
+            skipped = int(behind // period_s) + 1
+            overruns += skipped
+            t += skipped * period_s
+    if rt_priority > 0 and not note:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     a = np.array(late)
-    return float(np.percentile(a, 99) * 1e6), int((a > 0.01).sum()), float(a.max() * 1e3)
+    return {"lateness_p99_us": float(np.percentile(a, 99) * 1e6), "overrun_frac": overruns / (len(a) + overruns),
+            "gaps_10ms": int((a > 0.01).sum()), "max_gap_ms": float(a.max() * 1e3), "note": note}
 
 
 def main() -> None:
@@ -59,9 +79,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--baseline-s", type=float, default=10.0)
     a = ap.parse_args()
-    p99, gaps, mx = baseline(a.baseline_s)
-    print(f"baseline, bare 1 kHz sleep loop alone for {a.baseline_s:g} s: lateness p99 {p99:.0f} us, "
-          f"{gaps} gaps > 10 ms, max {mx:.1f} ms")
+    cfg = load_config(None)
+    b = baseline(a.baseline_s, 1.0 / 500.0, cfg.loop.spin_s, cfg.loop.rt_priority)
+    print(f"baseline: a bare loop at 500 Hz, the gateway's timing rule and priority (SCHED_FIFO "
+          f"{cfg.loop.rt_priority}{', ' + b['note'] if b['note'] else ''}), nothing else running, {a.baseline_s:g} s:\n"
+          f"  lateness p99 {b['lateness_p99_us']:.0f} us, overruns {100 * b['overrun_frac']:.2f} % of deadlines, "
+          f"{b['gaps_10ms']} gaps > 10 ms, longest {b['max_gap_ms']:.1f} ms")
     runs = []
     for i in range(a.repeats):
         s = run_demo(a.duration, None, progress=False)

@@ -44,6 +44,7 @@ from devices.cia301 import (
 from devices.config import ConfigError, Device, RigConfig
 from devices.encoder import EncoderDriver
 from devices.node import DeviceDriver, DeviceError
+from devices.socketcand import SocketcandBus
 from devices.valve import STATE_HOLD, ValveDriver, ValveStatus
 
 __all__ = ["BusStats", "CycleInputs", "DeviceSet", "FrameRecorder", "eds_path", "make_driver", "open_bus"]
@@ -62,15 +63,12 @@ def make_driver(dev: Device) -> DeviceDriver:
 
 
 def open_bus(rig: RigConfig) -> can.BusABC:
-    """A python-can bus from the configuration (any interface python-can knows)."""
+    """A python-can bus from the configuration (any interface python-can knows; for
+    ``socketcand`` this project's client, :mod:`devices.socketcand`)."""
     kwargs = dict(rig.bus.options)
-    if rig.bus.interface in ("socketcand",):
-        import logging
-
-        # python-can's socketcand client warns on every partial TCP read under load
-        for name in ("can.interfaces.socketcand.socketcand", "can.socketcand"):
-            logging.getLogger(name).setLevel(logging.ERROR)
-    elif rig.bus.interface not in ("virtual", "socketcan"):
+    if rig.bus.interface == "socketcand":
+        return SocketcandBus(channel=rig.bus.channel, **kwargs)
+    if rig.bus.interface not in ("virtual", "socketcan"):
         kwargs.setdefault("bitrate", rig.bus.bitrate)
     return can.Bus(interface=rig.bus.interface, channel=rig.bus.channel, **kwargs)
 
@@ -79,15 +77,12 @@ def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, b
     """Send standard-id frames back to back. On socketcand they go out in one TCP write
     (the protocol allows several ``< send ... >`` in a row): one system call, and the
     virtual bus and its other clients see them in one read. Elsewhere one send each."""
-    from can.interfaces.socketcand.socketcand import SocketCanDaemonBus, convert_can_message_to_ascii_message
-
-    msgs = [can.Message(arbitration_id=c, data=d, is_extended_id=False) for c, d in frames]
     with lock:
-        if isinstance(bus, SocketCanDaemonBus) and len(msgs) > 1:
-            bus._tcp_send("".join(convert_can_message_to_ascii_message(m) for m in msgs))
+        if isinstance(bus, SocketcandBus):
+            bus.send_many(frames)
         else:
-            for m in msgs:
-                bus.send(m)
+            for c, d in frames:
+                bus.send(can.Message(arbitration_id=c, data=d, is_extended_id=False))
 
 
 def disconnect(network: canopen.Network, own_bus: can.BusABC | None) -> None:
@@ -213,6 +208,8 @@ class DeviceSet:
         self._running = False
         self._inline = False
         self._hb_task = None
+        self._hb_next = math.inf            # monotonic time of the next master heartbeat sent by sync()
+        self.lost: str | None = None        # why the bus connection is gone (None while it works)
         self._known = set(self._slots)
         for d in rig.devices:
             self._known.update((cob_heartbeat(d.node_id), cob_emcy(d.node_id), cob_sdo_tx(d.node_id)))
@@ -349,16 +346,45 @@ class DeviceSet:
     # ------------------------------------------------------------------ the cycle
 
     def sync(self) -> float:
-        """Start a cycle: clear arrivals, send SYNC; returns time.monotonic() at SYNC."""
+        """Start a cycle: clear arrivals, send SYNC (and, once the cycle's thread owns the
+        bus, the master heartbeat when it is due, in the same write); returns
+        time.monotonic() at SYNC."""
         with self._lock:
             for s in self._slots.values():
                 s.arrived = False
             self._got = 0
             self._event.clear()
             self._reading_done = False
-            self._sync_time = time.monotonic()
-        self.send(self.rig.gateway.sync_cob_id, b"")
+            self._sync_time = now = time.monotonic()
+        frames = [(self.rig.gateway.sync_cob_id, b"")]
+        if now >= self._hb_next:
+            gw = self.rig.gateway
+            frames.append((cob_heartbeat(gw.node_id), bytes((HB_OPERATIONAL,))))
+            self._hb_next = max(self._hb_next + gw.heartbeat_ms / 1000.0, now)
+        self._send_cycle(frames)
         return self._sync_time
+
+    def _send_cycle(self, frames: list[tuple[int, bytes]]) -> None:
+        """The cycle's frames in one write; after start-up a failed send marks the bus lost
+        (the loop then reads the fault) instead of raising into the cycle."""
+        if self.lost is not None:
+            return
+        try:
+            send_frames(self._bus, self.network.send_lock, frames)
+        except (can.CanError, OSError) as exc:
+            if not self._running:
+                raise
+            self._lose(f"send: {exc}")
+            return
+        if self.recorder is not None:
+            now = time.time()
+            for cob, data in frames:
+                self.recorder.record_sent(can.Message(arbitration_id=cob, data=data, is_extended_id=False,
+                                                      timestamp=now))
+
+    def _lose(self, why: str) -> None:
+        if self.lost is None:
+            self.lost = why
 
     def receive_inline(self) -> None:
         """Stop the notifier thread: from now on :meth:`wait` and :meth:`read` receive and
@@ -369,14 +395,24 @@ class DeviceSet:
         are handled when the cycle needs them. Frames arriving between cycles
         (heartbeats, late TPDOs) queue in the interface and are routed at the next
         wait/read, so heartbeat ages are known to within a period.
+
+        The master heartbeat moves into the cycle too (:meth:`sync` sends it when
+        due): it then says that the control loop runs, not merely that a thread of
+        the process does, and it stops the moment the loop does.
         """
         if self.network.notifier is not None:
             self.network.notifier.stop(2.0)
             self.network.notifier = None
+        if self._hb_task is not None:
+            self._hb_task.stop()
+            self._hb_task = None
+        self._hb_next = time.monotonic()
         self._inline = True
 
     def _pump(self, timeout_s: float) -> bool:
         """Receive and route frames until every TPDO of the cycle arrived or ``timeout_s``."""
+        if self.lost is not None:
+            return False
         bus, listeners = self._bus, self.network.listeners
         end = time.monotonic() + timeout_s
         while True:
@@ -385,7 +421,13 @@ class DeviceSet:
             else:
                 timeout = end - time.monotonic()
                 timeout = max(timeout, 0.0)
-            msg = bus.recv(timeout)
+            try:
+                msg = bus.recv(timeout)
+            except (can.CanError, OSError) as exc:
+                if not self._running:
+                    raise
+                self._lose(f"receive: {exc}")
+                return False
             if msg is None:
                 return self._got == self._n_slots
             for listener in listeners:
@@ -420,17 +462,14 @@ class DeviceSet:
                 values[v.dev.tpdos[0].signals[0].name]) else 0)
             if st.fault:
                 faults.append(f"devices.{v.dev.name}: valve in {st.text}")
+        if self.lost is not None:
+            faults.insert(0, f"bus {self.rig.bus.channel}: connection lost ({self.lost})")
         return CycleInputs(values, missing, self._sync_time, arrival, tuple(faults))
 
     def write(self, spool_frac: tuple[float, ...], state: str) -> None:
         """One RPDO per valve: control word for ``state`` and its spool setpoint (fraction)."""
-        frames = [(v.dev.rpdos[0].cob_id, v.encode_command(state, u)) for v, u in zip(self.valves, spool_frac)]
-        send_frames(self._bus, self.network.send_lock, frames)
-        if self.recorder is not None:
-            now = time.time()
-            for cob, data in frames:
-                self.recorder.record_sent(can.Message(arbitration_id=cob, data=data, is_extended_id=False,
-                                                      timestamp=now))
+        self._send_cycle([(v.dev.rpdos[0].cob_id, v.encode_command(state, u))
+                          for v, u in zip(self.valves, spool_frac)])
 
     def neutral(self, state: str = STATE_HOLD) -> None:
         """Safe state: every valve to HOLD (neutral spool)."""
@@ -451,15 +490,16 @@ class DeviceSet:
 
     # ------------------------------------------------------------------ shutdown
 
-    def close(self) -> None:
-        """Stop the master heartbeat and the notifier, close the bus we opened."""
+    def close(self, stop_recorder: bool = True) -> None:
+        """Stop the master heartbeat and the notifier, close the bus we opened, and stop
+        the recorder unless ``stop_recorder`` is False (a successor device set shares it)."""
         self._running = False
         if self._hb_task is not None:
             self._hb_task.stop()
             self._hb_task = None
         disconnect(self.network, self._bus if self._own_bus else None)
         self._bus = None
-        if self.recorder is not None:
+        if self.recorder is not None and stop_recorder:
             self.recorder.stop()
 
 

@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from devices.config import RigConfig
@@ -35,14 +36,77 @@ _PB = ("pb1_pa", "pb2_pa", "pb3_pa")
 
 
 class DeviceSetHardware:
-    """The loop's Hardware protocol over a started :class:`DeviceSet`."""
+    """The loop's Hardware protocol over a started :class:`DeviceSet`.
 
-    def __init__(self, ds: DeviceSet) -> None:
+    When the bus connection is lost (``ds.lost``) the device set reports it as a fault
+    every cycle, so the loop is in its safe state; with ``reopen`` given, this class
+    then builds a new, started device set in a background thread every ``retry_s``
+    (``reopen()`` opens the bus, checks every identity, brings the devices up and
+    returns it, or raises) and swaps it in at the start of a cycle. The loop stays in
+    the safe state it latched until an operator ``reset``; ``on_event(dict)`` hears
+    of each loss, failed attempt and return.
+    """
+
+    def __init__(self, ds: DeviceSet, reopen: Callable[[], DeviceSet] | None = None, retry_s: float = 1.0,
+                 on_event: Callable[[dict], None] | None = None) -> None:
         self.ds = ds
         self._status = tuple(v.dev.tpdos[0].signals[0].name for v in ds.valves)
         self._spool = tuple(v.dev.tpdos[0].signals[1].name for v in ds.valves)
+        self._reopen = reopen
+        self.retry_s = retry_s
+        self._on_event = on_event
+        self._attempt: threading.Thread | None = None
+        self._result: list = []              # [DeviceSet] or [Exception], from the attempt thread
+        self._next_try = 0.0
+        self._announced: str | None = None
+        self.reopened = 0
+
+    def _event(self, event: str, **kw) -> None:
+        if self._on_event is not None:
+            self._on_event({"t_s": time.time(), "event": event, **kw})
+
+    def _recover(self) -> None:
+        """Called each cycle while the bus is lost: start, or collect, one reopen attempt."""
+        if self._announced != self.ds.lost:
+            self._announced = self.ds.lost
+            self._event("bus_lost", fault=self.ds.lost)
+        if self._reopen is None:
+            return
+        if self._attempt is not None:
+            if self._attempt.is_alive():
+                return
+            self._attempt = None
+            got = self._result.pop() if self._result else RuntimeError("reopen returned nothing")
+            if isinstance(got, DeviceSet):
+                got.receive_inline()
+                old, self.ds = self.ds, got
+                self._announced = None
+                self.reopened += 1
+                old.close(stop_recorder=False)
+                self._event("bus_back", detail="devices up again; the safe state stays latched until reset")
+                return
+            self._event("bus_reopen_failed", fault=str(got))
+        now = time.monotonic()
+        if now >= self._next_try:
+            self._next_try = now + self.retry_s
+
+            def attempt() -> None:
+                try:
+                    # not at the loop's real-time priority, which a new thread inherits
+                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                except (OSError, AttributeError):
+                    pass
+                try:
+                    self._result.append(self._reopen())
+                except Exception as exc:  # any failure is reported and retried
+                    self._result.append(exc)
+
+            self._attempt = threading.Thread(target=attempt, name="bus-reopen", daemon=True)
+            self._attempt.start()
 
     def start_cycle(self) -> None:
+        if self.ds.lost is not None:
+            self._recover()
         self.ds.sync()
 
     def wait_inputs(self, timeout_s: float) -> bool:
@@ -81,19 +145,20 @@ class GatewayProcess:
         self.rig_name = rig_name
         self.zenoh_config = zenoh_config
         self.record_path = record_path
-        self.ds: DeviceSet | None = None
+        self._ds0: DeviceSet | None = None
+        self.hw: DeviceSetHardware | None = None
+        self.recorder: FrameRecorder | None = None
         self.loop: ControlLoop | None = None
         self._closers: list = []
 
     def start(self) -> None:
         from hil import zenoh_link as zl
 
-        recorder = FrameRecorder(self.record_path) if self.record_path else None
-        self.ds = DeviceSet(self.rig, recorder=recorder)
-        self.ds.open()
+        self.recorder = FrameRecorder(self.record_path) if self.record_path else None
+        if self.recorder is not None:
+            self._closers.append(self.recorder.stop)
         self._closers.append(self._close_devices)
-        self.ds.start_up()
-        self.ds.receive_inline()            # from here the cycle's thread owns the bus
+        self._ds0 = self._open_devices()
         import zenoh
 
         keys = zl.Keys(self.rig_name)
@@ -103,8 +168,8 @@ class GatewayProcess:
         state_pub = zl.Publisher(session, keys.state)
         health_pub = zl.Publisher(session, keys.health)
         self._closers += [state_pub.close, health_pub.close]
-        self.loop = ControlLoop(self.cfg, DeviceSetHardware(self.ds), mru, publish=state_pub.put,
-                                publish_health=health_pub.put)
+        self.hw = DeviceSetHardware(self._ds0, reopen=self._open_devices, on_event=health_pub.put)
+        self.loop = ControlLoop(self.cfg, self.hw, mru, publish=state_pub.put, publish_health=health_pub.put)
         sub = zl.Subscriber(session, keys.mru, lambda d, info: mru.offer(d, time.monotonic()))
         self._closers.append(sub.close)
         cmd = zl.CommandServer(session, keys, lambda name, args: self.loop.command(name, args))
@@ -116,6 +181,23 @@ class GatewayProcess:
         if note:
             print(f"hil run: {note}", file=sys.stderr, flush=True)
 
+    @property
+    def ds(self) -> DeviceSet | None:
+        """The device set in use (a new one after the bus came back)."""
+        return self.hw.ds if self.hw is not None else self._ds0
+
+    def _open_devices(self) -> DeviceSet:
+        """A new device set on a new bus connection, every identity checked and every
+        device OPERATIONAL (raises ConfigError, DeviceError or can.CanError)."""
+        ds = DeviceSet(self.rig, recorder=self.recorder)
+        try:
+            ds.open()
+            ds.start_up()
+        except BaseException:
+            ds.close(stop_recorder=False)
+            raise
+        return ds
+
     def _close_devices(self) -> None:
         ds = self.ds
         if ds is None:
@@ -126,11 +208,12 @@ class GatewayProcess:
                 ds.wait(0.01)
                 ds.neutral()
         finally:
-            ds.close()
+            ds.close(stop_recorder=False)
 
     def run(self, duration_s: float | None = None) -> dict:
         """Run the loop; the summary adds this process's CPU use (fraction of one core)."""
-        assert self.loop is not None
+        assert self.loop is not None and self.hw is not None
+        self.hw.ds.receive_inline()         # from here the cycle's thread owns the bus
         cpu0, wall0 = time.process_time(), time.monotonic()
         summary = self.loop.run(duration_s)
         summary["cpu_frac"] = (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)

@@ -1,0 +1,172 @@
+"""A lean socketcand client (rawmode) for the gateway and the simulated rig.
+
+python-can's stock ``socketcand`` interface talks to the same servers (our virtual
+bus, a real socketcand daemon) and stays the one for python-can's tools
+(``can.logger``, ``can.player``, ``can.viewer``). The programs of this project use
+this one instead, for what a control loop needs of its bus:
+
+- a connection the server closes is an error (:class:`can.CanOperationError`),
+  where python-can 4.6's client reads end-of-file as "no frame" and returns at once,
+  for ever, so a killed bus looks like silent devices on a busy loop;
+- connecting fails at once when nothing listens (python-can's retries for 10 s
+  without sleeping, which at real-time priority starves the machine);
+- a failed ``send`` raises :class:`can.CanOperationError`, not a bare ``OSError``;
+- frames are parsed as bytes, several per read, and :meth:`send_many` writes a
+  cycle's frames in one TCP write (the protocol allows back-to-back commands).
+
+Protocol (socketcand rawmode): server ``< hi >``; client ``< open CH >``; server
+``< ok >``; client ``< rawmode >``; server ``< ok >``; then the client sends
+``< send ID DLC b0 b1 ... >`` and receives ``< frame ID SECS.USECS HEXDATA >``
+(an id of more than 3 hex digits is extended). Anything else the server sends
+(``< error ... >``, ``< ok >``) is counted in :attr:`SocketcandBus.other_lines`.
+"""
+
+from __future__ import annotations
+
+import collections
+import select
+import socket
+import time
+from collections.abc import Iterable
+
+import can
+
+__all__ = ["SocketcandBus", "format_send"]
+
+
+def format_send(arbitration_id: int, data: bytes, extended: bool = False) -> bytes:
+    """One ``< send ID DLC b0 ... >`` command (id %03X standard, %08X extended)."""
+    ident = b"%08X" % arbitration_id if extended else b"%03X" % arbitration_id
+    return b"< send " + ident + b" %d " % len(data) + b"".join(b"%x " % b for b in data) + b">"
+
+
+class SocketcandBus(can.BusABC):
+    """python-can bus over a socketcand server's rawmode.
+
+    :param channel: the server's CAN channel (``vcan0``, ``can0``)
+    :param host: server address (default 127.0.0.1)
+    :param port: server TCP port
+    :param tcp_tune: TCP_NODELAY (lower latency for small frames)
+    :param connect_timeout_s: how long to wait for the TCP connection and each
+        handshake reply (s); a refused connection fails at once
+    """
+
+    def __init__(self, channel: str = "vcan0", host: str = "127.0.0.1", port: int = 29536, tcp_tune: bool = True,
+                 connect_timeout_s: float = 2.0, **kwargs) -> None:
+        self.channel = channel
+        self.channel_info = f"socketcand {channel}@{host}:{port}"
+        self._where = f"socketcand {host}:{port} {channel}"
+        self.other_lines = 0
+        self._frames: collections.deque[can.Message] = collections.deque()
+        self._buf = b""
+        self._closed = False
+        try:
+            sock = socket.create_connection((host, int(port)), timeout=connect_timeout_s)
+        except OSError as exc:
+            raise can.CanInitializationError(f"{self._where}: cannot connect: {exc}") from exc
+        try:
+            if tcp_tune:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._sock = sock
+            self._expect(b"< hi >")
+            sock.sendall(f"< open {channel} >".encode("ascii"))
+            self._expect(b"< ok >")
+            sock.sendall(b"< rawmode >")
+            self._expect(b"< ok >")
+            sock.settimeout(None)
+            self._parse()                     # frames that came with the last reply
+        except (OSError, can.CanError) as exc:
+            sock.close()
+            if isinstance(exc, can.CanError):
+                raise
+            raise can.CanInitializationError(f"{self._where}: handshake failed: {exc}") from exc
+        super().__init__(channel=channel, **kwargs)
+
+    def _expect(self, reply: bytes) -> None:
+        """Read one ``< ... >`` reply and compare it; bytes after it stay buffered as frames."""
+        while b">" not in self._buf:
+            data = self._sock.recv(4096)
+            if not data:
+                raise can.CanInitializationError(f"{self._where}: closed during the handshake")
+            self._buf += data
+        end = self._buf.index(b">") + 1
+        got, self._buf = self._buf[:end].strip(), self._buf[end:]
+        if got != reply:
+            raise can.CanInitializationError(f"{self._where}: expected {reply!r}, got {got!r}")
+
+    # ------------------------------------------------------------------ receive
+
+    def _parse(self) -> None:
+        """Move every complete ``< frame ... >`` of the buffer to the frame queue."""
+        buf = self._buf
+        start = 0
+        while True:
+            end = buf.find(b">", start)
+            if end < 0:
+                break
+            line = buf[start:end]
+            start = end + 1
+            lt = line.find(b"<")
+            parts = line[lt + 1:].split() if lt >= 0 else []
+            if len(parts) < 3 or parts[0] != b"frame":
+                self.other_lines += 1
+                continue
+            try:
+                ident = parts[1]
+                self._frames.append(can.Message(
+                    arbitration_id=int(ident, 16), is_extended_id=len(ident) > 3, timestamp=float(parts[2]),
+                    data=bytes.fromhex(parts[3].decode("ascii")) if len(parts) > 3 else b"",
+                    channel=self.channel, check=False))
+            except ValueError:
+                self.other_lines += 1
+        self._buf = buf[start:]
+        if len(self._buf) > 4096:            # no '>' in 4 KiB: not the protocol; drop it
+            self.other_lines += 1
+            self._buf = b""
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._frames:
+            return self._frames.popleft(), False
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            wait = None if end is None else max(end - time.monotonic(), 0.0)
+            try:
+                ready, _, _ = select.select((self._sock,), (), (), wait)
+                if not ready:
+                    return None, False
+                data = self._sock.recv(65536)
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"{self._where}: receive failed: {exc}") from exc
+            if not data:
+                raise can.CanOperationError(f"{self._where}: connection closed by the server")
+            self._buf += data
+            self._parse()
+            if self._frames:
+                return self._frames.popleft(), False
+            if end is not None and time.monotonic() >= end:
+                return None, False
+
+    # ------------------------------------------------------------------ send
+
+    def _write(self, payload: bytes) -> None:
+        try:
+            self._sock.sendall(payload)
+        except (OSError, ValueError) as exc:
+            raise can.CanOperationError(f"{self._where}: send failed: {exc}") from exc
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._write(format_send(msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+
+    def send_many(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """Send standard-id frames ``(cob_id, data)`` back to back in one TCP write."""
+        self._write(b"".join(format_send(c, d) for c, d in frames))
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        try:
+            self._sock.close()
+        except OSError:
+            pass
