@@ -149,6 +149,8 @@ class GatewayProcess:
         self.hw: DeviceSetHardware | None = None
         self.recorder: FrameRecorder | None = None
         self.loop: ControlLoop | None = None
+        self.mru_sub = None
+        self.cmd = None
         self._closers: list = []
 
     def start(self) -> None:
@@ -164,22 +166,36 @@ class GatewayProcess:
         keys = zl.Keys(self.rig_name)
         session = zenoh.open(self.zenoh_config if self.zenoh_config is not None else zl.make_config("client"))
         self._closers.append(session.close)
-        mru = MruFilter(self.cfg.mru)
         state_pub = zl.Publisher(session, keys.state)
         health_pub = zl.Publisher(session, keys.health)
         self._closers += [state_pub.close, health_pub.close]
+        mru = MruFilter(self.cfg.mru, on_event=health_pub.put)
         self.hw = DeviceSetHardware(self._ds0, reopen=self._open_devices, on_event=health_pub.put)
-        self.loop = ControlLoop(self.cfg, self.hw, mru, publish=state_pub.put, publish_health=health_pub.put)
-        sub = zl.Subscriber(session, keys.mru, lambda d, info: mru.offer(d, time.monotonic()))
-        self._closers.append(sub.close)
-        cmd = zl.CommandServer(session, keys, lambda name, args: self.loop.command(name, args))
-        self._closers.append(cmd.close)
+        self.loop = ControlLoop(self.cfg, self.hw, mru, publish=state_pub.put, publish_health=health_pub.put,
+                                extra_telemetry=self.link_counters)
+        self.mru_sub = zl.Subscriber(session, keys.mru, lambda d, info: mru.offer(d, time.monotonic()))
+        self._closers.append(self.mru_sub.close)
+        self.cmd = zl.CommandServer(session, keys, lambda name, args: self.loop.command(name, args))
+        self._closers.append(self.cmd.close)
         token = zl.declare_alive(session, keys)
         self._closers.append(token.undeclare)
         health_pub.put({"t_s": time.time(), "event": "started", "devices": [d.name for d in self.rig.devices]})
         note = realtime_tuning(rt_priority=self.cfg.loop.rt_priority)
         if note:
             print(f"hil run: {note}", file=sys.stderr, flush=True)
+
+    def link_counters(self) -> dict:
+        """Counters of the Zenoh side and the bus, for telemetry and the exit summary:
+        MRU samples refused before validation (wrong encoding, not JSON), commands
+        received / handled / malformed / refused busy, bus re-openings."""
+        sub, cmd = self.mru_sub, self.cmd
+        return {
+            "mru_undecodable": sub.rejected if sub else 0,
+            "mru_undecodable_reason": sub.last_reject_reason if sub else None,
+            "cmd": {"received": cmd.received, "handled": cmd.handled, "malformed": cmd.malformed,
+                    "busy": cmd.busy, "reply_errors": cmd.reply_errors} if cmd else {},
+            "bus_reopened": self.hw.reopened if self.hw else 0,
+        }
 
     @property
     def ds(self) -> DeviceSet | None:
@@ -217,6 +233,8 @@ class GatewayProcess:
         cpu0, wall0 = time.process_time(), time.monotonic()
         summary = self.loop.run(duration_s)
         summary["cpu_frac"] = (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)
+        summary["mru"] = self.loop.mru.counters()
+        summary.update(self.link_counters())
         return summary
 
     def stop(self) -> None:

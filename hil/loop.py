@@ -48,6 +48,7 @@ __all__ = ["COMPENSATE", "HOLD", "IDLE", "MODES", "ControlLoop", "Hardware", "Lo
 
 IDLE = "idle"
 MODES = (IDLE, HOLD, COMPENSATE)
+_COMMAND_FIELDS: dict[str, tuple[str, ...]] = {"mode": ("mode",), "reset": ()}
 
 
 @dataclass(slots=True)
@@ -126,7 +127,8 @@ class ControlLoop:
     def __init__(self, cfg: Config, hardware: Hardware, mru: MruFilter,
                  publish: Callable[[dict], None] | None = None,
                  publish_health: Callable[[dict], None] | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time,
+                 extra_telemetry: Callable[[], dict] | None = None) -> None:
         self.cfg = cfg
         self.hw = hardware
         self.mru = mru
@@ -136,6 +138,7 @@ class ControlLoop:
         self.publish = publish
         self.publish_health = publish_health
         self.clock = clock
+        self.extra_telemetry = extra_telemetry     # more counters for the state sample (the gateway's links)
         self.stats = LoopStats()
         self.mode = IDLE
         self.safe = False                  # latched safe state
@@ -154,14 +157,20 @@ class ControlLoop:
     def command(self, name: str, args: dict) -> dict:
         """Validate an operator command against the current state; accepted ones run next cycle.
 
-        Commands: ``mode`` {"mode": "idle"|"hold"|"compensate"}, ``stop`` (valves
-        neutral, latched), ``reset`` (clears a stop and the safe state if no fault
-        is active).
+        Commands (the schema): ``mode`` {"mode": "idle"|"hold"|"compensate"}, ``stop``
+        (valves neutral, latched; any arguments are ignored: a stop is never refused
+        for a formality), ``reset`` {} (clears a stop and the safe state if no fault
+        is active). A field the schema does not name is refused, naming it.
         """
         with self._lock:
             if name == "stop":
                 self._commands.put(("stop", None))
                 return {"accepted": True}
+            extra = sorted(str(k) for k in args if k not in _COMMAND_FIELDS.get(name, ())) \
+                if isinstance(args, dict) else []
+            if extra and name in _COMMAND_FIELDS:
+                return {"accepted": False, "reason": f"{name}: unknown field {extra[0][:40]!r} "
+                                                     f"(takes {', '.join(_COMMAND_FIELDS[name]) or 'none'})"}
             if name == "reset":
                 self._commands.put(("reset", None))
                 return {"accepted": True}
@@ -329,7 +338,10 @@ class ControlLoop:
             "mru": {"heave_m": mru4[0], "heave_rate_m_s": mru4[1], "pitch_rad": mru4[2],
                     "pitch_rate_rad_s": mru4[3]},
             "mru_age_s": self.mru.age(now, time.monotonic()),
-            "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "incomplete": self.stats.incomplete},
+            "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "incomplete": self.stats.incomplete,
+                     "nonfinite": self.stats.nonfinite},
+            "mru_filter": self.mru.counters(),
+            **(self.extra_telemetry() if self.extra_telemetry is not None else {}),
         }
 
 

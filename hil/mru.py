@@ -15,12 +15,27 @@ h(t) = h + h_dot (t - t_s), phi(t) = phi + phi_dot (t - t_s). The age used is
 negative or above a second the clocks disagree and the local receive time is
 used instead. A feed older than ``stale_s`` is stale: the loop stops
 compensating, on purpose.
+
+Sources and re-synchronisation: a sample may name its ``source`` (a string of at
+most 64 characters; none is the source ""). The filter locks on to the source of
+the first sample it accepts, and rejects samples from any other source (reason
+``source``): a second publisher on the key, a replay or a stray simulator can
+neither interleave with the MRU nor take the feed over. When nothing has been
+accepted for ``resync_s`` (local receive clock; longer than ``stale_s``, so
+compensation has already stopped) the filter starts afresh with the next sample:
+a restarted MRU counting from seq 1 again, or a feed locked out by one corrupt
+timestamp, comes back after ``resync_s`` instead of never. ``on_event(dict)``
+hears of each re-synchronisation, each new intruding source and, at most once a
+second, of samples being rejected (with the reason and count), so a bad feed is
+visible before it turns stale.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 __all__ = ["FIELDS", "MruFilter", "MruLimits", "MruSample"]
@@ -40,6 +55,7 @@ class MruLimits:
     jump_pitch_rad: float = 0.02
     stale_s: float = 0.05
     max_predict_s: float = 0.1        # never extrapolate further than this
+    resync_s: float = 1.0             # nothing accepted for this long: accept afresh (seq, time, source)
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,53 +76,90 @@ class MruFilter:
     accepted sample is swapped in as one immutable object, so no lock is needed.
     """
 
-    def __init__(self, limits: MruLimits = MruLimits()) -> None:
+    def __init__(self, limits: MruLimits = MruLimits(),
+                 on_event: Callable[[dict], None] | None = None) -> None:
         self.limits = limits
         self.last: MruSample | None = None
+        self.source: str | None = None    # the locked-on source (None before the first accepted sample)
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
         self.last_reason = ""
+        self.resyncs = 0
+        self.intruders: Counter[str] = Counter()   # samples from sources other than the locked one
+        self._on_event = on_event
+        self._last_rejecting_event = -math.inf
 
-    def _reject(self, reason: str, detail: str) -> tuple[bool, str]:
+    def _event(self, event: str, **kw) -> None:
+        if self._on_event is not None:
+            try:
+                self._on_event({"t_s": time.time(), "event": event, **kw})
+            except Exception:  # noqa: BLE001 - reporting never breaks the filter
+                pass
+
+    def _reject(self, reason: str, detail: str, rx_s: float = math.nan) -> tuple[bool, str]:
         self.rejected[reason] += 1
         self.last_reason = detail
+        if rx_s - self._last_rejecting_event >= 1.0:
+            self._last_rejecting_event = rx_s
+            self._event("mru_rejecting", reason=reason, detail=detail, rejected=dict(self.rejected))
         return False, detail
+
+    def counters(self) -> dict:
+        """Accepted, rejected by reason, re-synchronisations, intruding sources (for telemetry)."""
+        return {"accepted": self.accepted, "rejected": dict(self.rejected), "last_reason": self.last_reason,
+                "resyncs": self.resyncs, "source": self.source, "intruders": dict(self.intruders)}
 
     def offer(self, d: object, rx_s: float) -> tuple[bool, str]:
         """Validate a decoded payload; returns (accepted, reason)."""
         lim = self.limits
         if not isinstance(d, dict):
-            return self._reject("malformed", "mru: payload is not an object")
+            return self._reject("malformed", "mru: payload is not an object", rx_s)
         vals = {}
         for f in FIELDS:
             v = d.get(f)
             if f == "seq":
                 if isinstance(v, bool) or not isinstance(v, int):
-                    return self._reject("malformed", f"mru.seq: {v!r} is not an integer")
+                    return self._reject("malformed", f"mru.seq: {v!r} is not an integer", rx_s)
             elif isinstance(v, bool) or not isinstance(v, (int, float)):
-                return self._reject("malformed", f"mru.{f}: {v!r} is not a number")
+                return self._reject("malformed", f"mru.{f}: {v!r} is not a number", rx_s)
             elif not math.isfinite(v):
-                return self._reject("nonfinite", f"mru.{f}: {v!r} is not finite")
+                return self._reject("nonfinite", f"mru.{f}: {v!r} is not finite", rx_s)
             vals[f] = v
+        source = d.get("source", "")
+        if not isinstance(source, str) or len(source) > 64:
+            return self._reject("malformed", f"mru.source: {str(source)[:70]!r} is not a string of <= 64 "
+                                             "characters", rx_s)
         for f, bound in (("heave_m", lim.heave_max_m), ("heave_rate_m_s", lim.heave_rate_max_m_s),
                          ("pitch_rad", lim.pitch_max_rad), ("pitch_rate_rad_s", lim.pitch_rate_max_rad_s)):
             if abs(vals[f]) > bound:
-                return self._reject("range", f"mru.{f}: {vals[f]:.4g} is beyond +-{bound:g}")
+                return self._reject("range", f"mru.{f}: {vals[f]:.4g} is beyond +-{bound:g}", rx_s)
         s = MruSample(float(vals["t_s"]), vals["seq"], float(vals["heave_m"]), float(vals["heave_rate_m_s"]),
                       float(vals["pitch_rad"]), float(vals["pitch_rate_rad_s"]), rx_s)
         last = self.last
+        if last is not None and rx_s - last.rx_s > lim.resync_s:
+            self.resyncs += 1
+            self._event("mru_resync", detail=f"nothing accepted for {rx_s - last.rx_s:.2f} s: feed taken afresh "
+                                             f"(seq {last.seq} -> {s.seq}, source {self.source!r} -> {source!r})")
+            last = None
         if last is not None:
+            if source != self.source:
+                self.intruders[source] += 1
+                if self.intruders[source] == 1:
+                    self._event("mru_second_source", locked=self.source, other=source)
+                return self._reject("source", f"mru.source: {source!r} is not the locked-on {self.source!r}", rx_s)
             if s.seq <= last.seq:
-                return self._reject("sequence", f"mru.seq: {s.seq} does not follow {last.seq}")
+                return self._reject("sequence", f"mru.seq: {s.seq} does not follow {last.seq}", rx_s)
             dt = s.t_s - last.t_s
             if not dt > 0.0:
-                return self._reject("time", f"mru.t_s: {s.t_s:.6f} is not after {last.t_s:.6f}")
+                return self._reject("time", f"mru.t_s: {s.t_s:.6f} is not after {last.t_s:.6f}", rx_s)
             if dt < 1.0:   # after a long gap anything may have happened: accept afresh
                 if abs(s.heave_m - (last.heave_m + last.heave_rate_m_s * dt)) > lim.jump_heave_m:
-                    return self._reject("jump", f"mru.heave_m: jumped to {s.heave_m:.4f} from {last.heave_m:.4f}")
+                    return self._reject("jump", f"mru.heave_m: jumped to {s.heave_m:.4f} from {last.heave_m:.4f}",
+                                        rx_s)
                 if abs(s.pitch_rad - (last.pitch_rad + last.pitch_rate_rad_s * dt)) > lim.jump_pitch_rad:
                     return self._reject("jump", f"mru.pitch_rad: jumped to {s.pitch_rad:.4f} from "
-                                                f"{last.pitch_rad:.4f}")
+                                                f"{last.pitch_rad:.4f}", rx_s)
+        self.source = source
         self.last = s
         self.accepted += 1
         return True, ""
