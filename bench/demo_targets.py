@@ -28,6 +28,7 @@ from hil.params import load_config
 TARGETS = [  # key, label, scale, unit, limit (<=)
     ("loop_lateness_p99_us", "loop lateness p99", 1.0, "us", 300.0),
     ("overrun_frac", "overruns", 100.0, "%", 0.5),
+    ("skipped_frac", "skipped deadlines", 100.0, "%", None),
     ("compute_p99_us", "compute p99", 1.0, "us", 200.0),
     ("error_ratio", "error / heave", 100.0, "%", 5.0),
     ("cpu_frac", "gateway CPU", 100.0, "% core", 40.0),
@@ -41,15 +42,16 @@ def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
     before each absolute deadline, spin, count and skip missed deadlines) and nothing
     to do, at the gateway's period and scheduling, alone on the machine.
 
-    Returns lateness p99 (us), overrun fraction (skipped deadlines / all deadlines),
-    gaps over 10 ms and the longest gap (ms)."""
+    Returns lateness p99 (us), overrun fraction (cycles that ended after the next
+    deadline / cycles), skipped fraction (skipped deadlines / all deadlines), gaps
+    over 10 ms and the longest gap (ms)."""
     note = ""
     if rt_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
         except OSError as exc:
             note = f"not RT ({exc})"
-    late, overruns = [], 0
+    late, overruns, skipped_total = [], 0, 0
     t = time.monotonic() + period_s
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -64,12 +66,14 @@ def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
         behind = time.monotonic() - t
         if behind > 0.0:
             skipped = int(behind // period_s) + 1
-            overruns += skipped
+            overruns += 1
+            skipped_total += skipped
             t += skipped * period_s
     if rt_priority > 0 and not note:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     a = np.array(late)
-    return {"lateness_p99_us": float(np.percentile(a, 99) * 1e6), "overrun_frac": overruns / (len(a) + overruns),
+    return {"lateness_p99_us": float(np.percentile(a, 99) * 1e6), "overrun_frac": overruns / len(a),
+            "skipped_frac": skipped_total / (len(a) + skipped_total),
             "gaps_10ms": int((a > 0.01).sum()), "max_gap_ms": float(a.max() * 1e3), "note": note}
 
 
@@ -83,7 +87,8 @@ def main() -> None:
     b = baseline(a.baseline_s, 1.0 / 500.0, cfg.loop.spin_s, cfg.loop.rt_priority)
     print(f"baseline: a bare loop at 500 Hz, the gateway's timing rule and priority (SCHED_FIFO "
           f"{cfg.loop.rt_priority}{', ' + b['note'] if b['note'] else ''}), nothing else running, {a.baseline_s:g} s:\n"
-          f"  lateness p99 {b['lateness_p99_us']:.0f} us, overruns {100 * b['overrun_frac']:.2f} % of deadlines, "
+          f"  lateness p99 {b['lateness_p99_us']:.0f} us, overruns {100 * b['overrun_frac']:.2f} % of cycles, "
+          f"skipped {100 * b['skipped_frac']:.2f} % of deadlines, "
           f"{b['gaps_10ms']} gaps > 10 ms, longest {b['max_gap_ms']:.1f} ms")
     runs = []
     for i in range(a.repeats):
@@ -93,15 +98,17 @@ def main() -> None:
                          if s.get(k) is not None)
         print(f"run {i + 1}: {vals}  faults {s.get('faults')}")
     print()
+    floor = {"loop_lateness_p99_us": b["lateness_p99_us"], "overrun_frac": 100 * b["overrun_frac"],
+             "skipped_frac": 100 * b["skipped_frac"]}
     for k, lab, sc, u, lim in TARGETS:
         v = [r[k] * sc for r in runs if r.get(k) is not None]
         if not v:
             print(f"{lab:18}: no value")
             continue
         med = statistics.median(v)
-        print(f"{lab:18}: median {med:8.2f} {u:6} (min {min(v):.2f}, max {max(v):.2f}); target <= {lim:g}: "
-              f"{'PASS' if med <= lim else 'FAIL'}")
-
+        verdict = "no target" if lim is None else f"target <= {lim:g}: {'PASS' if med <= lim else 'FAIL'}"
+        base = f"; the bare loop's floor here {floor[k]:.2f}" if k in floor else ""
+        print(f"{lab:18}: median {med:8.2f} {u:6} (min {min(v):.2f}, max {max(v):.2f}); {verdict}{base}")
 
 if __name__ == "__main__":
     main()

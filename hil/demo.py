@@ -145,7 +145,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
         summary["gateway_error"] = " | ".join(gw_lines[-5:])
     else:
         for k in ("loop_lateness_p99_us", "overrun_frac", "compute_p99_us", "mru_age_p99_ms", "cycles",
-                  "overruns", "incomplete", "faults", "mru_rejected", "bus", "cpu_frac"):
+                  "overruns", "skipped", "skipped_frac", "incomplete", "faults", "mru_rejected", "bus", "cpu_frac"):
             summary[k] = gw_stats.get(k)
     ch = bus_stats.get("channels", {}).get("vcan0") if bus_stats else None
     summary["bus_load_frac"] = ch["load_pct"] / 100.0 if ch else float("nan")
@@ -179,7 +179,7 @@ def format_demo_summary(s: dict) -> str:
         lines += [
             f"loop                   lateness p99 {s['loop_lateness_p99_us']:.0f} us, compute p99 "
             f"{s['compute_p99_us']:.0f} us, overruns {100 * s['overrun_frac']:.2f} % "
-            f"({s['overruns']} of {s['cycles'] + s['overruns']} cycles), gateway CPU "
+            f"({s['overruns']} of {s['cycles']} cycles, {s['skipped']} deadlines skipped), gateway CPU "
             f"{100 * s['cpu_frac']:.0f} % of a core",
             f"MRU                    {s['mru_rate_hz']:.1f} Hz, age at use p99 {s['mru_age_p99_ms']:.1f} ms, "
             f"rejected {s['mru_rejected']}",

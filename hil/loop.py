@@ -8,8 +8,9 @@ before it, then spin):
     safety checks -> maybe the safe state  (latched until reset)
     u = law.step(q, q_dot, pA, pB, MRU predicted to now)
     hardware.write(u, active)
-A cycle that starts late by a whole period or more is an overrun: the missed
-deadlines are counted and skipped, never caught up in a burst. Statistics live in
+A cycle that ends after the next deadline is an overrun (counted, as
+ros2_control counts them); the deadlines it missed are skipped (counted too),
+never caught up in a burst: the next cycle starts at the next deadline still ahead. Statistics live in
 preallocated ring buffers (no allocation in the cycle); telemetry is handed to a
 non-blocking publisher every ``1 / telemetry_hz``.
 
@@ -81,7 +82,8 @@ class LoopStats:
         self.compute = array("d", bytes(8 * size))
         self.mru_age = array("d", bytes(8 * size))
         self.n = 0
-        self.overruns = 0
+        self.overruns = 0          # cycles that ended after the next deadline
+        self.skipped = 0           # deadlines skipped because of them (>= overruns)
         self.incomplete = 0        # cycles whose inputs were not all there by the collect deadline
         self.nonfinite = 0         # cycles with a non-finite measurement (valves held neutral)
 
@@ -104,11 +106,13 @@ class LoopStats:
         def pct(x: np.ndarray, p: float, scale: float) -> float:
             return float(np.percentile(x, p) * scale) if x.size else float("nan")
 
-        cycles = self.n + self.overruns
+        deadlines = self.n + self.skipped
         return {
             "cycles": self.n,
             "overruns": self.overruns,
-            "overrun_frac": self.overruns / cycles if cycles else 0.0,
+            "overrun_frac": self.overruns / self.n if self.n else 0.0,
+            "skipped": self.skipped,
+            "skipped_frac": self.skipped / deadlines if deadlines else 0.0,
             "incomplete": self.incomplete,
             "nonfinite": self.nonfinite,
             "loop_lateness_p50_us": pct(lat, 50, 1e6),
@@ -307,7 +311,8 @@ class ControlLoop:
             behind = time.monotonic() - deadline
             if behind > 0.0:                       # overrun: skip the missed deadlines
                 skipped = int(behind // period) + 1
-                self.stats.overruns += skipped
+                self.stats.overruns += 1
+                self.stats.skipped += skipped
                 deadline += skipped * period
             if duration_s is not None and time.monotonic() - t_start >= duration_s:
                 break
@@ -338,7 +343,8 @@ class ControlLoop:
             "mru": {"heave_m": mru4[0], "heave_rate_m_s": mru4[1], "pitch_rad": mru4[2],
                     "pitch_rate_rad_s": mru4[3]},
             "mru_age_s": self.mru.age(now, time.monotonic()),
-            "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "incomplete": self.stats.incomplete,
+            "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "skipped": self.stats.skipped,
+                     "incomplete": self.stats.incomplete,
                      "nonfinite": self.stats.nonfinite},
             "mru_filter": self.mru.counters(),
             **(self.extra_telemetry() if self.extra_telemetry is not None else {}),

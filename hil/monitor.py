@@ -88,7 +88,8 @@ def render(view: MonitorView, rig: str) -> str:
         if q:
             lines.append(f"q   {q[0]:.4f} rad  {q[1]:.4f} rad  {q[2]:.4f} m     u {s.get('u_cmd')}")
         lp = s.get("loop") or {}
-        lines.append(f"loop cycles {lp.get('cycles')}  overruns {lp.get('overruns')}  incomplete {lp.get('incomplete')}")
+        lines.append(f"loop cycles {lp.get('cycles')}  overruns {lp.get('overruns')} (skipped {lp.get('skipped')})  "
+                     f"incomplete {lp.get('incomplete')}")
         finite = [x for x in errs if math.isfinite(x)]
         if finite:
             lines.append(f"|e| last {view.trend_s:g} s (max {1e3 * max(finite):.2f} mm) {sparkline(errs)}")

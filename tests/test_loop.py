@@ -173,3 +173,26 @@ def test_backwards_time_and_jumps_are_rejected():
     ok, why = h.offer_mru(heave_m=h.mru.last.heave_m + 0.05)
     assert not ok and h.mru.rejected["jump"] == 1
     assert h.offer_mru()[0]                              # the feed goes on
+
+
+def test_an_overrun_is_one_event_and_its_missed_deadlines_are_skipped_not_caught_up():
+    h = Harness()
+    read = h.hw.read
+    calls = {"n": 0}
+
+    def slow_read():
+        calls["n"] += 1
+        if calls["n"] == 20:
+            time.sleep(0.0075)            # one cycle takes ~4 periods of 2 ms
+        return read()
+
+    h.hw.read = slow_read
+    t0 = time.monotonic()
+    summary = h.loop.run(duration_s=0.2)
+    elapsed_deadlines = (time.monotonic() - t0) / h.loop.period_s
+    st = h.loop.stats
+    assert st.overruns >= 1 and st.skipped >= 3 and st.skipped >= st.overruns
+    # nothing caught up: cycles run plus deadlines skipped never exceed the deadlines that passed
+    assert st.n + st.skipped <= elapsed_deadlines + 1
+    assert summary["overrun_frac"] == st.overruns / st.n
+    assert summary["skipped_frac"] == st.skipped / (st.n + st.skipped)
