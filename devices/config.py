@@ -15,7 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from hil.params import ConfigError
+from hil.params import ConfigError, unknown_key_message
 
 __all__ = [
     "PROFILES",
@@ -48,7 +48,9 @@ REQUIRED_OUTPUTS = ("u1", "u2", "u3")
 
 @dataclass(frozen=True, slots=True)
 class Signal:
-    """One mapped object: SI = offset + scale * raw."""
+    """One mapped object: SI = offset + scale * raw. A received value outside
+    [min, max] (SI; optional, default unbounded) is implausible: its frame is dropped
+    and counted, as if it had not come."""
 
     index: int
     subindex: int
@@ -56,6 +58,8 @@ class Signal:
     name: str
     scale: float
     offset: float
+    min: float = -math.inf
+    max: float = math.inf
 
     @property
     def bits(self) -> int:
@@ -160,7 +164,7 @@ def _req(t: dict, key: str, where: str) -> Any:
 def _int(t: dict, key: str, where: str, lo: int, hi: int, default: int | None = None) -> int:
     v = t.get(key, default) if default is not None else _req(t, key, where)
     if isinstance(v, bool) or not isinstance(v, int):
-        raise ConfigError(f"{where}.{key}: {v!r} must be an integer")
+        raise ConfigError(f"{where}.{key}: {_short(v)} must be an integer")
     if not lo <= v <= hi:
         raise ConfigError(f"{where}.{key}: {v} is outside {lo}..{hi}")
     return v
@@ -169,7 +173,7 @@ def _int(t: dict, key: str, where: str, lo: int, hi: int, default: int | None = 
 def _num(t: dict, key: str, where: str, positive: bool = False, default: float | None = None) -> float:
     v = t.get(key, default) if default is not None else _req(t, key, where)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{where}.{key}: {v!r} must be a finite number")
+        raise ConfigError(f"{where}.{key}: {_short(v)} must be a finite number")
     if positive and not v > 0:
         raise ConfigError(f"{where}.{key}: {v!r} must be > 0")
     return float(v)
@@ -178,14 +182,54 @@ def _num(t: dict, key: str, where: str, positive: bool = False, default: float |
 def _check_keys(t: dict, allowed: set[str], where: str) -> None:
     for k in t:
         if k not in allowed:
-            raise ConfigError(f"{where}.{k}: unknown key (known here: {', '.join(sorted(allowed))})")
+            raise ConfigError(unknown_key_message(f"{where}.{k}", k, allowed))
+
+
+def _table(v: Any, where: str) -> dict:
+    if not isinstance(v, dict):
+        raise ConfigError(f"{where}: must be a table (got {_short(v)})")
+    return v
+
+
+def _short(value: Any) -> str:
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _str(t: dict, key: str, where: str) -> str:
+    v = _req(t, key, where)
+    if not isinstance(v, str) or not v:
+        raise ConfigError(f"{where}.{key}: {_short(v)} must be a non-empty string")
+    return v
+
+
+def _array(t: dict, key: str, where: str, required: bool = False) -> list:
+    v = _req(t, key, where) if required else t.get(key, [])
+    if not isinstance(v, list):
+        hint = f" ([[{where}.{key}]] sections)" if isinstance(v, dict) else ""
+        raise ConfigError(f"{where}.{key}: {_short(v)} must be an array of tables{hint}")
+    return v
+
+
+def _options(options: Any) -> dict[str, Any]:
+    """bus.options go to can.Bus(...) as they are; the ones this project's interfaces know are checked."""
+    options = _table(options, "bus.options")
+    if "host" in options and (not isinstance(options["host"], str) or not options["host"]):
+        raise ConfigError(f"bus.options.host: {_short(options['host'])} must be a non-empty string")
+    if "port" in options:
+        _int(options, "port", "bus.options", 1, 65535)
+    if "tcp_tune" in options and not isinstance(options["tcp_tune"], bool):
+        raise ConfigError(f"bus.options.tcp_tune: {_short(options['tcp_tune'])} must be true or false")
+    return dict(options)
 
 
 def _signal(s: Any, where: str) -> Signal:
     if not isinstance(s, dict):
         raise ConfigError(f"{where}: must be a table")
-    _check_keys(s, {"object", "type", "name", "scale", "offset"}, where)
+    _check_keys(s, {"object", "type", "name", "scale", "offset", "min", "max"}, where)
     obj = _req(s, "object", where)
+    if not isinstance(obj, str):
+        raise ConfigError(f"{where}.object: {_short(obj)} must be 'INDEX:SUBINDEX' (a string), e.g. '0x6004:0'")
     try:
         idx_s, sub_s = str(obj).split(":")
         index, sub = int(idx_s, 0), int(sub_s, 0)
@@ -194,7 +238,7 @@ def _signal(s: Any, where: str) -> Signal:
     if not 0x1000 <= index <= 0xFFFF or not 0 <= sub <= 0xFF:
         raise ConfigError(f"{where}.object: {obj!r} is outside 0x1000..0xFFFF:0..255")
     typ = _req(s, "type", where)
-    if typ not in TYPES:
+    if not isinstance(typ, str) or typ not in TYPES:
         raise ConfigError(f"{where}.type: {typ!r} must be one of {', '.join(TYPES)}")
     name = _req(s, "name", where)
     if not isinstance(name, str) or not name.isidentifier():
@@ -202,17 +246,21 @@ def _signal(s: Any, where: str) -> Signal:
     scale = _num(s, "scale", where)
     if scale == 0.0:
         raise ConfigError(f"{where}.scale: must not be 0")
-    return Signal(index, sub, typ, name, scale, _num(s, "offset", where, default=0.0))
+    lo = _num(s, "min", where) if "min" in s else -math.inf
+    hi = _num(s, "max", where) if "max" in s else math.inf
+    if not lo < hi:
+        raise ConfigError(f"{where}.min: {lo:g} must be below {where}.max = {hi:g}")
+    return Signal(index, sub, typ, name, scale, _num(s, "offset", where, default=0.0), lo, hi)
 
 
 def _pdos(d: dict, key: str, where: str) -> tuple[Pdo, ...]:
     out = []
-    for i, p in enumerate(d.get(key, [])):
+    for i, p in enumerate(_array(d, key, where)):
         w = f"{where}.{key}[{i}]"
         if not isinstance(p, dict):
             raise ConfigError(f"{w}: must be a table")
         _check_keys(p, {"number", "cob_id", "signals"}, w)
-        sigs = tuple(_signal(s, f"{w}.signals[{j}]") for j, s in enumerate(_req(p, "signals", w)))
+        sigs = tuple(_signal(s, f"{w}.signals[{j}]") for j, s in enumerate(_array(p, "signals", w, required=True)))
         if not sigs:
             raise ConfigError(f"{w}.signals: must map at least one object")
         cob = _int(p, "cob_id", w, 0, 0x7FF)
@@ -235,7 +283,7 @@ def _device(name: str, d: Any) -> Device:
     _check_keys(d, {"profile", "node_id", "heartbeat_ms", "identity", "tpdo", "rpdo",
                     "consumer_heartbeat_ms", "setpoint_timeout_ms"}, where)
     profile = _req(d, "profile", where)
-    if profile not in PROFILES:
+    if not isinstance(profile, str) or profile not in PROFILES:
         raise ConfigError(f"{where}.profile: {profile!r} must be one of {', '.join(PROFILES)}")
     ident = _req(d, "identity", where)
     if not isinstance(ident, dict):
@@ -280,7 +328,7 @@ def _device(name: str, d: Any) -> Device:
 def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
     """Validate a parsed TOML document into a :class:`RigConfig`."""
     _check_keys(raw, {"bus", "gateway", "devices"}, "rig")
-    b = _req(raw, "bus", "rig")
+    b = _table(_req(raw, "bus", "rig"), "bus")
     _check_keys(b, {"interface", "channel", "bitrate", "max_load_frac", "options"}, "bus")
     interface = _req(b, "interface", "bus")
     if not isinstance(interface, str) or not interface:
@@ -288,16 +336,16 @@ def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
     load = _num(b, "max_load_frac", "bus", positive=True, default=0.8)
     if load > 1.0:
         raise ConfigError(f"bus.max_load_frac: {load} must be <= 1")
-    options = b.get("options", {})
-    if not isinstance(options, dict):
-        raise ConfigError("bus.options: must be a table")
-    bus = BusConfig(interface, str(_req(b, "channel", "bus")), _int(b, "bitrate", "bus", 10_000, 8_000_000),
-                    load, dict(options))
-    g = _req(raw, "gateway", "rig")
+    options = _options(b.get("options", {}))
+    bus = BusConfig(interface, _str(b, "channel", "bus"), _int(b, "bitrate", "bus", 10_000, 8_000_000),
+                    load, options)
+    g = _table(_req(raw, "gateway", "rig"), "gateway")
     _check_keys(g, {"node_id", "heartbeat_ms", "rate_hz", "sync_cob_id", "sdo_timeout_s"}, "gateway")
     gw = GatewayConfig(_int(g, "node_id", "gateway", 1, 127), _int(g, "heartbeat_ms", "gateway", 1, 65535),
                        _num(g, "rate_hz", "gateway", positive=True), _int(g, "sync_cob_id", "gateway", 1, 0x7FF, 0x80),
                        _num(g, "sdo_timeout_s", "gateway", positive=True, default=0.5))
+    if gw.sdo_timeout_s > 60.0:
+        raise ConfigError(f"gateway.sdo_timeout_s: {gw.sdo_timeout_s:g} must be <= 60 s")
     devs_raw = _req(raw, "devices", "rig")
     if not isinstance(devs_raw, dict) or not devs_raw:
         raise ConfigError("devices: must name at least one device")
@@ -359,6 +407,8 @@ def load_rig_config(path: str | Path | None = None) -> RigConfig:
             text = Path(path).read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"{where}: cannot read ({exc.strerror})") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{where}: not valid TOML (not UTF-8 text: byte {exc.start})") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -85,6 +85,10 @@ def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, b
                 bus.send(can.Message(arbitration_id=c, data=d, is_extended_id=False))
 
 
+def _word(raw: float) -> int:
+    return int(raw) if math.isfinite(raw) else 0
+
+
 def disconnect(network: canopen.Network, own_bus: can.BusABC | None) -> None:
     """Stop a network's notifier (bounded) and shut ``own_bus`` down if we opened it."""
     if network.notifier is not None:
@@ -145,7 +149,13 @@ class BusStats:
     late_tpdos: int = 0          # arrived after the cycle's read
     missing_tpdos: int = 0       # not there at the cycle's read
     emcy: int = 0
+    implausible: int = 0         # TPDOs dropped for a value outside its signal's [min, max]
     last_bad: str = ""
+
+    def as_dict(self) -> dict:
+        return {"frames": self.frames, "bad_frames": self.bad_frames, "unknown_ids": self.unknown_ids,
+                "late_tpdos": self.late_tpdos, "missing_tpdos": self.missing_tpdos, "emcy": self.emcy,
+                "implausible": self.implausible, "last_bad": self.last_bad}
 
 
 @dataclass
@@ -160,12 +170,13 @@ class CycleInputs:
 
 
 class _Slot:
-    __slots__ = ("arrived", "codec", "frame_time", "indices", "label", "stamp")
+    __slots__ = ("arrived", "codec", "frame_time", "indices", "label", "ranges", "stamp")
 
-    def __init__(self, label, codec, indices):
+    def __init__(self, label, codec, indices, ranges=()):
         self.label = label
         self.codec = codec
         self.indices = indices
+        self.ranges = ranges          # ((position in the decoded tuple, (min, max)), name) per bounded signal
         self.arrived = False
         self.stamp = math.nan
         self.frame_time = math.nan
@@ -192,8 +203,10 @@ class DeviceSet:
         self._slots: dict[int, _Slot] = {}
         for drv in self.drivers:
             for codec in drv.tpdo_codecs:
+                ranges = tuple((j, (sig.min, sig.max), sig.name) for j, sig in enumerate(codec.pdo.signals)
+                               if sig.min > -math.inf or sig.max < math.inf)
                 self._slots[codec.pdo.cob_id] = _Slot(f"{drv.dev.name} TPDO{codec.pdo.number}", codec,
-                                                      tuple(self._index[n] for n in codec.names))
+                                                      tuple(self._index[n] for n in codec.names), ranges)
         self._n_slots = len(self._slots)
         self._got = 0
         self._lock = threading.Lock()
@@ -282,11 +295,35 @@ class DeviceSet:
         if not self.wait(1.0):
             missing = [s.label for s in self._slots.values() if not s.arrived]
             raise DeviceError(f"devices: no answer to the first SYNC from {', '.join(missing)}")
-        self.read()
+        inp = self.read()
+        self._reset_edge(inp.values)
         self.neutral()
         with self._lock:
             self._faults.clear()
         self._running = True
+
+    def _reset_edge(self, values: dict[str, float]) -> list[str]:
+        """Send the CiA 408 fault reset (control word bit 3, a rising edge: the next
+        write clears it) to every valve whose status word reports a fault; returns their names."""
+        faulted = [v for v in self.valves if ValveStatus(_word(values[v.dev.tpdos[0].signals[0].name])).fault]
+        if faulted:
+            self._send_cycle([(v.dev.rpdos[0].cob_id, v.encode_command(STATE_HOLD, 0.0, reset=True))
+                              for v in faulted])
+        return [v.dev.name for v in faulted]
+
+    def reset_faults(self) -> list[str]:
+        """The operator's reset: forget the device faults seen so far (EMCY, heartbeat
+        states) and send the fault reset to every valve in a fault state (neutral spool,
+        HOLD). Returns the valves reset. Faults still present come back at the next read."""
+        with self._lock:
+            self._faults.clear()
+            values = dict(zip(self.signal_names, self.values))
+        return self._reset_edge(values)
+
+    def not_operational(self) -> list[str]:
+        """Devices whose last heartbeat is not OPERATIONAL (reset, pre-operational, stopped)."""
+        with self._lock:
+            return [d.name for d in self.rig.devices if self._hb_state.get(d.node_id) != HB_OPERATIONAL]
 
     # ------------------------------------------------------------------ receive path (notifier thread)
 
@@ -298,6 +335,11 @@ class DeviceSet:
             self.stats.bad_frames += 1
             self.stats.last_bad = str(exc)
             return
+        for v, (lo, hi), name in slot.ranges:
+            if not lo <= vals[v] <= hi:       # the whole frame is dropped: the slot stays missing
+                self.stats.implausible += 1
+                self.stats.last_bad = f"{slot.label}: {name} = {vals[v]:.6g} outside its plausible [{lo:g}, {hi:g}]"
+                return
         now = time.monotonic()
         with self._lock:
             if self._reading_done:
@@ -400,8 +442,12 @@ class DeviceSet:
         due): it then says that the control loop runs, not merely that a thread of
         the process does, and it stops the moment the loop does.
         """
-        if self.network.notifier is not None:
-            self.network.notifier.stop(2.0)
+        notifier = self.network.notifier
+        if notifier is not None:
+            # python-can's Notifier.stop() stops its listeners too (the frame recorder
+            # among them): hand them an empty list first; _pump calls them from now on
+            notifier.listeners = []
+            notifier.stop(2.0)
             self.network.notifier = None
         if self._hb_task is not None:
             self._hb_task.stop()
@@ -483,6 +529,11 @@ class DeviceSet:
                 raw = self.values[self._index[v.dev.tpdos[0].signals[0].name]]
                 out[v.dev.name] = ValveStatus(0 if math.isnan(raw) else int(raw)).state
         return out
+
+    def node_operational(self, name: str) -> bool:
+        dev = next(d for d in self.rig.devices if d.name == name)
+        with self._lock:
+            return self._hb_state.get(dev.node_id) == HB_OPERATIONAL
 
     def clear_faults(self) -> None:
         with self._lock:

@@ -47,11 +47,11 @@ def _demo_config(out: Path, user_config: str | None) -> Path:
     """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``."""
     import tomllib
 
-    from hil.params import merge_overrides, raw_defaults
+    from hil.params import merge_overrides, raw_defaults, read_toml
 
     base = tomllib.loads(resources.files("hil").joinpath("data", "demo.toml").read_text(encoding="utf-8"))
     if user_config:
-        base = _deep_merge(base, tomllib.loads(Path(user_config).read_text(encoding="utf-8")))
+        base = _deep_merge(base, read_toml(user_config))
     merge_overrides(raw_defaults(), base)  # refuses unknown keys, naming them
     path = out / "demo-config.toml"
     path.write_text(_to_toml(base), encoding="utf-8")

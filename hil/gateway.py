@@ -52,6 +52,7 @@ class DeviceSetHardware:
         self.ds = ds
         self._status = tuple(v.dev.tpdos[0].signals[0].name for v in ds.valves)
         self._spool = tuple(v.dev.tpdos[0].signals[1].name for v in ds.valves)
+        self._valve_names = tuple(v.dev.name for v in ds.valves)
         self._reopen = reopen
         self.retry_s = retry_s
         self._on_event = on_event
@@ -109,6 +110,21 @@ class DeviceSetHardware:
             self._recover()
         self.ds.sync()
 
+    def reset_faults(self) -> str:
+        """The operator's reset, from the loop's thread: fault reset to faulted valves; a
+        device that is not OPERATIONAL (it reset mid-run) gets the whole device set
+        re-initialised (the bus-reopen path: new connection, identities, SDO
+        configuration, NMT start). Returns what was done, for the health event."""
+        down = self.ds.not_operational() if self.ds.lost is None else []
+        if down and self._reopen is not None:
+            self.ds.lost = f"re-initialising the devices ({', '.join(down)} not OPERATIONAL)"
+            self._announced = self.ds.lost            # not a loss: no bus_lost event
+            self._next_try = 0.0
+            self._event("devices_reinit", devices=down)
+            return f"re-initialising {', '.join(down)}"
+        reset = self.ds.reset_faults()
+        return f"fault reset sent to {', '.join(reset)}" if reset else "device faults cleared"
+
     def wait_inputs(self, timeout_s: float) -> bool:
         return self.ds.wait(timeout_s)
 
@@ -117,11 +133,14 @@ class DeviceSetHardware:
         v = inp.values
         spool = tuple(v[n] for n in self._spool)
         neutral = True
-        for n, s in zip(self._status, spool):
+        for name, n, s in zip(self._valve_names, self._status, spool):
             word = v[n]
             state = ValveStatus(int(word)).state if math.isfinite(word) else "unknown"
             if state not in (STATE_HOLD, STATE_FAULT_HOLD, "DISABLED") or not abs(s) < 0.01:
-                neutral = False
+                # a valve that is not OPERATIONAL (reset, pre-operational) has its outputs
+                # off (CiA 301/408): neutral, whatever its last status word said
+                if self.ds.node_operational(name):
+                    neutral = False
         missing = inp.missing
         return Measurement(tuple(v[n] for n in _Q), tuple(v[n] for n in _PA), tuple(v[n] for n in _PB),
                            v.get("ps_pa", math.nan), spool, missing, inp.faults, neutral)
@@ -131,7 +150,11 @@ class DeviceSetHardware:
 
 
 def live_config(cfg: Config, rig: RigConfig) -> Config:
-    """The loop runs at the rig's SYNC rate: gateway.rate_hz replaces controller.rate_hz."""
+    """The loop runs at the rig's SYNC rate: gateway.rate_hz replaces controller.rate_hz
+    (ConfigError if the [loop] settings do not fit that rate, naming the field)."""
+    from hil.params import check_live
+
+    check_live(cfg, rig.gateway.rate_hz, "gateway.rate_hz")
     return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rig.gateway.rate_hz))
 
 
@@ -195,6 +218,7 @@ class GatewayProcess:
             "cmd": {"received": cmd.received, "handled": cmd.handled, "malformed": cmd.malformed,
                     "busy": cmd.busy, "reply_errors": cmd.reply_errors} if cmd else {},
             "bus_reopened": self.hw.reopened if self.hw else 0,
+            "bus": self.ds.stats.as_dict() if self.ds is not None else {},
         }
 
     @property

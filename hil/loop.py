@@ -50,6 +50,8 @@ __all__ = ["COMPENSATE", "HOLD", "IDLE", "MODES", "ControlLoop", "Hardware", "Lo
 IDLE = "idle"
 MODES = (IDLE, HOLD, COMPENSATE)
 _COMMAND_FIELDS: dict[str, tuple[str, ...]] = {"mode": ("mode",), "reset": ()}
+RESET_WAIT_S = 5.0          # a reset waits this long for a fault-free cycle (valve fault reset, node re-init)
+LATE_SHARE_FAULT = 0.5      # an input missing at the read in more than this share of recent cycles is a fault
 
 
 @dataclass(slots=True)
@@ -155,16 +157,21 @@ class ControlLoop:
         self.last_u = (0.0, 0.0, 0.0)
         self.last_m: Measurement | None = None
         self.safe_confirmed = False
+        self._k = 0                                # cycles run by cycle()
+        self._miss: dict[str, list] = {}           # input label -> [consecutive misses, last cycle missed, share]
+        self._reset_cycles = 0                     # > 0 while a reset waits for a fault-free cycle
 
     # ------------------------------------------------------------------ commands (any thread)
 
     def command(self, name: str, args: dict) -> dict:
         """Validate an operator command against the current state; accepted ones run next cycle.
 
-        Commands (the schema): ``mode`` {"mode": "idle"|"hold"|"compensate"}, ``stop``
+        Commands (the schema): ``mode`` {"mode": "idle"|"hold"|"compensate"} (the mode
+        the loop is already in is a no-op: nothing re-captured, no new ramp), ``stop``
         (valves neutral, latched; any arguments are ignored: a stop is never refused
-        for a formality), ``reset`` {} (clears a stop and the safe state if no fault
-        is active). A field the schema does not name is refused, naming it.
+        for a formality), ``reset`` {} (clears a stop; in the safe state, resets the
+        devices' faults and leaves the safe state at the first cycle without a fault,
+        within RESET_WAIT_S, else publishes ``reset_refused``). A field the schema does not name is refused, naming it.
         """
         with self._lock:
             if name == "stop":
@@ -200,6 +207,21 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ the cycle
 
+    def _finish_reset(self, fault: str | None, now: float) -> None:
+        """A reset leaves the safe state only once a cycle finds no fault; it waits up to
+        RESET_WAIT_S for the devices to clear (valve fault reset, re-initialisation)."""
+        if fault is None:
+            self._reset_cycles = 0
+            self.safe = False
+            self.faults.clear()
+            if self.publish_health is not None:
+                self.publish_health({"t_s": now, "event": "reset", "detail": "safe state left: no fault"})
+            return
+        self._reset_cycles -= 1
+        if self._reset_cycles == 0 and self.publish_health is not None:
+            self.publish_health({"t_s": now, "event": "reset_refused", "fault": fault,
+                                 "detail": f"a fault is still there after {RESET_WAIT_S:g} s: the safe state stays"})
+
     def _enter_safe(self, reason: str) -> None:
         if not self.safe:
             self.safe = True
@@ -222,22 +244,50 @@ class ControlLoop:
                 self.safe_confirmed = False
             elif kind == "reset":
                 self.stopped = False
-                self.safe = False
-                self.faults.clear()
+                if self.safe:
+                    hw_reset = getattr(self.hw, "reset_faults", None)
+                    done = hw_reset() if hw_reset is not None else "no device reset"
+                    self._reset_cycles = max(1, round(RESET_WAIT_S / self.period_s))
+                    if self.publish_health is not None:
+                        self.publish_health({"t_s": self.clock(), "event": "reset_requested", "devices": done})
             elif kind == "mode" and not self.stopped and not self.safe:
+                if arg == self.mode:
+                    continue                       # already there: nothing re-captured, no new ramp
                 if arg == COMPENSATE:
                     self.law.capture_target(m.q, mru4, COMPENSATE, self.cfg.loop.ramp_s)
                 elif arg == HOLD:
                     self.law.capture_target(m.q, mru4, HOLD)
                 self.mode = arg
 
+    def _misses(self, m: Measurement) -> str | None:
+        """Per input frame: consecutive cycles without it by the read, and the share of
+        recent cycles without it (exponential average over twice ``missing_cycles_fault``
+        cycles, so that a device gone silent trips the first bound first). Either past
+        its bound is a fault: a silent device, or frames that come too late or too
+        seldom to be this cycle's (their values would be stale)."""
+        k, n = self._k, self.cfg.loop.missing_cycles_fault
+        a = 0.5 / n
+        for label in m.missing:
+            st = self._miss.get(label)
+            if st is None:
+                st = self._miss[label] = [0, -2, 0.0]
+            run = st[0] + 1 if st[1] == k - 1 else 1
+            share = (1.0 - a) * st[2] * (1.0 - a) ** max(k - st[1] - 1, 0) + a
+            st[0], st[1], st[2] = run, k, share
+            if run >= n:
+                return f"{label}: silent for {1e3 * run * self.period_s:.0f} ms (>= {n} cycles)"
+            if share > LATE_SHARE_FAULT:
+                return (f"{label}: late or missing in {100 * share:.0f} % of the last ~{2 * n} cycles "
+                        f"(> {100 * LATE_SHARE_FAULT:.0f} %)")
+        return None
+
     def _check(self, m: Measurement, now: float, now_mono: float) -> str | None:
         if m.faults:
             return m.faults[0]
-        limit = self.cfg.loop.missing_cycles_fault * self.period_s
-        for label, silent_s in m.missing.items():
-            if silent_s >= limit - 1e-9:
-                return f"{label}: silent for {1e3 * silent_s:.0f} ms (>= {self.cfg.loop.missing_cycles_fault} cycles)"
+        if m.missing:
+            missing = self._misses(m)
+            if missing is not None:
+                return missing
         man, marg = self.cfg.manipulator, self.cfg.loop.limit_margin
         for i in range(3):
             q = m.q[i]
@@ -263,10 +313,13 @@ class ControlLoop:
             self.stats.incomplete += 1
         now, now_mono = self.clock(), time.monotonic()
         mru4 = self.mru.predict(now, now_mono)
+        self._k += 1
         self._apply_commands(m, mru4)
         qd = self.est.update(m.q)
         fault = self._check(m, now, now_mono)
-        if fault is not None and not self.safe:
+        if self._reset_cycles:
+            self._finish_reset(fault, now)
+        elif fault is not None and not self.safe:
             self._enter_safe(fault)
         finite = all(math.isfinite(v) for v in (*m.q, *m.pa, *m.pb))
         if not finite:

@@ -13,6 +13,7 @@ This module is pure data: it knows neither the law nor the rig model.
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass
@@ -32,8 +33,10 @@ __all__ = [
     "Manipulator",
     "SeaState",
     "SimSettings",
+    "check_live",
     "default_config",
     "load_config",
+    "unknown_key_message",
 ]
 
 
@@ -209,43 +212,87 @@ def _defaults() -> dict[str, Any]:
     return merged
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any], path: str = "") -> None:
+def unknown_key_message(where: str, key: str, known: list[str] | set[str], elsewhere: list[str] | None = None) -> str:
+    """``where: unknown key (known here: ...); did you mean 'x'?`` for a key not in ``known``.
+
+    The suggestion is a case-insensitive match, a key that starts with ``key`` (``rate``
+    -> ``rate_hz``) or the closest spelling (difflib); ``elsewhere`` lists dotted paths
+    where a key of exactly this name lives in another table."""
+    names = sorted(known)
+    hints: list[str] = []
+    if isinstance(key, str):
+        low = key.lower()
+        hints = [n for n in names if n.lower() == low]
+        if not hints:
+            ratios = {n: difflib.SequenceMatcher(None, low, n.lower()).ratio() for n in names}
+            best = max(ratios.values(), default=0.0)
+            if best >= 0.6:
+                hints = [n for n in names if ratios[n] >= best - 1e-9]
+        if not hints and len(key) >= 2:
+            hints = [n for n in names if n.lower().startswith(low)]
+    hints = hints[:3]
+    text = f"{where}: unknown key (known here: {', '.join(names)})"
+    if hints:
+        return text + f"; did you mean {' or '.join(repr(h) for h in hints)}?"
+    if elsewhere:
+        return text + f"; did you mean {' or '.join(repr(e) for e in elsewhere)}?"
+    return text
+
+
+def _paths_of(tree: dict[str, Any], key: str, path: str = "") -> list[str]:
+    """Dotted paths of every entry named ``key`` in the nested tables of ``tree``."""
+    out = []
+    for k, v in tree.items():
+        if k == key:
+            out.append(f"{path}{k}")
+        if isinstance(v, dict):
+            out += _paths_of(v, key, f"{path}{k}.")
+    return out
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any], path: str = "", root: dict[str, Any] | None = None) -> None:
     """Write ``over`` into ``base`` in place; every key of ``over`` must exist in ``base``."""
+    root = base if root is None else root
     for key, value in over.items():
         where = f"{path}{key}"
         if key not in base:
-            known = ", ".join(sorted(base))
-            raise ConfigError(f"{where}: unknown key (known here: {known})")
+            raise ConfigError(unknown_key_message(where, key, list(base), _paths_of(root, key)))
         old = base[key]
         if isinstance(old, dict):
             if not isinstance(value, dict):
-                raise ConfigError(f"{where}: must be a table")
-            _merge(old, value, where + ".")
+                raise ConfigError(f"{where}: must be a table (got {_short(value)})")
+            _merge(old, value, where + ".", root)
             continue
         base[key] = _coerce(where, old, value)
+
+
+def _short(value: Any) -> str:
+    """repr of a value, cut to one short line for an error message."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _coerce(where: str, old: Any, value: Any) -> Any:
     """Check ``value`` has the type (and list length) of the default ``old``."""
     if isinstance(old, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: {value!r} must be true or false")
+            raise ConfigError(f"{where}: {_short(value)} must be true or false")
         return value
     if isinstance(old, int) and not isinstance(old, bool):
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: {value!r} must be an integer")
+            raise ConfigError(f"{where}: {_short(value)} must be an integer")
         return value
     if isinstance(old, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: {value!r} must be a number")
+            raise ConfigError(f"{where}: {_short(value)} must be a number")
         return float(value)
     if isinstance(old, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: {value!r} must be a string")
+            raise ConfigError(f"{where}: {_short(value)} must be a string")
         return value
     if isinstance(old, list):
         if not isinstance(value, list) or len(value) != len(old):
-            raise ConfigError(f"{where}: {value!r} must be a list of {len(old)} numbers")
+            raise ConfigError(f"{where}: {_short(value)} must be a list of {len(old)} numbers")
         return [_coerce(f"{where}[{i}]", o, v) for i, (o, v) in enumerate(zip(old, value))]
     raise ConfigError(f"{where}: unsupported value {value!r}")  # pragma: no cover
 
@@ -326,9 +373,7 @@ def _manipulator(raw: dict[str, Any]) -> Manipulator:
     f = raw["friction"]
     e = raw["end_stop"]
     se = raw["sensors"]
-    cpr = se["encoder_counts_per_rev"]
-    if cpr < 2:
-        raise ConfigError(f"sensors.encoder_counts_per_rev: {cpr} must be >= 2")
+    cpr = _int_in("sensors.encoder_counts_per_rev", se["encoder_counts_per_rev"], 2, 2**32)
     return Manipulator(
         link1_m=_pos(g, "geometry", "link1_m"),
         link2_m=_pos(g, "geometry", "link2_m"),
@@ -346,7 +391,7 @@ def _manipulator(raw: dict[str, Any]) -> Manipulator:
         supply_pa=supply,
         tank_pa=tank,
         bulk_modulus_pa=_pos(o, "oil", "bulk_modulus_pa"),
-        cavitation_pa=_check("oil.cavitation_pa", float(o["cavitation_pa"]), hi=tank),
+        cavitation_pa=_check("oil.cavitation_pa", float(o["cavitation_pa"]), -101325.0, hi=tank, lo_open=False),
         link1_kg=_pos(m, "mass", "link1_kg"),
         link1_com_m=_pos(m, "mass", "link1_com_m", allow_zero=True),
         link1_inertia_kg_m2=_pos(m, "mass", "link1_inertia_kg_m2", allow_zero=True),
@@ -401,6 +446,8 @@ def _sea(raw: dict[str, Any]) -> SeaState:
     n = s["components"]
     if n < 1:
         raise ConfigError(f"sea.components: {n} must be >= 1")
+    if n > 100_000:
+        raise ConfigError(f"sea.components: {n} must be <= 100000 (one cosine per component per sample)")
     wmin = _pos(s, "sea", "omega_min_rad_s")
     wmax = _pos(s, "sea", "omega_max_rad_s")
     if not wmax > wmin:
@@ -427,9 +474,7 @@ def _sim(raw: dict[str, Any], manip: Manipulator) -> SimSettings:
             raise ConfigError(
                 f"sim.q0[{i}]: {q0[i]} must lie inside the joint limits "
                 f"({manip.q_min[i]}, {manip.q_max[i]})")
-    seed = s["seed"]
-    if seed < 0:
-        raise ConfigError(f"sim.seed: {seed} must be >= 0")
+    seed = _int_in("sim.seed", s["seed"], 0, 2**63 - 1)
     return SimSettings(
         duration_s=_pos(s, "sim", "duration_s"),
         seed=int(seed),
@@ -441,9 +486,7 @@ def _sim(raw: dict[str, Any], manip: Manipulator) -> SimSettings:
 
 def _loop(raw: dict[str, Any]) -> LoopSettings:
     t = raw["loop"]
-    n = t["missing_cycles_fault"]
-    if n < 1:
-        raise ConfigError(f"loop.missing_cycles_fault: {n} must be >= 1")
+    n = _int_in("loop.missing_cycles_fault", t["missing_cycles_fault"], 1, 1_000_000)
     return LoopSettings(
         collect_frac=_check("loop.collect_frac", float(t["collect_frac"]), 0.0, 0.95),
         spin_s=_check("loop.spin_s", float(t["spin_s"]), 0.0, 0.01, lo_open=False),
@@ -457,7 +500,11 @@ def _loop(raw: dict[str, Any]) -> LoopSettings:
 
 def _mru(raw: dict[str, Any]) -> MruLimits:
     t = raw["mru"]
-    return MruLimits(**{k: _pos(t, "mru", k) for k in t})
+    lim = MruLimits(**{k: _pos(t, "mru", k) for k in t})
+    if hasattr(lim, "resync_s") and not lim.resync_s > lim.stale_s:
+        raise ConfigError(f"mru.resync_s: {lim.resync_s:g} must be > mru.stale_s = {lim.stale_s:g} (a feed is "
+                          "taken afresh only after it has gone stale)")
+    return lim
 
 
 def build_config(raw: dict[str, Any]) -> Config:
@@ -470,7 +517,37 @@ def build_config(raw: dict[str, Any]) -> Config:
         raise ConfigError(
             f"sim.rig_step_s: {sim.rig_step_s} must divide the control period 1/controller.rate_hz = "
             f"{1.0 / ctrl.rate_hz}")
-    return Config(manip, ctrl, _sea(raw), sim, _loop(raw), _mru(raw))
+    loop = _loop(raw)
+    for i in range(3):
+        span = manip.q_max[i] - manip.q_min[i]
+        if not 2.0 * loop.limit_margin[i] < span:
+            raise ConfigError(
+                f"loop.limit_margin[{i}]: {loop.limit_margin[i]} on both ends leaves nothing of the joint range "
+                f"geometry.q_min[{i}]..q_max[{i}] = {manip.q_min[i]}..{manip.q_max[i]}")
+    return Config(manip, ctrl, _sea(raw), sim, loop, _mru(raw))
+
+
+def check_live(cfg: Config, rate_hz: float, rate_field: str = "controller.rate_hz") -> None:
+    """Cross-checks of the [loop] settings against the rate the live loop runs at (``hil run``:
+    the rig's gateway.rate_hz, named by ``rate_field``); ConfigError naming the field.
+
+    - ``loop.telemetry_hz`` is decimated from the loop: it cannot exceed the loop rate;
+    - after the collect window (``collect_frac`` of the period) the loop sleeps until
+      ``spin_s`` before the next deadline: ``spin_s`` must fit in the rest of the period,
+      or the loop spins the whole cycle;
+    - ``sim.q0`` (where ``hil rig`` starts the simulated crane) must lie inside the
+      limit margins, or the gateway faults on its first cycle.
+    """
+    lp = cfg.loop
+    if not lp.telemetry_hz <= rate_hz:
+        raise ConfigError(f"loop.telemetry_hz: {lp.telemetry_hz:g} must be <= the loop rate "
+                          f"{rate_field} = {rate_hz:g}")
+    period_s = 1.0 / rate_hz
+    rest_s = (1.0 - lp.collect_frac) * period_s
+    if not lp.spin_s < rest_s:
+        raise ConfigError(f"loop.spin_s: {lp.spin_s:g} s must be shorter than the {1e3 * rest_s:.3g} ms left of the "
+                          f"{1e3 * period_s:.3g} ms period after loop.collect_frac = {lp.collect_frac:g} "
+                          f"(at {rate_field} = {rate_hz:g})")
 
 
 def raw_defaults() -> dict[str, Any]:
@@ -492,6 +569,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML (not UTF-8 text: byte {exc.start})") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

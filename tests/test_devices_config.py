@@ -264,7 +264,7 @@ FIELD_ERRORS = [
      "devices.encoder1.identity.vendor: unknown key (known here: product_code, revision, serial, vendor_id)"),
     ("devices.pressure.tpdo[1].cobid", 0x28E, "devices.pressure.tpdo[1].cobid: unknown key"),
     ("devices.pressure.tpdo[0].signals[2].unit", "Pa",
-     "devices.pressure.tpdo[0].signals[2].unit: unknown key (known here: name, object, offset, scale, type)"),
+     "devices.pressure.tpdo[0].signals[2].unit: unknown key (known here: max, min, name, object, offset, scale, type)"),
     # cia408 valves
     ("devices.valve1.rpdo[0].signals[1].object", "0x6300:2",
      "devices.valve1.rpdo[0].signals: must map 0x6040:0 (control word) then 0x6300:1 (setpoint)"),

@@ -196,3 +196,78 @@ def test_an_overrun_is_one_event_and_its_missed_deadlines_are_skipped_not_caught
     assert st.n + st.skipped <= elapsed_deadlines + 1
     assert summary["overrun_frac"] == st.overruns / st.n
     assert summary["skipped_frac"] == st.skipped / (st.n + st.skipped)
+
+
+def _hold(h):
+    h.run(0.1)
+    assert h.loop.command("mode", {"mode": "hold"})["accepted"]
+    h.run(0.1)
+    assert h.loop.mode == HOLD and not h.loop.safe
+
+
+def test_an_input_late_in_most_cycles_is_a_fault_sporadic_misses_are_not():
+    n = load_config().loop.missing_cycles_fault
+    h = Harness()
+    _hold(h)
+    for k in range(10 * n):                      # 30 % of the cycles without the frame, never 2 in a row
+        h.hw.silent = {"pot3 TPDO1"} if k % 10 in (0, 3, 6) else set()
+        h.offer_mru()
+        h.loop.cycle()
+    assert not h.loop.safe, h.loop.faults
+    h2 = Harness()
+    _hold(h2)
+    for k in range(6 * n):                       # 2 of 3 cycles late: never n in a row, but stale data
+        h2.hw.silent = {"pot3 TPDO1"} if k % 3 else set()
+        h2.offer_mru()
+        h2.loop.cycle()
+        if h2.loop.safe:
+            break
+    assert h2.loop.safe and h2.loop.faults[0].startswith("pot3 TPDO1: late or missing in"), h2.loop.faults
+
+
+def test_a_reset_leaves_the_safe_state_only_once_the_fault_is_gone():
+    h = Harness()
+    _hold(h)
+    calls = []
+    h.hw.reset_faults = lambda: calls.append(h.loop._k) or "fault reset sent to valve2"
+    h.hw.faults = ("devices.valve2: valve in FAULT_HOLD (setpoint timeout)",)
+    h.loop.cycle()
+    assert h.loop.safe
+    assert h.loop.command("reset", {})["accepted"]
+    for _ in range(10):
+        h.loop.cycle()
+    assert h.loop.safe and len(calls) == 1           # still faulted: the reset waits
+    assert h.loop.command("mode", {"mode": "hold"})["accepted"] is False
+    h.hw.faults = ()                                 # the valve took the fault reset
+    h.loop.cycle()
+    assert not h.loop.safe and h.loop.faults == []
+    events = [e["event"] for e in h.health]
+    assert events[-1] == "reset" and "reset_requested" in events
+    assert next(e for e in h.health if e["event"] == "reset_requested")["devices"] == "fault reset sent to valve2"
+
+
+def test_a_reset_is_refused_after_the_wait_if_the_fault_stays():
+    from hil.loop import RESET_WAIT_S
+
+    h = Harness()
+    _hold(h)
+    h.hw.faults = ("devices.valve1: EMCY 0x5000 (device hardware)",)
+    h.loop.cycle()
+    h.loop.command("reset", {})
+    for _ in range(round(RESET_WAIT_S * h.cfg.controller.rate_hz) + 2):
+        h.loop.cycle()
+    assert h.loop.safe and h.loop._reset_cycles == 0
+    refused = [e for e in h.health if e["event"] == "reset_refused"]
+    assert len(refused) == 1 and "EMCY 0x5000" in refused[0]["fault"]
+
+
+def test_the_mode_the_loop_is_in_is_a_no_op_nothing_recaptured():
+    h = Harness()
+    h.run(0.2)
+    assert h.loop.command("mode", {"mode": "compensate"})["accepted"]
+    h.run(h.cfg.loop.ramp_s + 0.2)
+    target = h.loop.law.target
+    assert h.loop.law.blend == 1.0
+    assert h.loop.command("mode", {"mode": "compensate"})["accepted"]
+    h.run(0.01)
+    assert h.loop.law.blend == 1.0 and h.loop.law.target == target
