@@ -194,7 +194,14 @@ class GatewayProcess:
         self._closers += [state_pub.close, health_pub.close]
         mru = MruFilter(self.cfg.mru, on_event=health_pub.put)
         self.hw = DeviceSetHardware(self._ds0, reopen=self._open_devices, on_event=health_pub.put)
-        self.loop = ControlLoop(self.cfg, self.hw, mru, publish=state_pub.put, publish_health=health_pub.put,
+        def publish_state(sample: dict) -> None:
+            try:
+                state_pub.put(zl.encode_json(sample))       # encoded here, in the loop's idle time
+            except ValueError as exc:                        # counted like the publisher's own errors
+                state_pub.errors += 1
+                state_pub.last_error = str(exc)
+
+        self.loop = ControlLoop(self.cfg, self.hw, mru, publish=publish_state, publish_health=health_pub.put,
                                 extra_telemetry=self.link_counters)
         self.mru_sub = zl.Subscriber(session, keys.mru, lambda d, info: mru.offer(d, time.monotonic()))
         self._closers.append(self.mru_sub.close)

@@ -354,8 +354,13 @@ class Publisher:
         """Items queued and not yet taken by the publishing thread."""
         return len(self._queue)
 
-    def put(self, obj: Mapping[str, Any]) -> None:
-        """Queue ``obj`` for publication; never blocks, never raises for a full queue."""
+    def put(self, obj: Mapping[str, Any] | bytes) -> None:
+        """Queue ``obj`` for publication; never blocks, never raises for a full queue.
+        ``bytes`` are taken as already encoded JSON (:func:`encode_json`): the caller then
+        pays for the encoding, in its own thread, instead of this one (the control
+        loop does so in the idle part of its period, so that no other thread of the
+        process holds the interpreter for the length of a JSON encoding when a
+        deadline comes)."""
         item = dict(obj) if isinstance(obj, Mapping) else obj
         with self._cond:
             if self._closing:
@@ -375,7 +380,7 @@ class Publisher:
                     return
                 item = self._queue.popleft()
             try:
-                self._send(encode_json(item))
+                self._send(item if isinstance(item, bytes) else encode_json(item))
                 self.sent += 1
             except (ValueError, zenoh.ZError) as exc:
                 self.errors += 1

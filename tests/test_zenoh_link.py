@@ -323,6 +323,19 @@ def test_publisher_put_never_blocks_and_drops_oldest(clients, keys, closer) -> N
     assert [p["seq"] for p, _ in got.items[4:]] == [100, 117, 118, 119, 120, 999]
 
 
+def test_publisher_sends_pre_encoded_bytes_as_they_are(clients, keys, closer) -> None:
+    a, b = clients(), clients()
+    got = Collect()
+    closer(Subscriber(b, keys.state, got))
+    pub = closer(Publisher(a, keys.state))
+    wait_until(lambda: pub.matching, "subscriber known")
+    pub.put(encode_json({"seq": 5, "q": [0.1, None]}))
+    pub.put({"seq": 6})
+    wait_until(lambda: len(got.items) == 2, "both samples")
+    assert [p for p, _ in got.items] == [{"seq": 5, "q": [0.1, None]}, {"seq": 6}]
+    assert got.items[0][1].encoding.startswith("application/json") and pub.errors == 0
+
+
 # --------------------------------------------------------------------------- commands
 def gateway_handler(name: str, args: dict) -> dict:
     if name == "stop":
