@@ -212,6 +212,7 @@ class DeviceSet:
         self._lock = threading.Lock()
         self._event = threading.Event()
         self._sync_time = math.nan
+        self._sync_wall = -math.inf        # time.time() when the cycle's SYNC was sent
         self._reading_done = True
         # heartbeat and EMCY bookkeeping, by node id
         self._by_node = {d.node_id: d for d in rig.devices}
@@ -341,14 +342,20 @@ class DeviceSet:
                 self.stats.last_bad = f"{slot.label}: {name} = {vals[v]:.6g} outside its plausible [{lo:g}, {hi:g}]"
                 return
         now = time.monotonic()
+        # stamped (by the bus: kernel or socketcand server, UNIX time) before this cycle's
+        # SYNC went out: an answer to an earlier SYNC, however late it is received here.
+        # Its values are the newest there are, but they are not this cycle's.
+        earlier = timestamp < self._sync_wall and abs(time.time() - timestamp) < 1.0
         with self._lock:
-            if self._reading_done:
+            if self._reading_done or earlier:
                 self.stats.late_tpdos += 1
             values = self.values
             for i, v in zip(slot.indices, vals):
                 values[i] = v
             slot.stamp = now
             slot.frame_time = timestamp
+            if earlier:
+                return
             if not slot.arrived:
                 slot.arrived = True
                 self._got += 1
@@ -398,6 +405,7 @@ class DeviceSet:
             self._event.clear()
             self._reading_done = False
             self._sync_time = now = time.monotonic()
+            self._sync_wall = time.time()
         frames = [(self.rig.gateway.sync_cob_id, b"")]
         if now >= self._hb_next:
             gw = self.rig.gateway

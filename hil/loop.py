@@ -51,7 +51,6 @@ IDLE = "idle"
 MODES = (IDLE, HOLD, COMPENSATE)
 _COMMAND_FIELDS: dict[str, tuple[str, ...]] = {"mode": ("mode",), "reset": ()}
 RESET_WAIT_S = 5.0          # a reset waits this long for a fault-free cycle (valve fault reset, node re-init)
-LATE_SHARE_FAULT = 0.5      # an input missing at the read in more than this share of recent cycles is a fault
 
 
 @dataclass(slots=True)
@@ -276,9 +275,9 @@ class ControlLoop:
             st[0], st[1], st[2] = run, k, share
             if run >= n:
                 return f"{label}: silent for {1e3 * run * self.period_s:.0f} ms (>= {n} cycles)"
-            if share > LATE_SHARE_FAULT:
-                return (f"{label}: late or missing in {100 * share:.0f} % of the last ~{2 * n} cycles "
-                        f"(> {100 * LATE_SHARE_FAULT:.0f} %)")
+            if share > self.cfg.loop.late_share_fault:
+                return (f"{label}: late or missing in {100 * share:.1f} % of the last ~{2 * n} cycles "
+                        f"(> {100 * self.cfg.loop.late_share_fault:.0f} %)")
         return None
 
     def _check(self, m: Measurement, now: float, now_mono: float) -> str | None:

@@ -181,6 +181,7 @@ class LoopSettings:
     limit_margin: tuple[float, float, float]
     ramp_s: float
     rt_priority: int                  # SCHED_FIFO priority of the cycle's thread (1-99), 0 = normal scheduling
+    late_share_fault: float           # an input missing at the read in more than this share of recent cycles
 
 
 @dataclass(frozen=True, slots=True)
@@ -495,6 +496,7 @@ def _loop(raw: dict[str, Any]) -> LoopSettings:
         limit_margin=_pos3(t, "loop", "limit_margin", allow_zero=True),
         ramp_s=_pos(t, "loop", "ramp_s", allow_zero=True),
         rt_priority=_int_in("loop.rt_priority", t["rt_priority"], 0, 99),
+        late_share_fault=_check("loop.late_share_fault", float(t["late_share_fault"]), 0.0, 1.0),
     )
 
 

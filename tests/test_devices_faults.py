@@ -146,3 +146,22 @@ def test_rig_with_ranges_round_trips_through_dataclasses():
     sig = next(s for d in rig.devices for p in d.tpdos for s in p.signals if s.name == "ps_pa")
     assert (sig.min, sig.max) == (-5.0e5, 2.45e7)
     assert dataclasses.replace(sig, min=0.0).min == 0.0
+
+
+def test_a_frame_stamped_before_this_cycles_sync_is_not_this_cycles_input():
+    import time
+
+    ds = DeviceSet(default_rig_config())
+    cob, slot = _pressure_slot(ds)
+    n = len(slot.indices)
+    scale = slot.codec.pdo.signals[0].scale
+    frame = bytearray(struct.pack("<" + "h" * n, *[round(1.0e7 / scale)] * n))
+    ds._sync_wall, ds._reading_done = time.time(), False     # as sync() leaves them
+    ds._on_tpdo(cob, frame, ds._sync_wall - 0.0013)       # answered the SYNC before, arrived after its read
+    assert not slot.arrived and ds.stats.late_tpdos == 1
+    assert ds.values[slot.indices[0]] == pytest.approx(1.0e7, rel=1e-4)   # still the newest reading
+    ds._on_tpdo(cob, frame, ds._sync_wall + 0.0004)       # this cycle's answer
+    assert slot.arrived and ds.stats.late_tpdos == 1
+    slot.arrived, ds._got = False, 0
+    ds._on_tpdo(cob, frame, ds._sync_wall - 3600.0)       # a clock an hour off: not judged by it
+    assert slot.arrived
