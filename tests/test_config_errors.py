@@ -519,10 +519,9 @@ def _cli_cases(tmp: Path) -> list[tuple[list[str], str]]:
     rig_dup = w("rig_dup.toml", _rig_text("node_id = 12", "node_id = 11"))
     rig_fast = w("rig_fast.toml", _rig_text("rate_hz = 500.0", "rate_hz = 1000.0"))
     rig_typo = w("rig_typo.toml", _rig_text("bitrate = 1000000", "bitrat = 1000000"))
-    rig_65 = w("rig_65.toml", _rig_text(
-        '{ object = "0x7130:4", type = "i16", name = "pb2_pa", scale = 762.9627369609058, offset = 0.0, min = -5.0e5, max = 2.45e7 },',
-        '{ object = "0x7130:4", type = "i16", name = "pb2_pa", scale = 762.9627369609058, offset = 0.0, min = -5.0e5, max = 2.45e7 },\n'
-        '  { object = "0x7130:8", type = "u8", name = "x_pa", scale = 1.0 },'))
+    pb2 = ('{ object = "0x7130:4", type = "i16", name = "pb2_pa", scale = 762.9627369609058, offset = 0.0, '
+           'min = -5.0e5, max = 2.45e7 },')
+    rig_65 = w("rig_65.toml", _rig_text(pb2, pb2 + '\n  { object = "0x7130:8", type = "u8", name = "x_pa", scale = 1.0 },'))
     return [
         (["sim", "--config", str(tmp / "missing.toml")], "missing.toml: cannot read"),
         (["sim", "--config", w("bad.toml", "[sim\n")], "not valid TOML"),

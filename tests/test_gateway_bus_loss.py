@@ -42,7 +42,9 @@ def _started(rig) -> DeviceSet:
 
 def test_a_killed_bus_is_a_fault_the_loop_survives_and_a_returned_bus_is_reopened(tmp_path: Path):
     cfg0 = load_config(None)
-    cfg = dataclasses.replace(cfg0, loop=dataclasses.replace(cfg0.loop, rt_priority=0, missing_cycles_fault=500))
+    # the bus is the fault here: the late-share check is off (a loaded machine makes the rig's answers late)
+    cfg = dataclasses.replace(cfg0, loop=dataclasses.replace(cfg0.loop, rt_priority=0, missing_cycles_fault=500,
+                                                             late_share_fault=1.0))
     events: list[dict] = []
     health: list[dict] = []
     with contextlib.ExitStack() as stack:
