@@ -249,6 +249,15 @@ class DeviceSet:
         self.network.listeners.append(_Counter(self))
         if self.recorder is not None:
             self.network.listeners.append(self.recorder)
+        if self.recorder is not None:              # canopen's SDO client sends through network.send_message
+            send_message, recorder = self.network.send_message, self.recorder
+
+            def send_and_record(can_id: int, data: bytes, remote: bool = False) -> None:
+                send_message(can_id, data, remote)
+                recorder.record_sent(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False,
+                                                 is_remote_frame=remote, timestamp=time.time()))
+
+            self.network.send_message = send_and_record
         for cob in self._slots:
             self.network.subscribe(cob, self._on_tpdo)
         for d in self.rig.devices:
@@ -279,8 +288,7 @@ class DeviceSet:
             node.sdo.MAX_RETRIES = 1
             self.network.add_node(node)
             drv.configure(node.sdo, gw.node_id)
-        self._hb_task = self.network.send_periodic(cob_heartbeat(gw.node_id), bytes((HB_OPERATIONAL,)),
-                                                   gw.heartbeat_ms / 1000.0)
+        self._hb_task = _Heartbeat(self, cob_heartbeat(gw.node_id), gw.heartbeat_ms / 1000.0)
         self.send(0x000, nmt_frame(NMT_START, 0))
         deadline = time.monotonic() + max(3.0 * max(d.heartbeat_ms for d in self.rig.devices) / 1000.0, 0.5)
         while True:
@@ -560,6 +568,31 @@ class DeviceSet:
         self._bus = None
         if self.recorder is not None and stop_recorder:
             self.recorder.stop()
+
+
+class _Heartbeat:
+    """The master heartbeat during start-up, from a thread of its own (through
+    :meth:`DeviceSet.send`, so recorded like every frame sent); the control cycle
+    takes it over (:meth:`DeviceSet.receive_inline`). A failed send ends the thread:
+    the devices then see the master go silent, which is the truth."""
+
+    def __init__(self, ds: DeviceSet, cob_id: int, period_s: float) -> None:
+        self._stop = threading.Event()
+
+        def run() -> None:
+            while not self._stop.is_set():
+                try:
+                    ds.send(cob_id, bytes((HB_OPERATIONAL,)))
+                except (can.CanError, OSError):
+                    return
+                self._stop.wait(period_s)
+
+        self._thread = threading.Thread(target=run, name="master-heartbeat", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
 
 
 class _Counter(can.Listener):

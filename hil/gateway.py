@@ -68,9 +68,7 @@ class DeviceSetHardware:
 
     def _recover(self) -> None:
         """Called each cycle while the bus is lost: start, or collect, one reopen attempt."""
-        if self._announced != self.ds.lost:
-            self._announced = self.ds.lost
-            self._event("bus_lost", fault=self.ds.lost)
+        self._announce()
         if self._reopen is None:
             return
         if self._attempt is not None:
@@ -105,6 +103,11 @@ class DeviceSetHardware:
             self._attempt = threading.Thread(target=attempt, name="bus-reopen", daemon=True)
             self._attempt.start()
 
+    def _announce(self) -> None:
+        if self._announced != self.ds.lost:
+            self._announced = self.ds.lost
+            self._event("bus_lost", fault=self.ds.lost)
+
     def start_cycle(self) -> None:
         if self.ds.lost is not None:
             self._recover()
@@ -130,6 +133,8 @@ class DeviceSetHardware:
 
     def read(self) -> Measurement:
         inp = self.ds.read()
+        if self.ds.lost is not None:
+            self._announce()                 # in the cycle that reads the loss, before the safe state
         v = inp.values
         spool = tuple(v[n] for n in self._spool)
         neutral = True

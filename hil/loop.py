@@ -243,6 +243,7 @@ class ControlLoop:
                 self.safe_confirmed = False
             elif kind == "reset":
                 self.stopped = False
+                self._miss.clear()                 # the operator's reset restarts the late-share memory
                 if self.safe:
                     hw_reset = getattr(self.hw, "reset_faults", None)
                     done = hw_reset() if hw_reset is not None else "no device reset"

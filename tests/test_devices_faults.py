@@ -96,6 +96,8 @@ def test_recording_goes_on_after_the_cycle_takes_the_bus(tmp_path):
     assert ids.count(0x080) == 21                      # the priming SYNC + 20 inline cycles
     assert ids.count(0x701) >= 1                       # the master heartbeat, now sent by the cycle
     assert ids.count(0x18E) >= 20                      # TPDOs received inline
+    sdo_requests = [i for i in ids if 0x601 <= i <= 0x67F]
+    assert len(sdo_requests) >= len(rig.devices)       # start-up's SDO requests (canopen's client) recorded too
 
 
 def test_reset_faults_sends_the_fault_reset_to_faulted_valves_only(started):

@@ -271,3 +271,22 @@ def test_the_mode_the_loop_is_in_is_a_no_op_nothing_recaptured():
     assert h.loop.command("mode", {"mode": "compensate"})["accepted"]
     h.run(0.01)
     assert h.loop.law.blend == 1.0 and h.loop.law.target == target
+
+
+def test_a_reset_restarts_the_late_share_memory():
+    h = Harness()
+    _hold(h)
+    n = h.cfg.loop.missing_cycles_fault
+    for k in range(6 * n):                       # 2 of 3 cycles late: the late-share fault
+        h.hw.silent = {"pot3 TPDO1"} if k % 3 else set()
+        h.loop.cycle()
+        if h.loop.safe:
+            break
+    assert h.loop.safe
+    h.hw.silent = set()
+    h.loop.command("reset", {})
+    h.loop.cycle()
+    assert not h.loop.safe
+    h.hw.silent = {"pot3 TPDO1"}                 # one sporadic miss after the reset: no fault
+    h.loop.cycle()
+    assert not h.loop.safe, h.loop.faults
