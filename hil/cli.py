@@ -12,20 +12,156 @@
     hil tune               tune the controller's gains on the rig model; a [controller] fragment for --config
     hil calibrate REC      fit the rig model's uncertain parameters to a recording (calibrated TOML, Fig. 9/10 plots)
 
-A configuration error prints one line naming the field and exits with code 2.
+A configuration error (a file that is missing or not TOML; a missing, misspelt,
+mistyped, out-of-range or contradictory field; a bus layout over its budget; a bad
+Zenoh config; a bad numeric option) prints one line naming the file and field and
+exits with code 2, before any process, bus or session is started: :func:`_preflight`
+validates every configuration the command was given first.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from hil.params import ConfigError, load_config
+from hil.rt import add_rt_argument, apply_rt_priority
 
 __all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its usage errors on one line (and exit code 2, as argparse)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
+def _one_line(text: str) -> str:
+    """A message on one line: Zenoh's source locations dropped, whitespace collapsed."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(text))
+    return " ".join(text.split())
+
+
+# Numeric options by their dest, whichever command has them: (rule text, predicate).
+_POSITIVE = ("must be > 0", lambda v: v > 0)
+_NON_NEGATIVE = ("must be >= 0", lambda v: v >= 0)
+_AT_LEAST_1 = ("must be >= 1", lambda v: v >= 1)
+_OPTION_RULES: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    **{k: _POSITIVE for k in ("duration", "eval_duration", "rate", "interval", "max_time", "segment",
+                              "max_rel_sigma", "sea_period", "bitrate")},
+    **{k: _NON_NEGATIVE for k in ("seed", "sea_height", "kp", "null_gain", "pi_kp", "pi_ki", "latency_ms",
+                                  "noise", "stats_interval", "robust_weight", "min_margin")},
+    **{k: _AT_LEAST_1 for k in ("iterations", "workers", "queue_frames", "max_nfev")},
+    "kd": ("must be in [0, 1]", lambda v: 0 <= v <= 1),
+    "ff_weight": ("must be in [0, 2]", lambda v: 0 <= v <= 2),
+    "max_saturation": ("must be in [0, 1]", lambda v: 0 <= v <= 1),
+    "zenoh_port": ("must be a TCP port in 1..65535", lambda v: 1 <= v <= 65535),
+    "port": ("must be a TCP port in 0..65535 (0: any free)", lambda v: 0 <= v <= 65535),
+}
+
+
+def check_options(a: argparse.Namespace) -> None:
+    """Every numeric option finite and inside its rule (:data:`_OPTION_RULES`); ConfigError naming it."""
+    for dest, value in sorted(vars(a).items()):
+        values = value if isinstance(value, list) else [value]
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue
+            option = "--" + dest.replace("_", "-")
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f"{option}: {v!r} must be finite")
+            rule = _OPTION_RULES.get(dest)
+            if rule is not None and not rule[1](v):
+                raise ConfigError(f"{option}: {v!r} {rule[0]}")
+
+
+def _in_file(path: Any, exc: ConfigError) -> ConfigError:
+    """The error with the file it came from in front (once)."""
+    msg = str(exc)
+    return ConfigError(msg if path is None or msg.startswith(str(path)) else f"{path}: {msg}")
+
+
+def _params(a: argparse.Namespace):
+    """The --config file over the defaults, validated; errors name the file and the field."""
+    path = getattr(a, "config", None)
+    try:
+        return load_config(path)
+    except ConfigError as exc:
+        raise _in_file(path, exc) from None
+
+
+def _demo_params(a: argparse.Namespace):
+    """What ``hil demo`` will run with: defaults, hil/data/demo.toml, then the user's --config."""
+    from importlib import resources
+
+    from hil.params import build_config, merge_overrides, raw_defaults, read_toml
+
+    demo = read_toml(Path(str(resources.files("hil").joinpath("data", "demo.toml"))))
+    raw = merge_overrides(raw_defaults(), demo)
+    try:
+        if a.config:
+            raw = merge_overrides(raw, read_toml(a.config))
+        return build_config(raw)
+    except ConfigError as exc:
+        raise _in_file(a.config, exc) from None
+
+
+def _rig(path: str | None):
+    from devices.config import load_rig_config
+
+    try:
+        return load_rig_config(path)
+    except ConfigError as exc:
+        raise _in_file(path, exc) from None
+
+
+def _live_checks(params, rig, rig_path: str | None) -> None:
+    """The [loop] settings against the rig's rate, and the rig's cycle against its bus budget."""
+    from devices.busload import cycle_budget
+    from hil.params import check_live
+
+    check_live(params, rig.gateway.rate_hz, "gateway.rate_hz")
+    b = cycle_budget(rig)
+    if not b.ok:
+        raise _in_file(rig_path, ConfigError(
+            f"bus.max_load_frac: the cycle's {b.frames_per_cycle} frames ({b.bits_per_cycle} bits) load the bus "
+            f"{100 * b.load_frac:.0f} % at gateway.rate_hz = {b.rate_hz:g} and bus.bitrate = {b.bitrate}, above "
+            f"{100 * b.max_load_frac:.0f} % (see hil busload)"))
+
+
+_PARAMS_COMMANDS = ("sim", "run", "rig", "platform", "tune", "calibrate", "report")
+
+
+def _preflight(a: argparse.Namespace) -> None:
+    """Validate every configuration of the command before it starts anything (ConfigError)."""
+    check_options(a)
+    cmd = a.command
+    params = None
+    if cmd in _PARAMS_COMMANDS and getattr(a, "config", None):
+        params = _params(a)
+    if cmd == "demo":
+        from importlib import resources
+
+        from devices.config import parse_rig_config
+
+        params = _demo_params(a)
+        import tomllib
+
+        rig = parse_rig_config(tomllib.loads(resources.files("hil").joinpath("data", "rig.toml").read_text("utf-8")))
+        _live_checks(params, rig, None)
+    if cmd in ("run", "rig", "busload"):
+        rig = _rig(a.rig)
+        if cmd == "run":
+            _live_checks(params if params is not None else load_config(), rig, a.rig)
+    if hasattr(a, "zenoh_mode"):
+        _zenoh_config(a)
 
 
 def _floats3(text: str) -> list[float]:
@@ -87,7 +223,7 @@ def _cmd_busload(a: argparse.Namespace) -> int:
     from devices.busload import cycle_budget
     from devices.config import load_rig_config
 
-    budget = cycle_budget(load_rig_config(a.config), a.rate)
+    budget = cycle_budget(load_rig_config(a.rig), a.rate)
     if a.json:
         print(json.dumps(budget.as_dict()))
     else:
@@ -106,10 +242,13 @@ def _zenoh_config(a: argparse.Namespace):
 
     try:
         if a.zenoh_config:
+            if not Path(a.zenoh_config).is_file():
+                raise ConfigError(f"{a.zenoh_config}: cannot read (no such file)")
             return zl.make_config(config_file=a.zenoh_config, allow_non_loopback=a.zenoh_allow_non_loopback)
-        return zl.make_config(a.zenoh_mode, port=a.zenoh_port)
+        mode = "router" if a.command == "router" else a.zenoh_mode
+        return zl.make_config(mode, port=a.zenoh_port)
     except ValueError as exc:
-        raise ConfigError(f"zenoh: {exc}") from None
+        raise ConfigError(_one_line(f"zenoh: {exc}")) from None
 
 
 def _add_zenoh_args(p: argparse.ArgumentParser, default_mode: str = "client") -> None:
@@ -205,12 +344,8 @@ def _cmd_router(a: argparse.Namespace) -> int:
 
     import zenoh
 
-    from hil import zenoh_link as zl
 
-    try:
-        cfg = zl.make_config("router", port=a.zenoh_port) if not a.zenoh_config else _zenoh_config(a)
-    except ValueError as exc:
-        raise ConfigError(f"zenoh: {exc}") from None
+    cfg = _zenoh_config(a)
     zenoh.init_log_from_env_or("error")      # RUST_LOG=...access_control=trace shows refusals
     try:
         session = zenoh.open(cfg)
@@ -290,8 +425,6 @@ def _cmd_run(a: argparse.Namespace) -> int:
         summary["mru_rejected"] = dict(gw.loop.mru.rejected)
         summary["mru_accepted"] = gw.loop.mru.accepted
         summary["faults"] = list(gw.loop.faults)
-        summary["bus"] = {"frames": gw.ds.stats.frames, "bad_frames": gw.ds.stats.bad_frames,
-                          "unknown_ids": gw.ds.stats.unknown_ids, "missing_tpdos": gw.ds.stats.missing_tpdos}
         print(json.dumps(summary) if a.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
         return 0
     finally:
@@ -345,7 +478,8 @@ def _cmd_rig(a: argparse.Namespace) -> int:
 class _Tracker:
     """The laser tracker of the paper's rig: the true earth-frame tool point of the
     simulated rig, published on hil/<rig>/tracker at 50 Hz (JSON: t_s, tool_earth_m,
-    heave_m, pitch_rad, q)."""
+    heave_m, pitch_rad, q). Its session also serves the rig's fault-injection queryable
+    (simulated_bus.faults.RigFaultServer, hil/<rig>/sim/fault)."""
 
     def __init__(self, runner, params, a: argparse.Namespace) -> None:
         import threading
@@ -355,7 +489,10 @@ class _Tracker:
         from hil import zenoh_link as zl
 
         self.runner, self.params = runner, params
+        from simulated_bus.faults import RigFaultServer
+
         self.session = zenoh.open(_zenoh_config(a))
+        self.faults = RigFaultServer(self.session, zl.Keys(a.rig_name), runner)
         self.pub = zl.Publisher(self.session, f"{zl.Keys(a.rig_name).prefix}/tracker")
         self.epoch = a.epoch
         self._stop = threading.Event()
@@ -385,6 +522,7 @@ class _Tracker:
                           "spool": [x[12], x[13], x[14]]})
 
     def close(self) -> None:
+        self.faults.close()
         self._stop.set()
         self._thread.join(1.0)
         self.pub.close()
@@ -392,7 +530,7 @@ class _Tracker:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil", description="Heave-compensation HIL gateway")
+    ap = _Parser(prog="hil", description="Heave-compensation HIL gateway")
     sub = ap.add_subparsers(dest="command", required=True)
     s = sub.add_parser(
         "sim", help="offline closed-loop simulation of the tool-point law on the rig model",
@@ -432,7 +570,8 @@ def _parser() -> argparse.ArgumentParser:
                        description="Each frame of the cycle (SYNC, TPDOs, RPDOs) with its worst-case bits "
                                    "(bit stuffing), the total and the load at the configured rate and bitrate. "
                                    "Exit code 1 if the load is above bus.max_load_frac.")
-    b.add_argument("--config", metavar="FILE", help="rig configuration (default: the simulated rig, hil/data/rig.toml)")
+    b.add_argument("--rig", "--config", dest="rig", metavar="FILE",
+                   help="rig configuration (default: the simulated rig, hil/data/rig.toml); --config is the old name")
     b.add_argument("--rate", type=float, metavar="HZ", help="control rate to evaluate (default: gateway.rate_hz)")
     b.add_argument("--json", action="store_true", help="one JSON object: frames_per_cycle, bits_per_cycle, load_frac, ...")
     b.set_defaults(func=_cmd_busload)
@@ -456,8 +595,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--verbose", action="store_true", help="print the joint positions and valve states every second")
     r.add_argument("--epoch", type=float, metavar="UNIX_S", help="platform time 0 (with --platform; shared with "
                                                                 "hil platform)")
-    r.add_argument("--tracker", action="store_true", help="publish the true tool point on hil/<rig>/tracker (Zenoh)")
+    r.add_argument("--tracker", action="store_true", help="publish the true tool point on hil/<rig>/tracker (Zenoh), "
+                                                          "and serve the fault-injection queryable hil/<rig>/sim/fault "
+                                                          "(docs/faults.md)")
     _add_zenoh_args(r)
+    add_rt_argument(r)
     r.set_defaults(func=_cmd_rig)
 
     pf = sub.add_parser("platform", help="Stewart platform simulator: MRU samples on Zenoh in real time",
@@ -471,6 +613,7 @@ def _parser() -> argparse.ArgumentParser:
                     metavar=("H_M", "HD_M_S", "PHI_RAD", "PHID_RAD_S"), help="Gaussian noise std per field")
     pf.add_argument("--duration", type=float, metavar="S")
     _add_zenoh_args(pf)
+    add_rt_argument(pf)
     pf.set_defaults(func=_cmd_platform)
 
     de = sub.add_parser("demo", help="the closed-loop demo: bus, rig, platform and gateway processes on loopback",
@@ -521,6 +664,7 @@ def _parser() -> argparse.ArgumentParser:
                                     "scouting off (there is no pip zenohd). Start it first.")
     ro.add_argument("--duration", type=float, metavar="S")
     _add_zenoh_args(ro)
+    add_rt_argument(ro)
     ro.set_defaults(func=_cmd_router)
 
     rn = sub.add_parser("run", help="the control process: CANopen devices, MRU over Zenoh, the tool-point law",
@@ -541,15 +685,25 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit codes: 0 done, 2 a configuration or usage error (one line on stderr), 1 Zenoh
+    could not open a session (one line), 130 interrupted; commands add their own."""
     args = _parser().parse_args(argv)
     try:
+        _preflight(args)
+        if getattr(args, "rt_priority", 0) and args.func is not _cmd_bus:   # hil bus applies its own
+            apply_rt_priority(args.rt_priority, f"hil {args.command}")
         return args.func(args)
     except ConfigError as exc:
-        print(f"hil: config error: {exc}", file=sys.stderr)
+        print(f"hil: config error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("hil: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if type(exc).__module__.split(".")[0] != "zenoh":
+            raise
+        print(f"hil {args.command}: zenoh: {_one_line(str(exc))}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

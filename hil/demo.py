@@ -32,9 +32,10 @@ from hil.recording import (
     summarize,
     to_timeseries,
 )
+from hil.rt import SIM_PRIORITY
 from simulated_bus.proc import python_cmd, run_process
 
-__all__ = ["format_demo_summary", "run_demo"]
+__all__ = ["DEMO_RIG_REPLACEMENTS", "demo_overrides", "demo_rig_text", "format_demo_summary", "run_demo", "to_toml"]
 
 RIG_NAME = "demo"
 
@@ -43,18 +44,39 @@ def _free_port() -> int:
     return zl.free_tcp_port()
 
 
-def _demo_config(out: Path, user_config: str | None) -> Path:
-    """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``."""
+#: the valves' watchdogs raised to match demo.toml's tolerance of VM stalls (rig.toml text replacements)
+DEMO_RIG_REPLACEMENTS = {"setpoint_timeout_ms = 100": "setpoint_timeout_ms = 400",
+                         "consumer_heartbeat_ms = 200": "consumer_heartbeat_ms = 600"}
+
+
+def demo_overrides() -> dict:
+    """hil/data/demo.toml as override tables (the demo's tolerance of a shared VM)."""
     import tomllib
 
+    return tomllib.loads(resources.files("hil").joinpath("data", "demo.toml").read_text(encoding="utf-8"))
+
+
+def demo_rig_text(bus_port: int, tolerant: bool = True) -> str:
+    """The shipped rig.toml on the virtual bus at ``bus_port``; with ``tolerant`` the valve
+    watchdogs of :data:`DEMO_RIG_REPLACEMENTS`."""
+    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
+    text = text.replace("port = 29536", f"port = {bus_port}")
+    if tolerant:
+        for a, b in DEMO_RIG_REPLACEMENTS.items():
+            text = text.replace(a, b)
+    return text
+
+
+def _demo_config(out: Path, user_config: str | None) -> Path:
+    """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``."""
     from hil.params import merge_overrides, raw_defaults, read_toml
 
-    base = tomllib.loads(resources.files("hil").joinpath("data", "demo.toml").read_text(encoding="utf-8"))
+    base = demo_overrides()
     if user_config:
         base = _deep_merge(base, read_toml(user_config))
     merge_overrides(raw_defaults(), base)  # refuses unknown keys, naming them
     path = out / "demo-config.toml"
-    path.write_text(_to_toml(base), encoding="utf-8")
+    path.write_text(to_toml(base), encoding="utf-8")
     return path
 
 
@@ -65,7 +87,7 @@ def _deep_merge(a: dict, b: dict) -> dict:
     return out
 
 
-def _to_toml(d: dict, prefix: str = "") -> str:
+def to_toml(d: dict, prefix: str = "") -> str:
     """Enough TOML for override tables of scalars and lists of numbers."""
     lines, tables = [], []
     for k, v in d.items():
@@ -77,7 +99,7 @@ def _to_toml(d: dict, prefix: str = "") -> str:
     if lines:
         out += (f"[{prefix}]\n" if prefix else "") + "\n".join(lines) + "\n"
     for k, v in tables:
-        out += _to_toml(v, f"{prefix}.{k}" if prefix else k)
+        out += to_toml(v, f"{prefix}.{k}" if prefix else k)
     return out
 
 
@@ -91,20 +113,16 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     zargs = ["--zenoh-port", str(zport), "--rig-name", RIG_NAME]
     cfg_args = ["--config", str(config_path)]
     rig_toml = out / "rig.toml"
-    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-    text = text.replace("port = 29536", f"port = {bport}")
-    # valve watchdogs to match the demo's tolerance of VM stalls (see hil/data/demo.toml)
-    text = text.replace("setpoint_timeout_ms = 100", "setpoint_timeout_ms = 400")
-    text = text.replace("consumer_heartbeat_ms = 200", "consumer_heartbeat_ms = 600")
-    rig_toml.write_text(text, encoding="utf-8")
+    rig_toml.write_text(demo_rig_text(bport), encoding="utf-8")
+    rt = ["--rt-priority", str(SIM_PRIORITY)]      # the simulated devices, as separate hardware (hil.rt)
     epoch = time.time() + 3.0
     recording = out / "telemetry.jsonl"
     gw_lines: list[str] = []
     bus_stats: dict = {}
     with contextlib.ExitStack() as stack:
-        stack.enter_context(run_process(python_cmd("-m", "hil", "router", *zargs), r"hil router:"))
+        stack.enter_context(run_process(python_cmd("-m", "hil", "router", *zargs, *rt), r"hil router:"))
         bus = stack.enter_context(run_process(
-            python_cmd("-m", "hil", "bus", "--port", str(bport)), r"listening on"))
+            python_cmd("-m", "hil", "bus", "--port", str(bport), *rt), r"listening on"))
         import zenoh
 
         session = zenoh.open(zl.make_config("client", port=zport))
@@ -113,9 +131,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
         stack.callback(recorder.close)
         stack.enter_context(run_process(python_cmd(
             "-m", "hil", "rig", "--rig", str(rig_toml), "--platform", "--epoch", repr(epoch), "--tracker",
-            *cfg_args, *zargs), r"hil rig: \d+ simulated"))
+            *cfg_args, *zargs, *rt), r"hil rig: \d+ simulated"))
         stack.enter_context(run_process(python_cmd(
-            "-m", "hil", "platform", "--epoch", repr(epoch), *cfg_args, *zargs), r"hil platform: publishing"))
+            "-m", "hil", "platform", "--epoch", repr(epoch), *cfg_args, *zargs, *rt), r"hil platform: publishing"))
         gw = stack.enter_context(run_process(python_cmd(
             "-m", "hil", "run", "--rig", str(rig_toml), "--start-mode", "compensate", "--json",
             "--duration", repr(duration_s), *cfg_args, *zargs), r"hil run: \d+ devices up", stop_timeout=10.0))

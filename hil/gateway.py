@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import signal
 import sys
 import threading
@@ -27,6 +26,7 @@ from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatu
 from hil.loop import ControlLoop, Measurement
 from hil.mru import MruFilter
 from hil.params import Config
+from hil.rt import IO_BELOW_LOOP, sched_fifo
 
 __all__ = ["DeviceSetHardware", "GatewayProcess", "live_config"]
 
@@ -90,11 +90,7 @@ class DeviceSetHardware:
             self._next_try = now + self.retry_s
 
             def attempt() -> None:
-                try:
-                    # not at the loop's real-time priority, which a new thread inherits
-                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-                except (OSError, AttributeError):
-                    pass
+                sched_fifo(0)        # not at the loop's real-time priority, which a new thread inherits
                 try:
                     self._result.append(self._reopen())
                 except Exception as exc:  # any failure is reported and retried
@@ -188,6 +184,9 @@ class GatewayProcess:
         if self.recorder is not None:
             self._closers.append(self.recorder.stop)
         self._closers.append(self._close_devices)
+        rt = self.cfg.loop.rt_priority
+        if rt > IO_BELOW_LOOP:      # every thread made from here (canopen, Zenoh, publishers) inherits it
+            sched_fifo(rt - IO_BELOW_LOOP)
         self._ds0 = self._open_devices()
         import zenoh
 
@@ -294,11 +293,11 @@ def realtime_tuning(switch_interval_s: float = 0.0005, rt_priority: int = 0) -> 
     if the real-time priority could not be had (None otherwise).
 
     - with ``rt_priority`` > 0 the calling thread (the cycle's; call this after every
-      other thread is started, so none inherits it) runs SCHED_FIFO at that
-      priority, as ros2_control's controller manager does: it preempts every normal
-      process the moment its deadline comes, instead of queueing behind the
-      simulated rig or a compiler on a busy core. The kernel's RT throttling
-      (``sched_rt_runtime_us``) still leaves the rest of the machine 5 %;
+      other thread is started: those run at ``rt_priority - 5``, see hil.rt) runs
+      SCHED_FIFO at that priority, as ros2_control's controller manager does: it
+      preempts every normal process the moment its deadline comes, instead of
+      queueing behind the simulated rig or a compiler on a busy core. The kernel's
+      RT throttling (``sched_rt_runtime_us``) still leaves the rest of the machine 5 %;
     - the GIL switch interval drops from 5 ms to ``switch_interval_s``, so a thread
       woken at its deadline waits at most that long for another thread (a Zenoh
       callback, the telemetry encoder) to hand over the interpreter;
@@ -309,12 +308,9 @@ def realtime_tuning(switch_interval_s: float = 0.0005, rt_priority: int = 0) -> 
     import gc
 
     note = None
-    if rt_priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
-        except (OSError, AttributeError) as exc:
-            note = (f"loop.rt_priority = {rt_priority}: not permitted here ({exc}); running at normal priority "
-                    "(grant CAP_SYS_NICE or an rtprio limit, or set loop.rt_priority = 0)")
+    if rt_priority > 0 and sched_fifo(rt_priority) is not None:
+        note = (f"loop.rt_priority = {rt_priority}: SCHED_FIFO not permitted here; running at normal priority "
+                "(grant CAP_SYS_NICE or an rtprio limit, or set loop.rt_priority = 0)")
     sys.setswitchinterval(switch_interval_s)
     gc.collect()
     gc.freeze()

@@ -69,6 +69,11 @@ class SimulatedNode:
         self.node.add_write_callback(self._on_write)
         network.add_node(self.node)
         self.sent = 0
+        # fault injection (simulated_bus.faults): stop answering SYNC / stop the heartbeat
+        self.silent = False
+        self.silent_heartbeat = False
+        self.send_errors = 0               # frames the bus refused (e.g. while it is down)
+        self.resets = 0
 
     def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
         if 0x1400 <= index <= 0x1BFF or index in (0x1016, 0x2000):
@@ -119,7 +124,53 @@ class SimulatedNode:
             self.sent += 1
 
     def emcy(self, code: int, register: int = 0x11) -> None:
-        self.network.send_message(0x80 + self.dev.node_id, encode_emcy(code, register))
+        """Send an EMCY frame; a bus that refuses it (down, reconnecting) is counted, not raised."""
+        try:
+            self.network.send_message(0x80 + self.dev.node_id, encode_emcy(code, register))
+        except Exception:  # noqa: BLE001 - the bus is down: a real node's frame would be lost too
+            self.send_errors += 1
+
+    def heartbeat_ms(self) -> int:
+        """The producer heartbeat time in 0x1017, ms (0: off)."""
+        return struct.unpack("<H", self.node.get_data(0x1017, 0))[0]
+
+    def restart_heartbeat(self) -> None:
+        """Start the heartbeat again from 0x1017 (after a reconnect), unless silenced or off."""
+        if not self.silent_heartbeat and self.node.nmt.state != "INITIALISING":
+            self.node.nmt.start_heartbeat(self.heartbeat_ms())
+
+    def set_silent(self, pdo: bool, heartbeat: bool) -> None:
+        """Fault injection: stop (or resume) the TPDOs and the heartbeat. A silenced node
+        still answers SDO requests (its start-up by the master restarts no heartbeat)."""
+        self.silent = pdo
+        self.silent_heartbeat = heartbeat
+        if heartbeat:
+            self.node.nmt.stop_heartbeat()
+        else:
+            self.restart_heartbeat()
+
+    def reset_node(self, keep_config: bool = False) -> None:
+        """NMT reset as a real node does it: heartbeat stops, the object dictionary returns
+        to its defaults (unless ``keep_config``: parameters stored in the device), the
+        boot-up message goes out and the node enters PRE-OPERATIONAL (heartbeat from 0x1017,
+        off by default)."""
+        self.node.nmt.stop_heartbeat()
+        if not keep_config:
+            ident = {s: self.node.get_data(0x1018, s) for s in (1, 2, 3, 4)}
+            self.node.data_store.clear()
+            for s, v in ident.items():
+                self.node.set_data(0x1018, s, v)
+        self._dirty = True
+        self._reset_application()
+        self.resets += 1
+        try:
+            self.node.nmt.send_command(0x81)   # reset: state INITIALISING, boot-up message
+            self.node.nmt.send_command(0x80)   # -> PRE-OPERATIONAL, heartbeat from 0x1017
+        except Exception:  # noqa: BLE001 - bus down: the boot-up message is lost
+            self.send_errors += 1
+
+    def _reset_application(self) -> None:
+        """Device-specific state back to power-on (valves override this)."""
 
 
 class SimulatedSensor(SimulatedNode):
@@ -134,7 +185,6 @@ class SimulatedSensor(SimulatedNode):
                 if s.name not in SENSOR_WIRING:
                     raise ValueError(f"devices.{dev.name}: no rig reading is wired to signal {s.name!r}")
                 self._wiring[(s.index, s.subindex)] = SENSOR_WIRING[s.name]
-        self.silent = False                # fault injection hook: stop answering
 
     def on_sync(self, out: list[tuple[int, bytes]]) -> None:
         if self.silent or not self.operational:
@@ -163,6 +213,19 @@ class SimulatedValve(SimulatedNode):
         self._rpdo_cob = None
         self._master_cob = None
         self._master_id = 0
+
+    def _reset_application(self) -> None:
+        with self._lock:
+            self.state = STATE_DISABLED
+            self.hb_lost = self.setpoint_timeout = False
+            self.setpoint_frac = 0.0
+            self._last_cw = 0
+
+    def internal_fault(self, code: int) -> None:
+        """Fault injection: an internal fault (e.g. 0x5000 device hardware): FAULT_HOLD
+        (neutral spool), EMCY with ``code``; cleared by the control word's reset bit."""
+        with self._lock:
+            self._fault(code)
 
     # --- configuration read back from the OD
     def refresh_maps(self) -> None:
@@ -254,7 +317,7 @@ class SimulatedValve(SimulatedNode):
         return status_word(self.state, self.hb_lost, self.setpoint_timeout)
 
     def on_sync(self, out: list[tuple[int, bytes]]) -> None:
-        if not self.operational:
+        if self.silent or not self.operational:
             return
         actual = round(self._spool_actual() * SPOOL_FULL_SCALE)
         actual = max(-32768, min(32767, actual))

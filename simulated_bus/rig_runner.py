@@ -12,10 +12,20 @@ behind (a stalled machine), the lag is dropped and counted, never caught up in a
 burst. The platform motion, if given, drives the base: at the simulation time,
 or, with ``epoch_s``, at the wall-clock time since that epoch, the clock the
 Stewart platform simulator publishes its MRU samples on.
+
+The bus link is watched (every ``link_check_s``): when the bus goes away (the
+virtual bus server killed or restarted) the runner tears its side down and
+reconnects by itself, retrying every ``reconnect_s``, while the model keeps
+running; the nodes keep their NMT and valve states, as real devices on a cut
+cable do (a valve's heartbeat consumer trips meanwhile: FAULT_HOLD, neutral).
+After the reconnect the heartbeats start again. ``link_losses`` and
+``reconnects`` count this.
 """
 
 from __future__ import annotations
 
+import contextlib
+import socket
 import threading
 import time
 
@@ -39,7 +49,8 @@ class RigRunner:
 
     def __init__(self, rig: RigConfig, params: Config, bus: can.BusABC | None = None,
                  platform: PlatformMotion | None = None, epoch_s: float | None = None,
-                 tick_s: float = 0.001, max_lag_s: float = 0.05) -> None:
+                 tick_s: float = 0.001, max_lag_s: float = 0.05, link_check_s: float = 0.05,
+                 reconnect_s: float = 0.1) -> None:
         self.rig = rig
         self.params = params
         self.model = RigModel(params.manipulator, params.sim.rig_step_s)
@@ -61,6 +72,12 @@ class RigRunner:
         self.steps = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._link_thread: threading.Thread | None = None
+        self.link_check_s = link_check_s
+        self.reconnect_s = reconnect_s
+        self.link_up = False
+        self.link_losses = 0
+        self.reconnects = 0
         self.error: BaseException | None = None
 
     def _base_at(self, t_s: float):
@@ -91,8 +108,81 @@ class RigRunner:
         for n in self.nodes:
             n.node.nmt.send_command(0x81)   # reset: boot-up message
             n.node.nmt.send_command(0x80)   # -> PRE-OPERATIONAL, heartbeat from 0x1017
+        self.link_up = True
         self._thread = threading.Thread(target=self._run, name="rig-runner", daemon=True)
         self._thread.start()
+        if self._own_bus:
+            self._link_thread = threading.Thread(target=self._watch_link, name="rig-link", daemon=True)
+            self._link_thread.start()
+
+    # ------------------------------------------------------------------ the bus link
+    def _link_lost(self) -> bool:
+        """True if the bus is gone: the notifier died, or (socketcand) the server closed our socket."""
+        net = self.network
+        if net.notifier is not None and net.notifier.exception is not None:
+            return True
+        # devices.socketcand's client raises on EOF (the notifier stops with it); python-can's
+        # own socketcand client reads EOF as "no frame", so peek at its socket
+        sock = getattr(self._bus, "_SocketCanDaemonBus__socket", None)
+        if sock is None:
+            return False
+        try:
+            return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError:
+            return True
+
+    def _server_listening(self) -> bool:
+        opts = self.rig.bus.options
+        if self.rig.bus.interface != "socketcand":
+            return True
+        try:
+            with socket.create_connection((opts.get("host", "127.0.0.1"), int(opts["port"])), timeout=0.5):
+                return True
+        except OSError:
+            return False
+
+    def _watch_link(self) -> None:
+        while not self._stop.wait(self.link_check_s):
+            if not self._link_lost():
+                continue
+            self.link_up = False
+            self.link_losses += 1
+            for n in self.nodes:
+                n.node.nmt.stop_heartbeat()
+            with contextlib.suppress(Exception):
+                disconnect(self.network, self._bus)
+            self._bus = None
+            while not self._stop.is_set():
+                # probe first: python-can's connect spins for 10 s without sleeping on a refused port
+                if self._server_listening():
+                    try:
+                        bus = open_bus(self.rig)
+                    except Exception:  # noqa: BLE001 - not there yet: retry
+                        bus = None
+                    if bus is not None:
+                        self._bus = bus
+                        self.network.bus = bus
+                        self.network.connect()
+                        for n in self.nodes:
+                            n.restart_heartbeat()
+                        self.link_up = True
+                        self.reconnects += 1
+                        break
+                self._stop.wait(self.reconnect_s)
+
+    def fault_status(self) -> dict:
+        """Every node's NMT state (valves: state, status word, EMCYs sent), and the link counters."""
+        nodes = {}
+        for n in self.nodes:
+            d = {"nmt": n.node.nmt.state, "silent": n.silent, "silent_heartbeat": n.silent_heartbeat,
+                 "resets": n.resets, "send_errors": n.send_errors}
+            if n in self.valve_nodes:
+                d.update(state=n.state, status=n.status, hb_lost=n.hb_lost, emcy_sent=list(n.emcy_sent[-8:]))
+            nodes[n.dev.name] = d
+        return {"nodes": nodes, "link_up": self.link_up, "link_losses": self.link_losses,
+                "reconnects": self.reconnects, "sim_time_s": self.sim_time_s, "lag_drops": self.lag_drops}
 
     def _run(self) -> None:
         try:
@@ -135,9 +225,12 @@ class RigRunner:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        if self._link_thread is not None:
+            self._link_thread.join(timeout=3.0)
         for n in self.nodes:
             n.node.nmt.stop_heartbeat()
-        disconnect(self.network, self._bus if self._own_bus else None)
+        if self._bus is not None or self.network.notifier is not None:
+            disconnect(self.network, self._bus if self._own_bus else None)
         self._bus = None
         if self.error is not None:
             raise RuntimeError("rig runner thread failed") from self.error

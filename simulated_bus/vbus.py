@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import heapq
 import json
 import logging
 import selectors
@@ -82,6 +83,7 @@ from typing import Any
 from devices.busload import (
     frame_bits,  # worst-case bits of a frame: one definition for gateway and bus
 )
+from simulated_bus.faults import BusFaults
 
 __all__ = [
     "DEFAULT_BITRATE",
@@ -110,6 +112,7 @@ RECV_BYTES = 262144      # one recv per readable client per loop turn
 SEND_COALESCE = 262144   # join queued chunks up to this size before one send()
 SNAPSHOT_S = 0.25        # statistics snapshot period
 SNAPSHOT_KEEP = 41       # 10 s of snapshots
+CLOSED_KEEP = 64         # closed clients whose final counters stats() still reports
 
 #: python-can's socketcand client logger (named after its module).
 SOCKETCAND_LOGGER = "can.interfaces.socketcand.socketcand"
@@ -266,6 +269,10 @@ class VirtualBusServer:
         self._malformed_closed = 0         # malformed / drops of clients already gone
         self._drops_closed = 0
         self._error: BaseException | None = None
+        self.faults = BusFaults()          # fault rules (``< fault JSON >``; simulated_bus.faults)
+        self._delayed: list[tuple[float, int, _Channel, bytes, int, bytes, _Client | None]] = []
+        self._delay_seq = 0
+        self._closed_info: deque[dict[str, Any]] = deque(maxlen=CLOSED_KEEP)
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> VirtualBusServer:
@@ -341,6 +348,7 @@ class VirtualBusServer:
         chans: dict[str, Any] = {}
         with self._lock:
             clients = [c.info() for c in self._clients.values()]
+            closed = list(self._closed_info)
             for ch in self._channels.values():
                 frames, bits = ch.frames, ch.bits
                 t_ref, f_ref, b_ref = ch.snaps[0]
@@ -367,11 +375,17 @@ class VirtualBusServer:
             "accepted": self._accepted, "disconnects": self._disconnects, "rejected": self._rejected,
             "malformed": self._malformed_closed + sum(c["malformed"] for c in clients),
             "drops": self._drops_closed + sum(c["drops"] for c in clients),
+            "closed_clients": closed,
+            "faults": {"active": self.faults.active, "commands": self.faults.commands,
+                       "refused": self.faults.refused, "injected": self.faults.injected,
+                       "dropped": self.faults.dropped, "delayed": self.faults.delayed},
         }
 
     # ----------------------------------------------------------------- the loop
     def _run(self) -> None:
-        sel = selectors.DefaultSelector()
+        # select(2) takes its timeout in microseconds (epoll and poll round up to whole
+        # milliseconds): delayed frames (fault injection) leave when they are due
+        sel = selectors.SelectSelector()
         self._sel = sel
         sel.register(self._lsock, selectors.EVENT_READ, None)
         sel.register(self._wake_r, selectors.EVENT_READ, False)
@@ -386,6 +400,12 @@ class VirtualBusServer:
                 timeout = next_snap - now
                 if held:
                     timeout = min(timeout, min(c.hold_until for c in held) - now)
+                if self._delayed:
+                    timeout = min(timeout, self._delayed[0][0] - now)
+                if self.faults.active:
+                    nd = self.faults.next_due(now)
+                    if nd is not None:
+                        timeout = min(timeout, nd)
                 events = sel.select(max(timeout, 0.0))
                 for key, mask in events:
                     c = key.data
@@ -407,6 +427,8 @@ class VirtualBusServer:
                             _log.exception("vbus: client %s: unexpected error, closing it", c.peer)
                             self._close(c)
                 now = time.monotonic()
+                if self._delayed or self.faults.active:
+                    self._release_faulty(now)
                 if held:
                     for c in [c for c in held if c.hold_until <= now]:
                         held.remove(c)
@@ -485,6 +507,11 @@ class VirtualBusServer:
                 c.channel.clients.remove(c)
             self._malformed_closed += c.malformed
             self._drops_closed += c.drops
+            if c.channel is not None:
+                info = c.info()
+                info["state"] = "closed"
+                info["queued"] = 0
+                self._closed_info.append(info)
         if c in self._held:
             self._held.remove(c)
         c.out.clear()
@@ -578,6 +605,19 @@ class VirtualBusServer:
             self._flush(c)
         elif cmd == b"echo" and len(toks) == 1:
             self._reply(c, _ECHO)
+        elif cmd == b"fault" and len(toks) >= 2:
+            raw = p[p.find(b"fault") + 5:].strip()
+            try:
+                obj = json.loads(raw.decode("utf-8"))
+            except (ValueError, UnicodeDecodeError) as exc:
+                self.faults.refused += 1
+                ans = {"ok": False, "error": f"command: not JSON: {exc}"}
+            else:
+                ans = self._fault_command(obj)
+            self._reply(c, json.dumps(ans).encode() + b"\n")
+            c.close_after_flush = True
+            c.inbuf = b""
+            self._flush(c)
         else:
             c.malformed += 1
             self._reply(c, b"< error unknown command >")
@@ -620,6 +660,16 @@ class VirtualBusServer:
                 if not ts:
                     ts = b"%.6f" % time.time()
                 idb, ext = idt
+                if self.faults.active and not ext:
+                    r = self.faults.filter(ch.name, int(idb, 16), hexb, time.monotonic())
+                    if r is None:
+                        continue
+                    due, hexb = r
+                    n = len(hexb) // 2
+                    if due:
+                        self._delay_seq += 1
+                        heapq.heappush(self._delayed, (due, self._delay_seq, ch, idb, n, hexb, c))
+                        continue
                 frames.append(b" ".join((b"< frame", idb, ts, hexb, b">")))
                 bits += _BITS[ext][n]
                 n_ext += ext
@@ -664,9 +714,43 @@ class VirtualBusServer:
         self._idcache[tok] = r
         return r
 
-    def _fanout(self, src: _Client, ch: _Channel, frames: list[bytes], bits: int, n_ext: int) -> None:
+    def _fault_command(self, obj: Any) -> dict[str, Any]:
+        with self._lock:
+            load = {}
+            now = time.monotonic()
+            for ch in self._channels.values():
+                t_ref, _, b_ref = ch.snaps[0]
+                for t, _f, b in ch.snaps:
+                    if t <= now - 1.0:
+                        t_ref, b_ref = t, b
+                load[ch.name] = (ch.bits - b_ref) / max(now - t_ref, 1e-9) / self.bitrate
+        return self.faults.command(obj, self.channel_names, time.monotonic(), load, self.bitrate)
+
+    def _release_faulty(self, now: float) -> None:
+        """Deliver the delayed frames that are due and the frames the fault rules inject."""
+        batches: dict[tuple[int, int], tuple[_Channel, _Client | None, list[bytes], list[int]]] = {}
+        ts = b"%.6f" % time.time()
+        dl = self._delayed
+        while dl and dl[0][0] <= now:
+            _due, _seq, ch, idb, n, hexb, src = heapq.heappop(dl)
+            b = batches.setdefault((id(ch), id(src)), (ch, src, [], [0]))
+            b[2].append(b" ".join((b"< frame", idb, ts, hexb, b">")))
+            b[3][0] += _BITS[0][n]
+        if self.faults.active:
+            by_name = {c.name: c for c in self._channels.values()}
+            for name, frames in self.faults.due(now).items():
+                ch = by_name[name]
+                b = batches.setdefault((id(ch), 0), (ch, None, [], [0]))
+                for cob, hexb in frames:
+                    b[2].append(b" ".join((b"< frame", b"%03X" % cob, ts, hexb, b">")))
+                    b[3][0] += _BITS[0][len(hexb) // 2]
+        for ch, src, frames, bits in batches.values():
+            self._fanout(src, ch, frames, bits[0], 0)
+
+    def _fanout(self, src: _Client | None, ch: _Channel, frames: list[bytes], bits: int, n_ext: int) -> None:
         n = len(frames)
-        src.frames_in += n
+        if src is not None:
+            src.frames_in += n
         ch.frames += n
         ch.bits += bits
         ch.frames_ext += n_ext
@@ -830,6 +914,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
                     help=f"per-client send queue, frames (default {DEFAULT_QUEUE_FRAMES})")
     ap.add_argument("--query", action="store_true",
                     help="print the statistics of the server running at --host/--port as JSON and exit")
+    from hil.rt import add_rt_argument
+
+    add_rt_argument(ap)
     return ap
 
 
@@ -855,6 +942,10 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
             print(f"{prog}: no server at {a.host}:{a.port}: {exc}", file=sys.stderr)
             return 1
         return 0
+    if a.rt_priority:
+        from hil.rt import apply_rt_priority
+
+        apply_rt_priority(a.rt_priority, prog)      # before the server's thread: it inherits it
     try:
         server = VirtualBusServer(host=a.host, port=a.port, channels=a.channels, bitrate=a.bitrate,
                                   queue_frames=a.queue_frames)

@@ -248,8 +248,8 @@ def test_params_contradictions_are_named(user, field):
     ({"loop": {"telemetry_hz": 600.0}}, 500.0, "loop.telemetry_hz"),
     ({"loop": {"telemetry_hz": 200.0}}, 100.0, "loop.telemetry_hz"),
     ({"loop": {"spin_s": 0.001}}, 500.0, "loop.spin_s"),                       # 0.5 x 2 ms left: 1 ms
-    ({"loop": {"collect_frac": 0.9}}, 500.0, "loop.spin_s"),                  # 0.2 ms left < 0.3 ms spin
-    ({}, 2000.0, "loop.spin_s"),                                             # 0.25 ms left < 0.3 ms
+    ({"loop": {"collect_frac": 0.9, "spin_s": 0.0003}}, 500.0, "loop.spin_s"),  # 0.2 ms left < 0.3 ms spin
+    ({"loop": {"spin_s": 0.0003}}, 2000.0, "loop.spin_s"),                     # 0.25 ms left < 0.3 ms
 ])
 def test_live_loop_settings_against_the_loop_rate(user, rate_hz, field):
     cfg = load_config(overrides=user)
@@ -485,7 +485,7 @@ def test_preflight_run_checks_the_loop_against_the_rig_rate(tmp_path):
 
 
 def test_preflight_demo_validates_the_user_file_over_demo_toml(tmp_path):
-    cfg = _write(tmp_path, "c.toml", "[loop]\ncollect_frac = 0.9\n")
+    cfg = _write(tmp_path, "c.toml", "[loop]\ncollect_frac = 0.95\nspin_s = 0.0003\n")
     assert _error(cli._preflight, _ns(["demo", "--config", cfg])).startswith("loop.spin_s")
     missing = str(tmp_path / "nope.toml")
     assert _error(cli._preflight, _ns(["demo", "--config", missing])).startswith(f"{missing}: cannot read")

@@ -12,99 +12,23 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from importlib import resources
 
 import pytest
-import zenoh
 
-from hil import zenoh_link as zl
-from simulated_bus.proc import python_cmd, run_process
-from simulated_bus.vbus import run_server_process
+from simulated_bus.system import System, wait_for
 
 RIG = "e2e"
 
 
-class Operator:
-    """A Zenoh client: sends commands, keeps the last state, every health event and tracker sample."""
-
-    def __init__(self, port: int) -> None:
-        self.port = port
-        self.session = zenoh.open(zl.make_config("client", port=port))
-        self.keys = zl.Keys(RIG)
-        self.lock = threading.Lock()
-        self.states: list[dict] = []
-        self.health: list[dict] = []
-        self.tracker: list[dict] = []
-        self.alive: list[bool] = []
-        self.subs = [
-            zl.Subscriber(self.session, self.keys.state, lambda d, i: self._add(self.states, d)),
-            zl.Subscriber(self.session, self.keys.health, lambda d, i: self._add(self.health, d)),
-            zl.Subscriber(self.session, f"{self.keys.prefix}/tracker", lambda d, i: self._add(self.tracker, d)),
-        ]
-        self.watch = zl.watch_alive(self.session, self.keys, self.alive.append)
-
-    def _add(self, lst, d):
-        with self.lock:
-            lst.append(d)
-
-    def command(self, name: str, **args) -> dict:
-        return zl.send_command(self.session, self.keys, name, args, timeout_s=5.0)
-
-    def last_state(self) -> dict:
-        with self.lock:
-            return self.states[-1] if self.states else {}
-
-    def close(self) -> None:
-        self.watch.close()
-        for s in self.subs:
-            s.close()
-        self.session.close()
-
-
-def wait_for(cond, timeout_s: float = 10.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
-
-
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("e2e")
-    zport = zl.free_tcp_port()
-    zargs = ["--zenoh-port", str(zport), "--rig-name", RIG]
-    cfg = tmp / "cfg.toml"
-    # this tests function, not timing: thresholds far above the VM's stalls (up to ~35 ms, more
-    # while the rest of the suite has just run), so a stall cannot trip the safe state
-    cfg.write_text("[mru]\nstale_s = 0.3\n[loop]\nmissing_cycles_fault = 150\n", encoding="utf-8")
-    epoch = time.time() + 2.0
-    with run_process(python_cmd("-m", "hil", "router", *zargs), r"hil router:") as router, \
-            run_server_process(channels=("vcan0",)) as bus:
-        rig_toml = tmp / "rig.toml"
-        text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-        text = text.replace("port = 29536", f"port = {bus.port}")
-        text = text.replace("setpoint_timeout_ms = 100", "setpoint_timeout_ms = 400")
-        text = text.replace("consumer_heartbeat_ms = 200", "consumer_heartbeat_ms = 600")
-        rig_toml.write_text(text, encoding="utf-8")
-        op = Operator(zport)
-        try:
-            with run_process(python_cmd("-m", "hil", "rig", "--rig", str(rig_toml), "--platform", "--epoch",
-                                        repr(epoch), "--tracker", "--config", str(cfg), *zargs),
-                             r"hil rig: \d+ simulated") as rig, \
-                    run_process(python_cmd("-m", "hil", "platform", "--epoch", repr(epoch), "--config", str(cfg),
-                                           *zargs), r"hil platform: publishing") as platform, \
-                    run_process(python_cmd("-m", "hil", "run", "--rig", str(rig_toml), "--config", str(cfg),
-                                           "--json", *zargs), r"hil run: \d+ devices up",
-                                stop_timeout=10.0) as gateway:
-                procs = {"router": router, "rig": rig, "platform": platform, "gateway": gateway}
-                yield op, procs
-        finally:
-            op.close()
-    for name, p in procs.items():        # nothing left behind
+    # this tests function, not timing: System(tolerant=True) uses hil demo's thresholds, far
+    # above the VM's stalls (up to ~35 ms, more while the rest of the suite has just run)
+    s = System(tmp_path_factory.mktemp("e2e"), RIG, tolerant=True, record_frames=False, watch_bus=False)
+    with s:
+        yield s.operator, s.procs
+    for name, p in s.procs.items():        # nothing left behind
         assert not p.alive(), f"{name} still running"
         with pytest.raises(ProcessLookupError):
             os.kill(p.pid, 0)

@@ -1,0 +1,65 @@
+"""Real-time scheduling of this project's processes and threads (Linux SCHED_FIFO).
+
+A thread at SCHED_FIFO priority p runs the moment it is runnable, ahead of every
+normal (SCHED_OTHER) thread and every FIFO thread below p; threads it creates
+inherit the policy. The kernel's RT throttling (``/proc/sys/kernel/
+sched_rt_runtime_us``, 95 % by default) still leaves the rest of the machine a
+share, so a runaway FIFO thread cannot lock it up.
+
+Priorities used (highest first):
+    50  the gateway's control cycle (``loop.rt_priority``)
+    45  the gateway's other threads: Zenoh, telemetry, commands (``loop.rt_priority`` - 5)
+    40  the simulated hardware of ``hil demo`` and the fault tests: rig, bus, platform,
+        router (``--rt-priority``), because on a lab they are separate devices that do
+        not queue behind whatever else this PC runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+__all__ = ["IO_BELOW_LOOP", "SIM_PRIORITY", "add_rt_argument", "apply_rt_priority", "sched_fifo"]
+
+IO_BELOW_LOOP = 5        # the gateway's non-cycle threads run this far below loop.rt_priority
+SIM_PRIORITY = 40        # the simulated devices of hil demo
+
+
+def sched_fifo(priority: int) -> str | None:
+    """Put the calling thread (and every thread it creates from now on) at SCHED_FIFO
+    ``priority``; 0 puts it back to normal scheduling. Returns None, or a one-line
+    note saying why it could not (no permission, not Linux)."""
+    try:
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError) as exc:
+        return f"SCHED_FIFO {priority}: not permitted here ({exc})"
+    return None
+
+
+def _priority(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= v <= 99:
+        raise argparse.ArgumentTypeError(f"{v} is outside 0..99")
+    return v
+
+
+def add_rt_argument(ap: argparse.ArgumentParser) -> None:
+    """``--rt-priority N`` for the processes that emulate hardware (rig, bus, platform, router)."""
+    ap.add_argument("--rt-priority", type=_priority, default=0, metavar="N",
+                    help="run this process at SCHED_FIFO priority N (1-99; 0, the default: normal). "
+                         f"hil demo uses {SIM_PRIORITY}, below the gateway's, as for separate devices")
+
+
+def apply_rt_priority(priority: int, who: str) -> None:
+    """Apply ``--rt-priority`` at process start (before any thread, so all inherit it);
+    one line on stderr if not permitted, and the process goes on at normal priority."""
+    note = sched_fifo(priority)
+    if note:
+        print(f"{who}: --rt-priority {priority}: {note}; running at normal priority", file=sys.stderr, flush=True)

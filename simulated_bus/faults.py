@@ -1,0 +1,457 @@
+"""Fault injection in the simulated rig and the virtual bus (never in the gateway).
+
+Two run-time channels, loopback only, every command validated, one JSON answer each:
+
+**The virtual bus** (:class:`BusFaults`, served by simulated_bus.vbus): a client sends
+``< fault JSON >`` instead of ``< open CH >`` (the JSON must not contain ``<`` or
+``>``); the server answers one JSON line and closes, as for ``< stats >``.
+:func:`send_bus_fault` does this. The bus acts as a faulty medium / transceiver:
+
+    {"op": "drop",    "cob_id": 0x18B, "share": 1.0, "seed": 0}   drop that share of the id's frames
+                                                                   (seeded; 1.0: the frames vanish)
+    {"op": "delay",   "cob_id": 0x18B, "delay_ms": 5.0}            deliver them that much later
+    {"op": "dlc",     "cob_id": 0x18B, "dlc": 2}                   truncate / zero-pad them to this DLC
+    {"op": "garbage", "cob_id": 0x18B, "count": 50, "rate_hz": 500, "dlc": "same", "seed": 0}
+                      inject seeded random payloads on a known id; dlc "same" (default): the
+                      length of the id's real frames (8 until one is seen), "random": 0..8 each
+                      frame, or a fixed 0..8
+    {"op": "flood",   "rate_hz": "capacity", "duration_s": 1.0, "id_min": 0x480, "id_max": 0x4FF,
+                      "dlc": 8, "seed": 0}
+                      unknown ids at the given rate ("capacity": what the channel's nominal
+                      bitrate leaves over its load of the last second); the virtual bus has no
+                      arbitration, so unlike a real bus this flood delays nothing by priority
+    {"op": "clear"} / {"op": "clear", "cob_id": 0x18B}             end every rule / that id's
+    {"op": "list"}                                                 rules and their counters
+
+``cob_id`` is an int (JSON has no hex) 0..0x7FF; ``channel`` (default: the first) may
+be given with any op. Every answer carries ``ok`` and ``t_s`` (the bus's time.time()
+when the rule took effect); a refused command ``{"ok": false, "error": "<field>: ..."}``.
+
+**The simulated rig** (:class:`RigFaultServer`): a Zenoh queryable on
+``hil/<rig>/sim/fault`` in the ``hil rig`` process (its loopback session), JSON in and out:
+
+    {"op": "silent", "device": "encoder1", "what": "all"|"pdo"}    stop TPDOs (and heartbeat: "all")
+    {"op": "resume", "device": "encoder1"}                         back to normal
+    {"op": "reset",  "device": "valve2"}      NMT reset as a real node: boot-up message, object
+                                              dictionary back to its defaults (PDO maps, watchdogs
+                                              lost), valve DISABLED and neutral, PRE-OPERATIONAL
+    {"op": "emcy",   "device": "valve2", "code": 0x5000, "fault": true}
+                                              send EMCY; a valve with fault=true (default) goes to
+                                              FAULT_HOLD (neutral) first, as CiA 408 valves do
+    {"op": "status"}                          every node's NMT state, valve states, link counters
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["BusFaults", "FaultError", "RigFaultServer", "rig_fault_key", "send_bus_fault"]
+
+MAX_DELAY_MS = 10_000.0
+MAX_RATE_HZ = 50_000.0
+MAX_DURATION_S = 600.0
+MAX_COUNT = 10_000_000
+
+
+class FaultError(ValueError):
+    """A refused fault command; the message names the field."""
+
+
+# --------------------------------------------------------------------------- validation
+def _int(obj: Mapping[str, Any], key: str, lo: int, hi: int, default: int | None = None) -> int:
+    v = obj.get(key, default)
+    if v is None:
+        raise FaultError(f"{key}: required")
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise FaultError(f"{key}: {v!r} must be an integer in {lo}..{hi}")
+    return v
+
+
+def _num(obj: Mapping[str, Any], key: str, lo: float, hi: float, default: float | None = None) -> float:
+    v = obj.get(key, default)
+    if v is None:
+        raise FaultError(f"{key}: required")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+        raise FaultError(f"{key}: {v!r} must be a number in [{lo}, {hi}]")
+    return float(v)
+
+
+def _only(obj: Mapping[str, Any], allowed: set[str]) -> None:
+    extra = sorted(set(obj) - allowed - {"op"})
+    if extra:
+        raise FaultError(f"{extra[0]}: unknown field for op {obj.get('op')!r}")
+
+
+def _hex(data: bytes) -> bytes:
+    return data.hex().upper().encode()
+
+
+# --------------------------------------------------------------------------- the bus side
+@dataclass
+class _Rule:
+    """What the bus does to one COB-id's frames (any combination)."""
+
+    cob_id: int
+    drop_share: float = 0.0
+    rng: random.Random = field(default_factory=lambda: random.Random(0))
+    delay_s: float = 0.0
+    dlc: int | None = None
+    matched: int = 0
+    dropped: int = 0
+    delayed: int = 0
+    rewritten: int = 0
+
+    def info(self) -> dict[str, Any]:
+        return {"cob_id": self.cob_id, "drop_share": self.drop_share, "delay_ms": 1e3 * self.delay_s,
+                "dlc": self.dlc, "matched": self.matched, "dropped": self.dropped, "delayed": self.delayed,
+                "rewritten": self.rewritten}
+
+
+@dataclass
+class _Injection:
+    """Frames the bus sends itself: garbage on a known id, or a flood of unknown ids."""
+
+    kind: str
+    rate_hz: float
+    t0: float
+    end: float                 # monotonic end (inf: until count)
+    count: int                 # frames to send at most
+    ids: tuple[int, int]
+    dlc: int | str             # a length, "same" (the id's real frames) or "random" (0..8 each)
+    rng: random.Random
+    sent: int = 0
+
+    def due(self, now: float) -> int:
+        n = int((min(now, self.end) - self.t0) * self.rate_hz) - self.sent
+        return max(0, min(n, self.count - self.sent))
+
+    def done(self, now: float) -> bool:
+        return self.sent >= self.count or now >= self.end
+
+    def info(self) -> dict[str, Any]:
+        return {"kind": self.kind, "rate_hz": self.rate_hz, "ids": list(self.ids), "sent": self.sent,
+                "count": self.count if self.count < MAX_COUNT else None}
+
+
+class BusFaults:
+    """The virtual bus's fault rules, per channel (pure bookkeeping: the server calls
+    :meth:`filter` per frame while :attr:`active`, and :meth:`due` each loop turn)."""
+
+    def __init__(self) -> None:
+        self.rules: dict[tuple[str, int], _Rule] = {}
+        self.last_len: dict[tuple[str, int], int] = {}     # payload length of garbage targets' real frames
+        self.injections: dict[str, list[_Injection]] = {}
+        self.active = False
+        self.commands = 0
+        self.refused = 0
+        self.injected = 0
+        self.dropped = 0
+        self.delayed = 0
+
+    def _update_active(self) -> None:
+        self.active = bool(self.rules) or any(self.injections.values())
+
+    # ---------------------------------------------------------------- commands
+    def command(self, obj: Any, channels: tuple[str, ...], now: float,
+                load_frac: Mapping[str, float] | None = None, bitrate: int = 1_000_000) -> dict[str, Any]:
+        """Apply one command (see the module docstring); returns the answer (never raises)."""
+        try:
+            ans = self._command(obj, channels, now, load_frac or {}, bitrate)
+        except FaultError as exc:
+            self.refused += 1
+            return {"ok": False, "error": str(exc)}
+        self.commands += 1
+        self._update_active()
+        ans.update(ok=True, t_s=time.time())
+        return ans
+
+    def _command(self, obj: Any, channels: tuple[str, ...], now: float, load_frac: Mapping[str, float],
+                 bitrate: int) -> dict[str, Any]:
+        if not isinstance(obj, dict):
+            raise FaultError(f"command: a JSON object expected, got {type(obj).__name__}")
+        op = obj.get("op")
+        ch = obj.get("channel", channels[0])
+        if ch not in channels:
+            raise FaultError(f"channel: {ch!r} is not one of {', '.join(channels)}")
+        common = {"channel"}
+        if op == "list":
+            _only(obj, common)
+            return {"rules": [r.info() for (c, _), r in self.rules.items() if c == ch],
+                    "injections": [i.info() for i in self.injections.get(ch, [])],
+                    "injected": self.injected, "dropped": self.dropped, "delayed": self.delayed}
+        if op == "clear":
+            _only(obj, common | {"cob_id"})
+            if "cob_id" in obj:
+                cob = _int(obj, "cob_id", 0, 0x7FF)
+                self.rules.pop((ch, cob), None)
+                self.injections[ch] = [i for i in self.injections.get(ch, []) if i.ids != (cob, cob)]
+            else:
+                for k in [k for k in self.rules if k[0] == ch]:
+                    del self.rules[k]
+                self.injections[ch] = []
+            return {}
+        if op in ("drop", "delay", "dlc"):
+            cob = _int(obj, "cob_id", 0, 0x7FF)
+            rule = self.rules.get((ch, cob)) or _Rule(cob)
+            if op == "drop":
+                _only(obj, common | {"cob_id", "share", "seed"})
+                rule.drop_share = _num(obj, "share", 0.0, 1.0, 1.0)
+                rule.rng = random.Random(_int(obj, "seed", 0, 2**63 - 1, 0))
+            elif op == "delay":
+                _only(obj, common | {"cob_id", "delay_ms"})
+                rule.delay_s = _num(obj, "delay_ms", 0.0, MAX_DELAY_MS) / 1e3
+            else:
+                _only(obj, common | {"cob_id", "dlc"})
+                rule.dlc = _int(obj, "dlc", 0, 8)
+            self.rules[(ch, cob)] = rule
+            return {"rule": rule.info()}
+        if op == "garbage":
+            _only(obj, common | {"cob_id", "count", "rate_hz", "dlc", "seed"})
+            cob = _int(obj, "cob_id", 0, 0x7FF)
+            dlc_opt = obj.get("dlc", "same")
+            dlc: int | str = dlc_opt if dlc_opt in ("same", "random") else _int(obj, "dlc", 0, 8)
+            inj = _Injection("garbage", _num(obj, "rate_hz", 0.1, MAX_RATE_HZ, 500.0), now, float("inf"),
+                             _int(obj, "count", 1, MAX_COUNT, 100), (cob, cob), dlc,
+                             random.Random(_int(obj, "seed", 0, 2**63 - 1, 0)))
+            self.injections.setdefault(ch, []).append(inj)
+            self.last_len.setdefault((ch, cob), 8)
+            return {"injection": inj.info()}
+        if op == "flood":
+            _only(obj, common | {"rate_hz", "duration_s", "id_min", "id_max", "dlc", "seed"})
+            dlc = _int(obj, "dlc", 0, 8, 8)
+            lo, hi = _int(obj, "id_min", 0, 0x7FF, 0x480), _int(obj, "id_max", 0, 0x7FF, 0x4FF)
+            if hi < lo:
+                raise FaultError(f"id_max: {hi:#x} is below id_min {lo:#x}")
+            rate = obj.get("rate_hz", "capacity")
+            if rate == "capacity":
+                from devices.busload import frame_bits
+
+                free = max(0.0, 1.0 - float(load_frac.get(ch, 0.0)))
+                rate_hz = max(1.0, free * bitrate / frame_bits(dlc, False))
+            else:
+                rate_hz = _num(obj, "rate_hz", 0.1, MAX_RATE_HZ)
+            dur = _num(obj, "duration_s", 0.001, MAX_DURATION_S, 1.0)
+            inj = _Injection("flood", rate_hz, now, now + dur, MAX_COUNT, (lo, hi), dlc,
+                             random.Random(_int(obj, "seed", 0, 2**63 - 1, 0)))
+            self.injections.setdefault(ch, []).append(inj)
+            return {"injection": inj.info()}
+        raise FaultError(f"op: {op!r} is not one of drop, delay, dlc, garbage, flood, clear, list")
+
+    # ---------------------------------------------------------------- per frame
+    def filter(self, channel: str, cob_id: int, hexdata: bytes, now: float) -> tuple[float, bytes] | None:
+        """What happens to one frame: None (dropped), or (due, hex payload): due 0.0 = now,
+        else the monotonic time to deliver it. ``hexdata``: upper-case hex of the payload."""
+        key = (channel, cob_id)
+        if key in self.last_len:
+            self.last_len[key] = len(hexdata) // 2
+        rule = self.rules.get(key)
+        if rule is None:
+            return 0.0, hexdata
+        rule.matched += 1
+        if rule.drop_share > 0.0 and (rule.drop_share >= 1.0 or rule.rng.random() < rule.drop_share):
+            rule.dropped += 1
+            self.dropped += 1
+            return None
+        if rule.dlc is not None and rule.dlc != len(hexdata) // 2:
+            hexdata = (hexdata + b"00" * 8)[:2 * rule.dlc]
+            rule.rewritten += 1
+        if rule.delay_s > 0.0:
+            rule.delayed += 1
+            self.delayed += 1
+            return now + rule.delay_s, hexdata
+        return 0.0, hexdata
+
+    # ---------------------------------------------------------------- injections
+    def due(self, now: float) -> dict[str, list[tuple[int, bytes]]]:
+        """Frames to inject now, by channel: (COB-id, upper-case hex payload)."""
+        out: dict[str, list[tuple[int, bytes]]] = {}
+        changed = False
+        for ch, injs in self.injections.items():
+            frames: list[tuple[int, bytes]] = []
+            for inj in injs:
+                n = inj.due(now)
+                rng = inj.rng
+                for _ in range(n):
+                    cob = inj.ids[0] if inj.ids[0] == inj.ids[1] else rng.randint(*inj.ids)
+                    if inj.dlc == "random":
+                        k = rng.randint(0, 8)
+                    elif inj.dlc == "same":
+                        k = self.last_len.get((ch, cob), 8)
+                    else:
+                        k = inj.dlc
+                    frames.append((cob, _hex(rng.randbytes(k))))
+                inj.sent += n
+            if frames:
+                out[ch] = frames
+                self.injected += len(frames)
+            before = len(injs)
+            injs[:] = [i for i in injs if not i.done(now)]
+            changed |= len(injs) != before
+        if changed:
+            self._update_active()
+        return out
+
+    def next_due(self, now: float) -> float | None:
+        """Seconds until the next injected frame is due (None: no injection)."""
+        best = None
+        for injs in self.injections.values():
+            for inj in injs:
+                t = inj.t0 + (inj.sent + 1) / inj.rate_hz - now
+                best = t if best is None else min(best, t)
+        return None if best is None else max(0.0, best)
+
+
+def send_bus_fault(host: str, port: int, command: Mapping[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
+    """Send one fault command to a virtual bus server; returns its JSON answer."""
+    text = json.dumps(dict(command), separators=(",", ":"))
+    if "<" in text or ">" in text:
+        raise FaultError("command: the JSON must not contain '<' or '>'")
+    with socket.create_connection((host, port), timeout=timeout_s) as s:
+        s.settimeout(timeout_s)
+        buf = b""
+        while b"< hi >" not in buf:
+            chunk = s.recv(256)
+            if not chunk:
+                raise ConnectionError(f"no socketcand greeting from {host}:{port}")
+            buf += chunk
+        s.sendall(b"< fault " + text.encode() + b" >")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    if not buf.startswith(b"{"):
+        raise ConnectionError(f"bus at {host}:{port} answered {buf[:120]!r} to a fault command "
+                              "(a server without fault injection?)")
+    return json.loads(buf)
+
+
+# --------------------------------------------------------------------------- the rig side
+def rig_fault_key(keys) -> str:
+    """``hil/<rig>/sim/fault`` for a :class:`hil.zenoh_link.Keys`."""
+    return f"{keys.prefix}/sim/fault"
+
+
+def apply_rig_fault(runner, obj: Any) -> dict[str, Any]:
+    """Apply one rig fault command to a running :class:`simulated_bus.rig_runner.RigRunner`;
+    returns the answer (``ok``, ``t_s``; or ``error`` naming the field). Never raises."""
+    try:
+        ans = _apply_rig_fault(runner, obj)
+    except FaultError as exc:
+        return {"ok": False, "error": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - a bad command must never kill the rig
+        return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+    ans.update(ok=True, t_s=time.time())
+    return ans
+
+
+def _node(runner, obj: Mapping[str, Any]):
+    name = obj.get("device")
+    for n in runner.nodes:
+        if n.dev.name == name:
+            return n
+    raise FaultError(f"device: {name!r} is not one of {', '.join(n.dev.name for n in runner.nodes)}")
+
+
+def _apply_rig_fault(runner, obj: Any) -> dict[str, Any]:
+    from simulated_bus.nodes import SimulatedSensor, SimulatedValve
+
+    if not isinstance(obj, dict):
+        raise FaultError(f"command: a JSON object expected, got {type(obj).__name__}")
+    op = obj.get("op")
+    if op == "status":
+        _only(obj, set())
+        return runner.fault_status()
+    if op == "silent":
+        _only(obj, {"device", "what"})
+        n = _node(runner, obj)
+        what = obj.get("what", "all")
+        if what not in ("all", "pdo"):
+            raise FaultError(f"what: {what!r} is not 'all' or 'pdo'")
+        n.set_silent(pdo=True, heartbeat=what == "all")
+        return {"device": n.dev.name, "silent": what}
+    if op == "resume":
+        _only(obj, {"device"})
+        n = _node(runner, obj)
+        n.set_silent(pdo=False, heartbeat=False)
+        return {"device": n.dev.name}
+    if op == "reset":
+        _only(obj, {"device"})
+        n = _node(runner, obj)
+        n.reset_node()
+        return {"device": n.dev.name, "nmt": n.node.nmt.state}
+    if op == "emcy":
+        _only(obj, {"device", "code", "fault", "register"})
+        n = _node(runner, obj)
+        code = _int(obj, "code", 0, 0xFFFF, 0x5000)
+        register = _int(obj, "register", 0, 0xFF, 0x01)
+        fault = obj.get("fault", True)
+        if not isinstance(fault, bool):
+            raise FaultError(f"fault: {fault!r} must be true or false")
+        if isinstance(n, SimulatedValve) and fault:
+            n.internal_fault(code)
+        else:
+            n.emcy(code, register)
+        return {"device": n.dev.name, "code": code,
+                "state": n.state if isinstance(n, SimulatedValve) else None,
+                "kind": "sensor" if isinstance(n, SimulatedSensor) else "valve"}
+    raise FaultError(f"op: {op!r} is not one of silent, resume, reset, emcy, status")
+
+
+class RigFaultServer:
+    """The rig's fault queryable ``hil/<rig>/sim/fault`` on a Zenoh session (see the module
+    docstring). Every query gets one JSON reply; bad ones a refusal naming the field."""
+
+    def __init__(self, session, keys, runner) -> None:
+        from hil import zenoh_link as zl
+
+        self._zl = zl
+        self.runner = runner
+        self.key = rig_fault_key(keys)
+        self.lock = threading.Lock()
+        self.received = 0
+        self.refused = 0
+        self.log: deque[dict[str, Any]] = deque(maxlen=256)
+        self._q = session.declare_queryable(self.key, self._on_query)
+
+    def _on_query(self, query) -> None:
+        zl = self._zl
+        try:
+            try:
+                zb = query.payload
+                enc = query.encoding
+                obj = zl.decode_json(zb.to_bytes() if zb is not None else b"{}",
+                                     str(enc) if enc is not None else zl.JSON_ENCODING)
+            except ValueError as exc:
+                ans: dict[str, Any] = {"ok": False, "error": f"payload: {exc}"}
+            else:
+                with self.lock:
+                    ans = apply_rig_fault(self.runner, obj)
+            with self.lock:
+                self.received += 1
+                self.refused += not ans.get("ok")
+                self.log.append({"command": obj if ans.get("ok") else None, **ans})
+            query.reply(query.key_expr, zl.encode_json(ans), encoding=zl.JSON_ENCODING)
+        except Exception:  # noqa: BLE001 - never into Zenoh's thread
+            pass
+        finally:
+            try:
+                query.drop()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def close(self) -> None:
+        try:
+            self._q.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+

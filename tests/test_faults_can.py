@@ -1,0 +1,377 @@
+"""Issue 5, CAN side: every fault injected into the simulated rig or the virtual bus
+(simulated_bus.faults), and the gateway's designed reaction (docs/faults.md).
+
+First the fault layer itself, in-process (validation, seeded drops, delays, DLC
+rewrites, injections through a real server). Then one whole system (simulated_bus.
+system: router, bus, rig, platform, gateway as processes) for the module, the tests
+in file order, each starting from "compensating, no fault". No timing assertions:
+waits are bounded polls; the timing figures are bench/faults.py's.
+
+Recovery is checked where it is designed: after the fault ends, ``reset`` and compensation
+resumes (for a latched valve the gateway sends the CiA 408 fault-reset edge; for a node
+reset it re-initialises the device set).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import can
+import pytest
+
+from devices.socketcand import SocketcandBus
+from simulated_bus.faults import BusFaults, send_bus_fault
+from simulated_bus.system import System, wait_for
+from simulated_bus.vbus import VirtualBusServer
+
+RIG = "fcan"
+ENC1, ENC2, POT3, PRESS1, PRESS2 = 0x18B, 0x18C, 0x18D, 0x18E, 0x28E
+VALVE_TPDO = (0x195, 0x196, 0x197)
+EMCY_SETPOINT, EMCY_HEARTBEAT = 0x8250, 0x8130
+
+
+# --------------------------------------------------------------------------- the fault layer in-process
+def test_bus_fault_commands_are_validated_naming_the_field():
+    f = BusFaults()
+    ch = ("vcan0",)
+    for cmd, field in (({"op": "explode"}, "op"), ({"op": "drop"}, "cob_id"),
+                       ({"op": "drop", "cob_id": 0x800}, "cob_id"), ({"op": "drop", "cob_id": 1, "share": 2}, "share"),
+                       ({"op": "delay", "cob_id": 1, "delay_ms": -1}, "delay_ms"),
+                       ({"op": "dlc", "cob_id": 1, "dlc": 9}, "dlc"), ({"op": "dlc", "cob_id": True, "dlc": 1}, "cob_id"),
+                       ({"op": "flood", "id_min": 5, "id_max": 4}, "id_max"),
+                       ({"op": "drop", "cob_id": 1, "junk": 1}, "junk"), ({"op": "list", "channel": "can9"}, "channel"),
+                       ([1, 2], "command")):
+        ans = f.command(cmd, ch, 0.0)
+        assert ans["ok"] is False and ans["error"].startswith(field), (cmd, ans)
+    assert f.refused == 11 and not f.active
+    assert f.command({"op": "drop", "cob_id": 0x18B, "share": 0.25, "seed": 3}, ch, 0.0)["ok"]
+    assert f.active and f.filter("vcan0", 0x18C, b"00", 0.0) == (0.0, b"00")     # other ids untouched
+
+
+def test_seeded_drops_delays_and_dlc_rewrites_are_deterministic():
+    def run() -> list:
+        f = BusFaults()
+        f.command({"op": "drop", "cob_id": 0x18B, "share": 0.3, "seed": 7}, ("vcan0",), 0.0)
+        return [f.filter("vcan0", 0x18B, b"01020304", 1.0) is None for _ in range(1000)]
+    a, b = run(), run()
+    assert a == b and 250 < sum(a) < 350
+    f = BusFaults()
+    f.command({"op": "dlc", "cob_id": 0x18B, "dlc": 2}, ("vcan0",), 0.0)
+    f.command({"op": "delay", "cob_id": 0x18B, "delay_ms": 5.0}, ("vcan0",), 0.0)
+    assert f.filter("vcan0", 0x18B, b"01020304", 10.0) == (10.005, b"0102")
+    f.command({"op": "dlc", "cob_id": 0x18D, "dlc": 4}, ("vcan0",), 0.0)
+    assert f.filter("vcan0", 0x18D, b"AB", 0.0) == (0.0, b"AB000000")
+    assert f.command({"op": "clear"}, ("vcan0",), 0.0)["ok"] and not f.active
+
+
+def test_injections_through_a_running_server():
+    """Drop, delay, DLC, garbage and flood as a receiver on the real server sees them."""
+    with VirtualBusServer(port=0) as srv:
+        tx = SocketcandBus(port=srv.port)
+        rx = SocketcandBus(port=srv.port)
+        try:
+            time.sleep(0.1)                                    # past the server's hold after rawmode
+            assert send_bus_fault("127.0.0.1", srv.port, {"op": "drop", "cob_id": 0x101})["ok"]
+            assert send_bus_fault("127.0.0.1", srv.port, {"op": "dlc", "cob_id": 0x102, "dlc": 1})["ok"]
+            assert send_bus_fault("127.0.0.1", srv.port, {"op": "delay", "cob_id": 0x103, "delay_ms": 20})["ok"]
+            for cob in (0x101, 0x102, 0x103, 0x104):
+                tx.send(can.Message(arbitration_id=cob, data=b"\x11\x22\x33", is_extended_id=False))
+            got = {}
+            end = time.monotonic() + 5.0
+            while len(got) < 3 and time.monotonic() < end:
+                m = rx.recv(0.2)
+                if m is not None:
+                    got[m.arbitration_id] = bytes(m.data)
+            assert got == {0x102: b"\x11", 0x103: b"\x11\x22\x33", 0x104: b"\x11\x22\x33"}
+            ans = send_bus_fault("127.0.0.1", srv.port, {"op": "garbage", "cob_id": 0x105, "count": 20,
+                                                          "rate_hz": 1000, "dlc": "random", "seed": 1})
+            assert ans["ok"]
+            assert send_bus_fault("127.0.0.1", srv.port, {"op": "flood", "rate_hz": 2000, "duration_s": 0.1})["ok"]
+            ids: list[int] = []
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and (ids.count(0x105) < 20 or srv.faults.active):
+                m = rx.recv(0.2)
+                if m is not None:
+                    ids.append(m.arbitration_id)
+            assert ids.count(0x105) == 20
+            flood = [i for i in ids if i != 0x105]
+            assert len(flood) >= 150 and all(0x480 <= i <= 0x4FF for i in flood)
+            bad = send_bus_fault("127.0.0.1", srv.port, {"op": "drop", "cob_id": "0x18B"})
+            assert bad["ok"] is False and bad["error"].startswith("cob_id")
+            st = srv.stats()
+            assert st["faults"]["injected"] == 20 + len(flood) and st["faults"]["refused"] == 1
+            assert srv.running
+        finally:
+            tx.shutdown()
+            rx.shutdown()
+
+
+# --------------------------------------------------------------------------- the whole system
+def _valve3_without_setpoint_watchdog(text: str) -> str:
+    """valve3 watches only the master heartbeat: a killed gateway proves the consumer alone."""
+    head, _, tail = text.partition("[devices.valve3]")
+    return head + "[devices.valve3]" + tail.replace("setpoint_timeout_ms = 400", "setpoint_timeout_ms = 0", 1)
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    s = System(tmp_path_factory.mktemp("faults_can"), RIG, tolerant=True, rig_edit=_valve3_without_setpoint_watchdog)
+    with s:
+        yield s
+    for name, p in s.procs.items():
+        assert not p.alive(), f"{name} still running"
+
+
+def _compensating(s: System) -> float:
+    """No bus rule, compensating, not safe; returns time.time()."""
+    s.bus_fault({"op": "clear"})
+    for _ in range(3):
+        assert s.compensate(15.0), s.operator.last_state().get("faults")
+        t = time.time()
+        _run_cycles(s, 300)       # settled: no fault for 300 cycles
+        if not s.operator.health_since(t, "safe_state"):
+            return time.time()
+    raise AssertionError(f"no stable compensation: {s.operator.health_since(t)}")
+
+
+def _safe_event(s: System, t0: float, timeout_s: float = 10.0) -> dict:
+    assert wait_for(lambda: s.operator.health_since(t0, "safe_state"), timeout_s), s.operator.health_since(t0)
+    return s.operator.health_since(t0, "safe_state")[0]
+
+
+def _confirmed(s: System, t0: float, timeout_s: float = 10.0) -> bool:
+    return wait_for(lambda: s.operator.health_since(t0, "safe_state_confirmed"), timeout_s)
+
+
+def _cycles(s: System) -> int:
+    return s.operator.last_state().get("loop", {}).get("cycles", 0)
+
+
+def _run_cycles(s: System, n: int, timeout_s: float = 20.0) -> tuple[int, int]:
+    """Wait until the gateway ran ``n`` more cycles; returns (cycles, incomplete) done meanwhile."""
+    st0 = s.operator.last_state()["loop"]
+    assert wait_for(lambda: _cycles(s) >= st0["cycles"] + n, timeout_s)
+    st1 = s.operator.last_state()["loop"]
+    return st1["cycles"] - st0["cycles"], st1["incomplete"] - st0["incomplete"]
+
+
+def _no_safe_since(s: System, t0: float) -> bool:
+    return not s.operator.health_since(t0, "safe_state") and not s.operator.last_state().get("safe")
+
+
+def test_fault_channels_refuse_bad_commands(system):
+    s = system
+    ans = s.bus_fault({"op": "delay", "cob_id": ENC1})
+    assert ans == {"ok": False, "error": "delay_ms: required"}
+    for cmd, field in (({"op": "silent", "device": "encoder9"}, "device"), ({"op": "launch"}, "op"),
+                       ({"op": "silent", "device": "encoder1", "what": "some"}, "what"),
+                       ({"op": "emcy", "device": "valve1", "code": 70000}, "code")):
+        ans = s.rig_fault(cmd)
+        assert ans["ok"] is False and ans["error"].startswith(field), (cmd, ans)
+    st = s.rig_fault({"op": "status"})
+    assert st["ok"] and st["link_up"] and all(n["nmt"] == "OPERATIONAL" for n in st["nodes"].values())
+
+
+def test_a_silent_sensor_enters_the_safe_state_and_recovers(system):
+    s = system
+    t0 = _compensating(s)
+    assert s.rig_fault({"op": "silent", "device": "encoder2"})["ok"]
+    ev = _safe_event(s, t0)
+    assert "encoder2" in ev["fault"], ev                  # its TPDO (silent / missing) or its heartbeat
+    assert _confirmed(s, t0)                                         # valves report neutral on the bus
+    assert s.operator.command("mode", mode="hold")["accepted"] is False    # latched
+    assert s.rig_fault({"op": "resume", "device": "encoder2"})["ok"]
+    assert s.compensate(15.0), s.operator.last_state().get("faults")
+
+
+def test_a_share_of_dropped_tpdos_is_held_not_a_fault(system):
+    s = system
+    t0 = _compensating(s)
+    # 10 %: with this VM's own late reads (often 20-30 % of cycles) a 30 % drop may push the
+    # share of missed reads past the 50 % fault limit (bench/faults.py tpdo_drop_30pct measures it)
+    assert s.bus_fault({"op": "drop", "cob_id": PRESS2, "share": 0.1, "seed": 5})["ok"]
+    _run_cycles(s, 500)
+    rule = s.bus_fault({"op": "list"})["rules"][0]
+    assert rule["matched"] >= 400 and 0.05 < rule["dropped"] / rule["matched"] < 0.15
+    assert _no_safe_since(s, t0), s.operator.health_since(t0)
+
+
+def test_late_tpdos_enter_the_safe_state(system):
+    """pot3's TPDO 3 ms late (1.5 periods at 500 Hz): it lands about 1.3 ms after the next
+    SYNC, after that cycle's 1 ms read, and is stamped before the SYNC of the cycle that
+    receives it -> missing at most reads -> the late-share fault. (A delay that lands inside a later cycle's
+    collect window looks like a slow answer to that cycle's SYNC: no PDO without a SYNC
+    counter tells them apart; bench/faults.py's tpdo_late_5ms.)"""
+    s = system
+    t0 = _compensating(s)
+    assert s.bus_fault({"op": "delay", "cob_id": POT3, "delay_ms": 3.0})["ok"]
+    try:
+        ev = _safe_event(s, t0, 5.0)
+        assert ev["fault"].startswith("pot3 TPDO1: "), ev
+        assert s.bus_fault({"op": "list"})["rules"][0]["delayed"] >= 100
+    finally:
+        assert s.bus_fault({"op": "clear"})["ok"]
+        assert s.compensate(15.0), s.operator.last_state().get("faults")
+
+
+def test_wrong_dlc_frames_are_dropped_then_the_device_is_silent(system):
+    s = system
+    t0 = _compensating(s)
+    assert s.bus_fault({"op": "dlc", "cob_id": ENC1, "dlc": 2})["ok"]
+    ev = _safe_event(s, t0)
+    assert ev["fault"].startswith("encoder1 TPDO1: "), ev        # silent / late or missing
+    assert _confirmed(s, t0)
+    assert s.bus_fault({"op": "clear"})["ok"]
+    assert s.compensate(15.0)
+
+
+def test_garbage_of_the_wrong_length_on_known_ids_is_counted_not_used(system):
+    s = system
+    t0 = _compensating(s)
+    for cob in (ENC1, PRESS1, VALVE_TPDO[0]):
+        assert s.bus_fault({"op": "garbage", "cob_id": cob, "count": 100, "rate_hz": 500, "dlc": 3, "seed": cob})["ok"]
+    assert wait_for(lambda: not s.bus_fault({"op": "list"})["injections"], 10.0)
+    _run_cycles(s, 50)
+    assert _no_safe_since(s, t0), s.operator.health_since(t0)
+    # bad_frames counted by the gateway: checked against the bus's counts in test_counts_and_nothing_lost
+
+
+def test_a_flood_of_unknown_ids_at_bus_capacity_is_counted(system):
+    """Every flood frame reaches the gateway and is counted as an unknown id; the loop keeps
+    cycling. Whether the extra receive work (~7000 frames/s) costs it enough reads to trip the
+    missing-input checks depends on the machine: bench/faults.py's unknown_id_flood measures it;
+    if it does, the fault names an input frame (never an error)."""
+    s = system
+    t0 = _compensating(s)
+    before = (s.operator.last_state().get("bus") or {}).get("unknown_ids", 0)
+    ans = s.bus_fault({"op": "flood", "rate_hz": "capacity", "duration_s": 1.5, "seed": 2})
+    assert ans["ok"] and ans["injection"]["rate_hz"] > 3000        # fills what 1 Mbit/s leaves
+    assert wait_for(lambda: not s.bus_fault({"op": "list"})["injections"], 10.0)
+    injected = s.bus_stats()["faults"]["injected"]
+    _run_cycles(s, 50)
+    unknown = (s.operator.last_state().get("bus") or {}).get("unknown_ids", 0) - before
+    assert unknown >= 0.99 * (injected - 300), (unknown, injected)   # (300: the garbage test's, known ids)
+    for ev in s.operator.health_since(t0, "safe_state"):
+        assert " TPDO" in ev["fault"], ev
+    assert s.alive("gateway")
+
+
+def test_counts_and_nothing_lost(system):
+    """The gateway's counters against the bus's (wrong DLC, garbage, flood), telemetry received
+    against the gateway's cycle count, the passive listener against the bus server."""
+    s = system
+    op, w = s.operator, s.watch
+    st = s.bus_stats()
+    me = next(c for c in st["clients"] if c["peer"].endswith(f":{w.local_port}"))
+    assert me["drops"] == 0
+    assert wait_for(lambda: w.frames >= me["frames_out"], 5.0)      # everything queued for it arrived
+    assert w.malformed == 0
+    injected = st["faults"]["injected"]                               # garbage 300 + the flood
+    assert s.stop_process("gateway") == 0
+    summary = s.gateway_summary()
+    bus = summary["bus"]
+    assert bus["bad_frames"] >= 300 + 100                             # garbage (dlc 3) + wrong-DLC encoder1
+    assert bus["unknown_ids"] >= injected - 300
+    with op.lock:
+        states = [d for d in op.states if d.get("loop")]
+    runs, cur = [], []
+    for d in states:                                                  # split at a gateway restart
+        if cur and d["loop"]["cycles"] < cur[-1]["loop"]["cycles"]:
+            runs.append(cur)
+            cur = []
+        cur.append(d)
+    runs.append(cur)
+    last = runs[-1]
+    decim = min(b["loop"]["cycles"] - a["loop"]["cycles"] for a, b in zip(last, last[1:]))   # 5: 500 / 100 Hz
+    published = (last[-1]["loop"]["cycles"] - last[0]["loop"]["cycles"]) // decim + 1
+    assert len(last) == published, (len(last), published)           # no telemetry sample lost
+    s.start_process("gateway")
+
+
+def test_the_frame_recording_holds_every_frame_the_gateway_received(system):
+    s = system
+    port = s.gateway_bus_ports[0]
+    st = s.bus_stats()
+    gw = next(c for c in st["closed_clients"] if c["peer"].endswith(f":{port}"))
+    own = {0x000, 0x080, 0x701, 0x215, 0x216, 0x217, *range(0x600, 0x680)}
+    received = sum(1 for m in can.BLFReader(str(s.recordings[0])) if m.arbitration_id not in own)
+    assert received >= gw["frames_out"] - 100, (received, gw["frames_out"])   # the last cycles in flight
+
+
+def test_a_valve_reset_mid_run_enters_the_safe_state(system):
+    s = system
+    t0 = _compensating(s)
+    assert s.rig_fault({"op": "reset", "device": "valve1"})["nmt"] == "PRE-OPERATIONAL"
+    ev = _safe_event(s, t0)
+    assert ev["fault"] == "devices.valve1: reset (boot-up message) mid-run", ev
+    v1 = s.rig_fault({"op": "status"})["nodes"]["valve1"]
+    assert v1["state"] == "DISABLED" and v1["resets"] == 1            # its outputs off, as after power-on
+    assert w_boot(s, t0)
+    assert wait_for(lambda: abs(s.operator.tracker[-1]["spool"][0]) < 0.01, 5.0)   # valve 1 neutral in the rig
+    assert s.operator.command("mode", mode="hold")["accepted"] is False
+    assert s.compensate(15.0), s.operator.last_state().get("faults")
+
+
+def w_boot(s: System, t0: float) -> bool:
+    """The passive listener saw valve1's boot-up message (0x715, [0])."""
+    return wait_for(lambda: any(f.data == b"\x00" for f in s.watch.kept_since(t0, (0x715,))), 5.0)
+
+
+def test_the_bus_killed_and_restarted(system):
+    s = system
+    t0 = _compensating(s)
+    t_kill = s.kill("bus")
+    ev = _safe_event(s, t0)
+    assert ev["fault"].startswith("bus vcan0: connection lost"), ev
+    assert wait_for(lambda: s.operator.health_since(t_kill, "bus_lost"), 5.0)
+    n = _cycles(s)
+    assert wait_for(lambda: _cycles(s) > n + 100, 5.0)               # the loop and its Zenoh side go on
+    s.start_process("bus")                                            # same port
+    assert wait_for(lambda: s.rig_fault({"op": "status"})["reconnects"] >= 1, 10.0)   # the rig by itself
+    assert wait_for(lambda: s.operator.health_since(t_kill, "bus_back"), 15.0)
+    assert s.watch.connections >= 2
+    st = s.rig_fault({"op": "status"})
+    assert st["link_up"] and all(n["nmt"] == "OPERATIONAL" for n in st["nodes"].values())
+    assert s.operator.last_state().get("safe") is True                # latched until reset
+
+
+def test_compensation_resumes_after_the_bus_is_back(system):
+    """The valves' FAULT_HOLD (setpoint timeout while the bus was down) is reset by the gateway's
+    fault-reset edge on the operator's reset."""
+    assert system.compensate(15.0), system.operator.last_state().get("faults")
+
+
+def test_gateway_sigkill_valves_go_neutral_by_their_own_watchdogs(system):
+    """valve1/2: setpoint watchdog (EMCY 0x8250, shorter than the consumer heartbeat time);
+    valve3 (no setpoint watchdog here): the master heartbeat consumer (EMCY 0x8130)."""
+    s = system
+    _compensating(s)                       # valves ACTIVE: their setpoint watchdog armed
+    t_kill = s.kill("gateway")
+    assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_HEARTBEAT), 10.0)
+    assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_SETPOINT), 10.0)
+    st = s.rig_fault({"op": "status"})["nodes"]
+    assert [st[v]["state"] for v in ("valve1", "valve2", "valve3")] == ["FAULT_HOLD"] * 3
+    assert st["valve3"]["hb_lost"] is True and st["valve3"]["emcy_sent"][-1] == EMCY_HEARTBEAT
+    assert st["valve1"]["emcy_sent"][-1] == EMCY_SETPOINT
+    assert {f.cob_id for f in s.watch.emcy_since(t_kill, EMCY_HEARTBEAT)} == {0x97}
+    t = time.time()
+    assert wait_for(lambda: [d for d in s.operator.tracker_between(t, math.inf)
+                             if all(abs(u) < 0.01 for u in d["spool"])], 5.0)       # spools neutral in the rig
+    s.start_process("gateway")
+
+
+def test_compensation_resumes_after_a_gateway_restart(system):
+    """The restarted gateway's start-up resets the valves' FAULT_HOLD."""
+    assert system.compensate(15.0), system.operator.last_state().get("faults")
+
+
+def test_a_valve_emcy_enters_the_safe_state(system):
+    s = system
+    t0 = _compensating(s)
+    assert s.rig_fault({"op": "emcy", "device": "valve2", "code": 0x5000})["state"] == "FAULT_HOLD"
+    ev = _safe_event(s, t0)
+    assert ev["fault"].startswith("devices.valve2: EMCY 0x5000"), ev
+    assert _confirmed(s, t0)
+    assert s.watch.emcy_since(t0, 0x5000)
+    assert s.compensate(15.0), s.operator.last_state().get("faults")     # the fault-reset edge clears it
