@@ -10,6 +10,10 @@ arrival of its last TPDO (sensors and valves, 8 frames) - SYNC sent, both
 time.monotonic() in this process. Prints median, p99 and max over all cycles of
 each repeat, and the median of the repeats' p99.
 
+The cross-process case runs twice: at normal priority, and as deployed (bus and
+rig at SCHED_FIFO 40 as hil demo runs them, the cycle at loop.rt_priority as hil
+run does); the target is judged on the second.
+
     python bench/can_cycle.py [--cycles 2500] [--repeats 3] [--rate 500]
 """
 
@@ -31,6 +35,7 @@ from devices.config import default_rig_config, load_rig_config
 from devices.deviceset import DeviceSet
 from devices.valve import STATE_HOLD
 from hil.params import default_config
+from hil.rt import SIM_PRIORITY, sched_fifo
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.vbus import run_server_process
@@ -73,25 +78,32 @@ def report(label: str, runs: list[tuple[np.ndarray, int]]) -> float:
     return med
 
 
-def cross_process(cycles: int, repeats: int, rate: float) -> float:
+def cross_process(cycles: int, repeats: int, rate: float, rt: bool) -> float:
+    """With ``rt`` as deployed: the bus and the rig at SCHED_FIFO SIM_PRIORITY (hil demo),
+    this cycle at loop.rt_priority (hil run); without, everything at normal priority."""
     runs = []
     text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-    with run_server_process(channels=("vcan0",)) as srv, tempfile.TemporaryDirectory() as tmp:
+    prio = ["--rt-priority", str(SIM_PRIORITY)] if rt else []
+    loop_prio = default_config().loop.rt_priority if rt else 0
+    with run_server_process(channels=("vcan0",), extra_args=prio) as srv, tempfile.TemporaryDirectory() as tmp:
         rig_file = Path(tmp) / "rig.toml"
         rig_file.write_text(text.replace("port = 29536", f"port = {srv.port}"), encoding="utf-8")
         rig = load_rig_config(rig_file)
-        with run_process(python_cmd("-m", "hil", "rig", "--rig", str(rig_file)), r"hil rig: \d+ simulated"):
+        with run_process(python_cmd("-m", "hil", "rig", "--rig", str(rig_file), *prio), r"hil rig: \d+ simulated"):
             for _ in range(repeats):
                 ds = DeviceSet(rig)
                 try:
                     ds.open()
                     ds.start_up()
                     ds.receive_inline()          # as hil run does: the cycle's thread owns the bus
+                    note = sched_fifo(loop_prio)
                     runs.append(run_cycles(ds, cycles, rate))
                 finally:
+                    sched_fifo(0)
                     ds.neutral()
                     ds.close()
-    return report("socketcand, 3 processes", runs)
+    label = "socketcand, 3 processes" + (f", SCHED_FIFO {SIM_PRIORITY}/{loop_prio}" if rt else ", normal priority")
+    return report(label + (f" ({note})" if rt and note else ""), runs)
 
 
 def in_process(cycles: int, repeats: int, rate: float) -> float:
@@ -125,8 +137,10 @@ def main() -> None:
     a = ap.parse_args()
     print(f"SYNC -> last TPDO, {a.cycles} cycles at {a.rate:g} Hz, {a.repeats} runs each")
     base = in_process(a.cycles, a.repeats, a.rate)
-    cross = cross_process(a.cycles, a.repeats, a.rate)
-    print(f"\ncross-process p99 {cross:.0f} us vs in-process baseline {base:.0f} us "
+    plain = cross_process(a.cycles, a.repeats, a.rate, rt=False)
+    cross = cross_process(a.cycles, a.repeats, a.rate, rt=True)
+    print(f"\ncross-process p99, as deployed (real-time priorities) {cross:.0f} us, at normal priority "
+          f"{plain:.0f} us, vs in-process baseline {base:.0f} us "
           f"(ratio {cross / base if base and not math.isnan(base) else float('nan'):.2f}); "
           f"target p99 <= 1000 us: {'PASS' if cross <= 1000 else 'FAIL'}")
 

@@ -36,22 +36,46 @@ TARGETS = [  # key, label, scale, unit, limit (<=)
 ]
 
 
+def _work(n: int) -> float:
+    """A fixed amount of pure-Python arithmetic (no allocation, no system call)."""
+    x = 0.0
+    for i in range(n):
+        x += i * 1e-9
+    return x
+
+
+def _calibrate(target_s: float) -> int:
+    """Iterations of :func:`_work` that take ``target_s`` on this machine (median of 21)."""
+    n = 1000
+    t = []
+    for _ in range(21):
+        t0 = time.perf_counter()
+        _work(n)
+        t.append(time.perf_counter() - t0)
+    return max(1, round(n * target_s / statistics.median(t)))
+
+
 def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
-             rt_priority: int = 0) -> dict:
+             rt_priority: int = 0, work_s: float = 100e-6) -> dict:
     """The VM's own floor: a bare loop with the gateway's timing rule (sleep to ``spin_s``
     before each absolute deadline, spin, count and skip missed deadlines) and nothing
     to do, at the gateway's period and scheduling, alone on the machine.
 
+    Each cycle also times a fixed ``work_s`` of pure-Python arithmetic (calibrated
+    first; about the gateway's compute median): its p99 is the floor for the compute
+    p99, what the machine adds to a fixed amount of work.
+
     Returns lateness p99 (us), overrun fraction (cycles that ended after the next
-    deadline / cycles), skipped fraction (skipped deadlines / all deadlines), gaps
-    over 10 ms and the longest gap (ms)."""
+    deadline / cycles), skipped fraction (skipped deadlines / all deadlines), the fixed
+    work's p50 and p99 (us), gaps over 10 ms and the longest gap (ms)."""
     note = ""
     if rt_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
         except OSError as exc:
             note = f"not RT ({exc})"
-    late, overruns, skipped_total = [], 0, 0
+    n_work = _calibrate(work_s)
+    late, work, overruns, skipped_total = [], [], 0, 0
     t = time.monotonic() + period_s
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -62,6 +86,9 @@ def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
             if rem > spin_s:
                 time.sleep(rem - spin_s)
         late.append(time.monotonic() - t)
+        w0 = time.perf_counter()
+        _work(n_work)
+        work.append(time.perf_counter() - w0)
         t += period_s
         behind = time.monotonic() - t
         if behind > 0.0:
@@ -74,6 +101,7 @@ def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
     a = np.array(late)
     return {"lateness_p99_us": float(np.percentile(a, 99) * 1e6), "overrun_frac": overruns / len(a),
             "skipped_frac": skipped_total / (len(a) + skipped_total),
+            "work_p50_us": float(np.percentile(work, 50) * 1e6), "work_p99_us": float(np.percentile(work, 99) * 1e6),
             "gaps_10ms": int((a > 0.01).sum()), "max_gap_ms": float(a.max() * 1e3), "note": note}
 
 
@@ -89,7 +117,8 @@ def main() -> None:
           f"{cfg.loop.rt_priority}{', ' + b['note'] if b['note'] else ''}), nothing else running, {a.baseline_s:g} s:\n"
           f"  lateness p99 {b['lateness_p99_us']:.0f} us, overruns {100 * b['overrun_frac']:.2f} % of cycles, "
           f"skipped {100 * b['skipped_frac']:.2f} % of deadlines, "
-          f"{b['gaps_10ms']} gaps > 10 ms, longest {b['max_gap_ms']:.1f} ms")
+          f"{b['gaps_10ms']} gaps > 10 ms, longest {b['max_gap_ms']:.1f} ms\n"
+          f"  a fixed {b['work_p50_us']:.0f} us (median) of Python work each cycle: p99 {b['work_p99_us']:.0f} us")
     runs = []
     for i in range(a.repeats):
         s = run_demo(a.duration, None, progress=False)
@@ -99,7 +128,7 @@ def main() -> None:
         print(f"run {i + 1}: {vals}  faults {s.get('faults')}")
     print()
     floor = {"loop_lateness_p99_us": b["lateness_p99_us"], "overrun_frac": 100 * b["overrun_frac"],
-             "skipped_frac": 100 * b["skipped_frac"]}
+             "skipped_frac": 100 * b["skipped_frac"], "compute_p99_us": b["work_p99_us"]}
     for k, lab, sc, u, lim in TARGETS:
         v = [r[k] * sc for r in runs if r.get(k) is not None]
         if not v:

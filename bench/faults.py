@@ -332,15 +332,15 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.repeats < 1:
         ap.error("--repeats must be >= 1")
-    scenarios, measures = list(CAN_SCENARIOS), {}
+    scenarios, run_zenoh, zenoh_names = list(CAN_SCENARIOS), None, set()
     if not a.no_zenoh:
-        try:
-            from bench.faults_zenoh import MEASURES, SCENARIOS
-        except ImportError:
-            pass
-        else:
-            scenarios += list(SCENARIOS)
-            measures = dict(MEASURES)
+        # the Zenoh side's scenarios run through their own runner (it settles compensation
+        # past the ramp before each fault and takes its extra figures), on this system
+        from bench.faults_zenoh import SCENARIOS
+        from bench.faults_zenoh import run_scenario as run_zenoh
+
+        scenarios += list(SCENARIOS)
+        zenoh_names = {sc.name for sc in SCENARIOS}
     chosen = [sc for sc in scenarios if not a.only or sc.name in a.only]
     results: dict[str, Any] = {"product_defaults": a.product, "repeats": a.repeats, "scenarios": {}}
     if not a.json:
@@ -351,7 +351,12 @@ def main(argv: list[str] | None = None) -> int:
             rows = []
             for _ in range(a.repeats):
                 try:
-                    rows.append(run_scenario(s, sc, measures))
+                    if sc.name in zenoh_names:
+                        row = run_zenoh(s, sc)
+                        row["base_mm"] = row.pop("baseline_mm", None)
+                        rows.append(row)
+                    else:
+                        rows.append(run_scenario(s, sc, {}))
                 except Exception as exc:  # noqa: BLE001 - a failed repeat is a figure too
                     rows.append({"name": sc.name, "error": f"{type(exc).__name__}: {exc}"})
                     with contextlib.suppress(Exception):
