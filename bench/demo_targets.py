@@ -16,7 +16,6 @@ the floor of this machine, what no program could beat here.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from hil.demo import run_demo
 from hil.params import load_config
+from hil.rt import sched_fifo
 
 TARGETS = [  # key, label, scale, unit, limit (<=)
     ("loop_lateness_p99_us", "loop lateness p99", 1.0, "us", 300.0),
@@ -68,12 +68,7 @@ def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
     Returns lateness p99 (us), overrun fraction (cycles that ended after the next
     deadline / cycles), skipped fraction (skipped deadlines / all deadlines), the fixed
     work's p50 and p99 (us), gaps over 10 ms and the longest gap (ms)."""
-    note = ""
-    if rt_priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
-        except OSError as exc:
-            note = f"not RT ({exc})"
+    note = (sched_fifo(rt_priority) or "") if rt_priority > 0 else ""
     n_work = _calibrate(work_s)
     late, work, overruns, skipped_total = [], [], 0, 0
     t = time.monotonic() + period_s
@@ -97,7 +92,7 @@ def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
             skipped_total += skipped
             t += skipped * period_s
     if rt_priority > 0 and not note:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        sched_fifo(0)
     a = np.array(late)
     return {"lateness_p99_us": float(np.percentile(a, 99) * 1e6), "overrun_frac": overruns / len(a),
             "skipped_frac": skipped_total / (len(a) + skipped_total),

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from simulated_bus.system import Scenario, System, wait_for
+from simulated_bus.system import Scenario, System, observe_fault, wait_for
 
 __all__ = ["CAN_SCENARIOS", "nothing_lost", "run_scenario"]
 
@@ -56,14 +56,6 @@ RAMP_S = 3.0
 def _states(s: System, t0_s: float = -math.inf, t1_s: float = math.inf) -> list[dict]:
     with s.operator.lock:
         return [d for d in s.operator.states if t0_s <= d["_rx_s"] <= t1_s]
-
-
-def event_time(*events: str) -> Callable[[System, float], float | None]:
-    """The gateway's time of the first health event of these kinds after the fault."""
-    def f(s: System, t_fault: float) -> float | None:
-        ev = [h for e in events for h in s.operator.health_since(t_fault, e)]
-        return min(h["t_s"] for h in ev) if ev else None
-    return f
 
 
 def spools_neutral_time(s: System, t_fault: float, hold_s: float = 0.2) -> float | None:
@@ -97,22 +89,22 @@ def excursion_mm(s: System, t0_s: float, t1_s: float) -> float | None:
 
 
 # --------------------------------------------------------------------------- CAN scenarios
-def _bus(cmd: dict) -> Callable[[System], float]:
+def _injector(channel: str, cmd: dict) -> Callable[[System], float]:
+    """Inject ``cmd`` through ``System.bus_fault`` or ``System.rig_fault``; returns its t_s."""
     def inject(s: System) -> float:
-        ans = s.bus_fault(cmd)
+        ans = getattr(s, f"{channel}_fault")(cmd)
         if not ans.get("ok"):
-            raise RuntimeError(f"bus fault {cmd}: {ans}")
+            raise RuntimeError(f"{channel} fault {cmd}: {ans}")
         return float(ans["t_s"])
     return inject
+
+
+def _bus(cmd: dict) -> Callable[[System], float]:
+    return _injector("bus", cmd)
 
 
 def _rig(cmd: dict) -> Callable[[System], float]:
-    def inject(s: System) -> float:
-        ans = s.rig_fault(cmd)
-        if not ans.get("ok"):
-            raise RuntimeError(f"rig fault {cmd}: {ans}")
-        return float(ans["t_s"])
-    return inject
+    return _injector("rig", cmd)
 
 
 def _bus_clear(s: System) -> None:
@@ -218,20 +210,10 @@ def run_scenario(s: System, sc: Scenario, measures: dict[str, Callable] | None =
                 return {"name": sc.name, "error": "could not enter compensate before the fault"}
     since = s.compensating_since() or time.time()
     time.sleep(max(0.5, since + RAMP_S + 1.0 - time.time()))     # past the ramp, then a baseline
-    t_fault = sc.inject(s)
-    time.sleep(sc.observe_s)
-    t_end = time.time()
-    detect = (sc.detect_time or event_time("safe_state"))(s, t_fault)
-    safe = (sc.safe_time or event_time("safe_state_confirmed"))(s, t_fault)
-    safe_events = s.operator.health_since(t_fault, "safe_state")
-    row: dict[str, Any] = {
-        "name": sc.name, "expect_safe": sc.expect_safe,
-        "detected": detect is not None, "detect_s": None if detect is None else detect - t_fault,
-        "safe": safe is not None or bool(safe_events), "safe_s": None if safe is None else safe - t_fault,
-        "faults": [e.get("fault") for e in safe_events],
-        "excursion_mm": excursion_mm(s, t_fault, safe if safe is not None else t_end),
-        "base_mm": excursion_mm(s, t_fault - 0.7, t_fault - 0.2),
-    }
+    t_fault, t_end, row = observe_fault(s, sc)
+    safe_at = t_fault + row["safe_s"] if row["safe_s"] is not None else t_end
+    row["excursion_mm"] = excursion_mm(s, t_fault, safe_at)
+    row["base_mm"] = excursion_mm(s, t_fault - 0.7, t_fault - 0.2)
     if measures and sc.name in measures:
         row.update(measures[sc.name](s, t_fault, t_end))
     if sc.clear is not None:

@@ -34,7 +34,7 @@ import numpy as np
 from hil import zenoh_link as zl
 from simulated_bus.mru_faults import fault_key
 from simulated_bus.proc import python_cmd, run_process
-from simulated_bus.system import VALVE_TPDO_IDS, Scenario, System, wait_for
+from simulated_bus.system import VALVE_TPDO_IDS, Scenario, System, event_time, observe_fault, wait_for
 
 __all__ = ["MEASURES", "SCENARIOS", "excursion_m", "run_scenario", "valves_neutral_time"]
 
@@ -67,14 +67,6 @@ def _states(s: System, t0_s: float = -math.inf, t1_s: float = math.inf) -> list[
 def _before(s: System, t_s: float) -> dict | None:
     st = _states(s, t1_s=t_s)
     return st[-1] if st else None
-
-
-def event_time(*events: str) -> Callable[[System, float], float | None]:
-    """detect_time: the gateway's time of the first health event of these kinds after the fault."""
-    def f(s: System, t_fault: float) -> float | None:
-        ev = [h for e in events for h in s.operator.health_since(t_fault, e)]
-        return min(h["t_s"] for h in ev) if ev else None
-    return f
 
 
 def counter_time(get: Callable[[dict], float]) -> Callable[[System, float], float | None]:
@@ -406,20 +398,7 @@ def run_scenario(s: System, sc: Scenario) -> dict[str, Any]:
 
 
 def _run_fault(s: System, sc: Scenario) -> dict[str, Any]:
-    t_fault = sc.inject(s)
-    time.sleep(sc.observe_s)
-    t_end = time.time()
-    detect = (sc.detect_time or event_time("safe_state"))(s, t_fault)
-    safe = (sc.safe_time or event_time("safe_state_confirmed"))(s, t_fault)
-    safe_events = s.operator.health_since(t_fault, "safe_state")
-    row: dict[str, Any] = {
-        "name": sc.name, "expect_safe": sc.expect_safe,
-        "detected": detect is not None, "detect_s": None if detect is None else detect - t_fault,
-        "safe": safe is not None or bool(safe_events),
-        "safe_s": None if safe is None else safe - t_fault,
-        "excursion_mm": None, "baseline_mm": None,
-        "faults": [e.get("fault") for e in safe_events],
-    }
+    t_fault, t_end, row = observe_fault(s, sc)
     w = min(sc.observe_s, 2.0)
     earth = s.operator.last_state().get("mode") == "compensate" or sc.expect_safe
     ex = excursion_m(s, t_fault, t_end) if "hold" not in sc.name else None     # hold: earth target is moot

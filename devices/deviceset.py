@@ -216,6 +216,7 @@ class DeviceSet:
         self._reading_done = True
         # heartbeat and EMCY bookkeeping, by node id
         self._by_node = {d.node_id: d for d in rig.devices}
+        self._node_of = {d.name: d.node_id for d in rig.devices}
         self._hb_last: dict[int, float] = {}
         self._hb_state: dict[int, int] = {}
         self._faults: list[str] = []
@@ -547,9 +548,8 @@ class DeviceSet:
         return out
 
     def node_operational(self, name: str) -> bool:
-        dev = next(d for d in self.rig.devices if d.name == name)
-        with self._lock:
-            return self._hb_state.get(dev.node_id) == HB_OPERATIONAL
+        """True if the device's last heartbeat said OPERATIONAL (one dict read: cycle-safe)."""
+        return self._hb_state.get(self._node_of[name]) == HB_OPERATIONAL
 
     def clear_faults(self) -> None:
         with self._lock:

@@ -142,6 +142,7 @@ class DeviceSetHardware:
                 # off (CiA 301/408): neutral, whatever its last status word said
                 if self.ds.node_operational(name):
                     neutral = False
+                    break
         missing = inp.missing
         return Measurement(tuple(v[n] for n in _Q), tuple(v[n] for n in _PA), tuple(v[n] for n in _PB),
                            v.get("ps_pa", math.nan), spool, missing, inp.faults, neutral)

@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import json
 import random
-import socket
 import threading
 import time
 from collections import deque
@@ -314,21 +313,9 @@ def send_bus_fault(host: str, port: int, command: Mapping[str, Any], timeout_s: 
     text = json.dumps(dict(command), separators=(",", ":"))
     if "<" in text or ">" in text:
         raise FaultError("command: the JSON must not contain '<' or '>'")
-    with socket.create_connection((host, port), timeout=timeout_s) as s:
-        s.settimeout(timeout_s)
-        buf = b""
-        while b"< hi >" not in buf:
-            chunk = s.recv(256)
-            if not chunk:
-                raise ConnectionError(f"no socketcand greeting from {host}:{port}")
-            buf += chunk
-        s.sendall(b"< fault " + text.encode() + b" >")
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            buf += chunk
+    from simulated_bus.vbus import control_request  # vbus imports this module
+
+    buf = control_request(host, port, b"< fault " + text.encode() + b" >", timeout_s)
     if not buf.startswith(b"{"):
         raise ConnectionError(f"bus at {host}:{port} answered {buf[:120]!r} to a fault command "
                               "(a server without fault injection?)")

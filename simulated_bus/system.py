@@ -55,7 +55,8 @@ from hil.rt import SIM_PRIORITY
 from simulated_bus.buswatch import BusWatch
 from simulated_bus.proc import ChildProcess, python_cmd, run_process
 
-__all__ = ["PROCESS_ORDER", "TOLERANT_CONTROL", "Operator", "Scenario", "System", "local_ports", "wait_for"]
+__all__ = ["PROCESS_ORDER", "TOLERANT_CONTROL", "Operator", "Scenario", "System", "event_time", "local_ports",
+           "observe_fault", "wait_for"]
 
 PROCESS_ORDER = ("router", "bus", "rig", "platform", "gateway")
 VALVE_TPDO_IDS = (0x195, 0x196, 0x197)
@@ -439,3 +440,30 @@ def bus_port_open(port: int, host: str = "127.0.0.1") -> bool:
             return True
     except OSError:
         return False
+
+
+def event_time(*events: str) -> Callable[[System, float], float | None]:
+    """A Scenario's detect_time / safe_time: the gateway's time of the first health event
+    of these kinds after the fault."""
+    def f(s: System, t_fault: float) -> float | None:
+        ev = [h for e in events for h in s.operator.health_since(t_fault, e)]
+        return min(h["t_s"] for h in ev) if ev else None
+    return f
+
+
+def observe_fault(s: System, sc: Scenario) -> tuple[float, float, dict[str, Any]]:
+    """Inject ``sc``'s fault, watch for ``observe_s``, and time the reaction (the Scenario
+    defaults: detected at the first ``safe_state``, safe at ``safe_state_confirmed``).
+    Returns (t_fault, t_end, row) with the campaign's common figures."""
+    t_fault = sc.inject(s)
+    time.sleep(sc.observe_s)
+    t_end = time.time()
+    detect = (sc.detect_time or event_time("safe_state"))(s, t_fault)
+    safe = (sc.safe_time or event_time("safe_state_confirmed"))(s, t_fault)
+    safe_events = s.operator.health_since(t_fault, "safe_state")
+    return t_fault, t_end, {
+        "name": sc.name, "expect_safe": sc.expect_safe,
+        "detected": detect is not None, "detect_s": None if detect is None else detect - t_fault,
+        "safe": safe is not None or bool(safe_events), "safe_s": None if safe is None else safe - t_fault,
+        "faults": [e.get("fault") for e in safe_events],
+    }

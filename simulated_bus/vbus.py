@@ -821,8 +821,10 @@ class VirtualBusServer:
 
 
 # --------------------------------------------------------------------- clients
-def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: float = 5.0) -> dict[str, Any]:
-    """Ask a running server for :meth:`VirtualBusServer.stats` over TCP (``< stats >``)."""
+def control_request(host: str, port: int, request: bytes, timeout: float = 5.0) -> bytes:
+    """One control command to a running server (``< stats >``, ``< fault {...} >``) in
+    place of ``< open CH >``: waits for the greeting, sends ``request``, returns the
+    one-line answer (the server closes after it), bounded by ``timeout``."""
     with socket.create_connection((host, port), timeout=timeout) as s:
         s.settimeout(timeout)
         buf = b""
@@ -832,7 +834,7 @@ def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: flo
             if not chunk or time.monotonic() > deadline:
                 raise ConnectionError(f"no socketcand greeting from {host}:{port}")
             buf += chunk
-        s.sendall(b"< stats >")
+        s.sendall(request)
         buf = b""
         while not buf.endswith(b"\n"):
             chunk = s.recv(65536)
@@ -840,8 +842,13 @@ def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: flo
                 break
             buf += chunk
             if time.monotonic() > deadline:
-                raise TimeoutError(f"stats from {host}:{port} timed out")
-    return json.loads(buf)
+                raise TimeoutError(f"{request[:20]!r} to {host}:{port} timed out")
+    return buf
+
+
+def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: float = 5.0) -> dict[str, Any]:
+    """Ask a running server for :meth:`VirtualBusServer.stats` over TCP (``< stats >``)."""
+    return json.loads(control_request(host, port, b"< stats >", timeout))
 
 
 class ServerProcess:

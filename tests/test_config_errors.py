@@ -448,10 +448,11 @@ def test_preflight_numeric_options(argv, field):
     assert _error(cli._preflight, _ns(argv)).startswith(field + ":")
 
 
-def test_preflight_every_command_with_good_options_passes():
-    for argv in (["sim"], ["busload"], ["run"], ["rig"], ["platform"], ["demo"], ["monitor"], ["router"],
-                 ["bus"], ["tune"], ["record", "--out", "x.jsonl"], ["calibrate", "rec.jsonl"]):
-        cli._preflight(_ns(argv))
+@pytest.mark.parametrize("argv", [["sim"], ["busload"], ["run"], ["rig"], ["platform"], ["demo"], ["monitor"],
+                                  ["router"], ["bus"], ["tune"], ["record", "--out", "x.jsonl"],
+                                  ["calibrate", "rec.jsonl"]], ids=lambda a: a[0])
+def test_preflight_every_command_with_good_options_passes(argv):
+    assert cli._preflight(_ns(argv)) is None         # raises ConfigError naming the field otherwise
 
 
 @pytest.mark.parametrize("command", ["sim", "run", "rig", "platform", "demo", "tune", "report"])

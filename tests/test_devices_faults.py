@@ -19,7 +19,7 @@ from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
 from hil.gateway import DeviceSetHardware
 from hil.params import default_config
 from simulated_bus.rig_runner import RigRunner
-from tests.test_devices_e2e import cycle, virtual_rig, wait_for
+from tests.test_devices_e2e import cycle, rig_and_gateway, virtual_rig, wait_for  # noqa: F401 (a fixture)
 
 _channels = itertools.count()
 
@@ -55,22 +55,11 @@ def test_signal_min_must_be_below_max():
 
 
 @pytest.fixture
-def started():
-    ch = f"faults{next(_channels)}"
-    rig = virtual_rig(ch)
-    runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
-    ds = DeviceSet(rig, bus=can.Bus(interface="virtual", channel=ch))
-    buses = [runner._bus, ds._bus]
-    try:
-        runner.start()
-        ds.open()
-        ds.start_up()
-        yield rig, runner, ds
-    finally:
-        ds.close()
-        runner.stop()
-        for b in buses:
-            b.shutdown()
+def started(rig_and_gateway):  # noqa: F811 - the imported fixture, by name
+    """(rig, runner, device set): test_devices_e2e's system, the device set started up."""
+    rig, runner, ds, _ = rig_and_gateway
+    ds.start_up()
+    return rig, runner, ds
 
 
 def test_recording_goes_on_after_the_cycle_takes_the_bus(tmp_path):

@@ -96,8 +96,9 @@ def test_nothing_listening_fails_at_once_naming_the_address():
         SocketcandBus("vcan0", port=port, connect_timeout_s=1.0)
 
 
-def _fake_server(script: bytes) -> tuple[socket.socket, threading.Thread]:
-    """A one-client server that sends ``script`` after the handshake lines it expects."""
+def _fake_server(replies: list[bytes]) -> tuple[socket.socket, threading.Thread]:
+    """A one-client server: sends replies[0] on connect, each next one after a client line,
+    then reads until the client closes."""
     ls = socket.socket()
     ls.bind(("127.0.0.1", 0))
     ls.listen(1)
@@ -105,11 +106,10 @@ def _fake_server(script: bytes) -> tuple[socket.socket, threading.Thread]:
     def run():
         c, _ = ls.accept()
         with c:
-            c.sendall(b"< hi >")
-            c.recv(100)
-            c.sendall(b"< ok >")
-            c.recv(100)
-            c.sendall(b"< ok >" + script)
+            c.sendall(replies[0])
+            for r in replies[1:]:
+                c.recv(100)
+                c.sendall(r)
             c.recv(100)                           # until the client closes
 
     t = threading.Thread(target=run, daemon=True)
@@ -118,7 +118,8 @@ def _fake_server(script: bytes) -> tuple[socket.socket, threading.Thread]:
 
 
 def test_bytes_after_the_last_ok_are_frames_and_garbage_is_counted():
-    ls, t = _fake_server(b"< frame 181 1.000000 0102 >< error bad >< frame ZZZ 1.0 00 >< frame 182 2.000000  >")
+    script = b"< frame 181 1.000000 0102 >< error bad >< frame ZZZ 1.0 00 >< frame 182 2.000000  >"
+    ls, t = _fake_server([b"< hi >", b"< ok >", b"< ok >" + script])
     try:
         bus = SocketcandBus("vcan0", port=ls.getsockname()[1])
         try:
@@ -133,18 +134,7 @@ def test_bytes_after_the_last_ok_are_frames_and_garbage_is_counted():
 
 
 def test_a_wrong_handshake_reply_names_what_came():
-    ls = socket.socket()
-    ls.bind(("127.0.0.1", 0))
-    ls.listen(1)
-
-    def run():
-        c, _ = ls.accept()
-        with c:
-            c.sendall(b"< hello >")
-            c.recv(100)
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
+    ls, t = _fake_server([b"< hello >"])
     try:
         with pytest.raises(can.CanInitializationError, match="hello"):
             SocketcandBus("vcan0", port=ls.getsockname()[1])
