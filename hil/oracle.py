@@ -73,7 +73,7 @@ def weighted_pinv(j: Array, w: Array) -> Array:
 
 
 def null_space_projector(j: Array, w: Array) -> Array:
-    """(I - J_W^+ J), the n x n projector of (13), shape (3, 3) (DESIGN point 1)."""
+    """(I - J_W^+ J), the n x n projector of (13), shape (3, 3) (docs/paper.md, departure 1)."""
     return np.eye(j.shape[1]) - weighted_pinv(j, w) @ j
 
 
@@ -172,7 +172,7 @@ def compensation_reference(target_m: ArrayLike, h_m: float, hd_m_s: float, phi_r
 
     x_A = [-e cos phi, h - e sin phi] (32); x_PA = x_P - x_A;
     x_PA_dot = -x_A_dot = [-e sin(phi) phi_dot, -(h_dot - e cos(phi) phi_dot)] (33, first
-    component with the corrected sign, DESIGN point 3);
+    component with the corrected sign, docs/paper.md, departure 3);
     x_ref = A x_PA (29), x_ref_dot = phi_dot B x_PA + A x_PA_dot (30).
     """
     x_a = np.array([-e_m * np.cos(phi_rad), h_m - e_m * np.sin(phi_rad)])

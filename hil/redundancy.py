@@ -52,7 +52,7 @@ def resolve_rates(j: Mat23, p: Mat32, xd1: float, xd2: float, qd0: Vec3) -> Vec3
     """qd = J_W^+ xd + (I - J_W^+ J) qd0, eq. (13), as J_W^+ (xd - J qd0) + qd0.
 
     The projector is the n x n (3x3) one of (13); the text under Fig. 6 writes
-    (I - J J_W^+), which is 2x2 and cannot act on qd0 (DESIGN point 1).
+    (I - J J_W^+), which is 2x2 and cannot act on qd0 (docs/paper.md, departure 1).
     """
     j11, j12, j13, j21, j22, j23 = j
     o1, o2, o3 = qd0
@@ -106,7 +106,7 @@ def joint_limit_gradient_coefficients(q_min: Vec3, q_max: Vec3) -> tuple[Vec3, V
 def joint_limit_gradient(q1: float, q2: float, q3: float, q_min: Vec3, q_max: Vec3) -> Vec3:
     """dh/dq_i = 2/3 (q_i - a_i) / (a_i - y_i^U)^2 (1/rad or 1/m).
 
-    The null-space velocity *descends* this: qd0 = -k W^-1 dh/dq (DESIGN point 2;
+    The null-space velocity *descends* this: qd0 = -k W^-1 dh/dq (docs/paper.md, departure 2;
     (14) as printed would ascend it and drive the joints into their limits; W^-1
     makes the projected self-motion a descent direction, see hil.law).
     """

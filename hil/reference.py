@@ -19,7 +19,7 @@ def compensation_reference(xt_m: float, yt_m: float, h_m: float, hd_m_s: float, 
 
     x_PA = x_P - x_A                                              (32)
     x_PA_dot = -x_A_dot = [-e sin(phi) phi_dot, -(h_dot - e cos(phi) phi_dot)]
-                    (33), first component with the sign corrected (DESIGN point 3)
+                    (33), first component with the sign corrected (docs/paper.md, departure 3)
     x_ref = A x_PA,  x_ref_dot = phi_dot B x_PA + A x_PA_dot      (29)-(31)
     Returns (x_ref1, x_ref2, x_ref1_dot, x_ref2_dot) in m and m/s.
     """

@@ -270,18 +270,32 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not JSON")
 
 
-def decode_json(payload: bytes, encoding: str) -> dict[str, Any]:
+#: encodings a command may arrive with besides JSON: unset (what a plain ``session.get(key,
+#: payload=...)`` sends) and ``text/plain``; the payload must still parse as a JSON object
+LENIENT_ENCODINGS = ("", "zenoh/bytes", "text/plain")
+
+
+def _encoding_ok(enc: str, lenient: bool) -> bool:
+    base = enc.split(";", 1)[0]
+    return base == JSON_ENCODING or (lenient and base in LENIENT_ENCODINGS)
+
+
+def decode_json(payload: bytes, encoding: str, *, lenient: bool = False) -> dict[str, Any]:
     """The JSON object in ``payload`` (bytes) sent with encoding ``encoding`` (its
     string form, e.g. ``str(sample.encoding)``).
 
     Raises ValueError, and nothing else, if the encoding is not ``application/json``
     (a ``;schema`` suffix is allowed), the payload exceeds :data:`MAX_PAYLOAD_BYTES`,
     is not UTF-8 JSON (NaN/Infinity included), nests too deep, or is not an object.
+    With ``lenient`` (commands: be liberal in what you accept) an unset encoding
+    (``zenoh/bytes``) or ``text/plain`` is accepted too, when the payload parses as a
+    JSON object; any other encoding is refused with the reason.
     """
     try:
         enc = str(encoding)
-        if enc != JSON_ENCODING and not enc.startswith(JSON_ENCODING + ";"):
-            raise ValueError(f"encoding {enc!r} is not {JSON_ENCODING}")
+        if not _encoding_ok(enc, lenient):
+            allowed = JSON_ENCODING + (" (or unset, or text/plain)" if lenient else "")
+            raise ValueError(f"encoding {enc!r} is not {allowed}")
         size = len(payload)
         if size > MAX_PAYLOAD_BYTES:
             raise ValueError(f"payload of {size} bytes exceeds {MAX_PAYLOAD_BYTES}")
@@ -582,7 +596,7 @@ class CommandServer:
         if len(zbytes) > MAX_PAYLOAD_BYTES:
             raise ValueError(f"payload of {len(zbytes)} bytes exceeds {MAX_PAYLOAD_BYTES}")
         encoding = query.encoding
-        return name, decode_json(zbytes.to_bytes(), str(encoding) if encoding is not None else "")
+        return name, decode_json(zbytes.to_bytes(), str(encoding) if encoding is not None else "", lenient=True)
 
     def _run(self) -> None:
         while True:

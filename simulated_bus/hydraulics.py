@@ -1,7 +1,7 @@
 """Valve and chamber flow models of the simulated rig (pure functions, SI units).
 
 The servo valve is a critically lapped 4/3 valve with two metering edges in use
-at a time (DESIGN point 5): for spool u >= 0, supply -> A and B -> tank; for
+at a time (docs/paper.md, departure 5): for spool u >= 0, supply -> A and B -> tank; for
 u < 0, A -> tank and supply -> B. Each edge is a sharp-edged orifice
     Q = K |u| sign(dp) sqrt(|dp|),  K = Q_N / sqrt(dp_N)       (20)
 turning laminar below dp_tr (Q = K |u| dp / sqrt(dp_tr)) so that dQ/dp stays

@@ -8,7 +8,7 @@ Its zeroth moment is A / (4 B) = H^2 / 16.0, so H = 4 sqrt(m0).
 Time series (27)-(28), following Perez (2005):
     zeta(t) = sum_n sqrt(2 S(w_n*) dw) cos(w_n* t + eps_n)
 with w_n* drawn uniformly inside the n-th bin of width dw and eps_n uniformly in
-[0, 2 pi) (DESIGN point 6: fixed frequencies would repeat with period 2 pi / dw).
+[0, 2 pi) (docs/paper.md, departure 6: fixed frequencies would repeat with period 2 pi / dw).
 (27) as printed writes "S . w_n* . dw" under the root; the factor is S evaluated
 at w_n*, as the variance check sum a_n^2 / 2 = integral S dw requires.
 """

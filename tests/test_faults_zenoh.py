@@ -371,7 +371,7 @@ MALFORMED = [
     ("not UTF-8", "mode", b"\xff\xfe", "application/json", "utf-8"),
     ("NaN token", "mode", b'{"mode": NaN}', "application/json", "NaN is not JSON"),
     ("a list, not an object", "mode", b'["hold"]', "application/json", "not an object"),
-    ("wrong encoding", "mode", b'{"mode": "hold"}', "text/plain", "encoding"),
+    ("wrong encoding", "mode", b'{"mode": "hold"}', "application/cbor", "encoding"),
     ("deep nesting", "mode", b"[" * 100_000 + b"]" * 100_000, "application/json", "exceeds"),
     ("deep but small", "mode", b'{"a":' * 5000 + b"1" + b"}" * 5000, "application/json", "Recursion"),
     ("huge", "mode", json.dumps({"mode": "hold", "pad": "x" * 70_000}).encode(), "application/json", "exceeds"),

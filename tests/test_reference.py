@@ -34,7 +34,7 @@ def test_reference_rate_is_the_time_derivative_of_the_reference(e):
 
 
 def test_printed_sign_of_eq_33_fails_the_same_check():
-    """DESIGN point 3: with (33)'s first component as printed, (30) is not d/dt of (29)."""
+    """docs/paper.md, departure 3: with (33)'s first component as printed, (30) is not d/dt of (29)."""
     t, dt = 1.3, 1e-5
     h, hd, phi, phid = motion(t)
     x_pa = np.asarray(TARGET) - [-E * np.cos(phi), h - E * np.sin(phi)]

@@ -1,4 +1,4 @@
-"""The simulated rig: valve flows (two metering edges, DESIGN point 5), the rigid-body
+"""The simulated rig: valve flows (two metering edges, docs/paper.md, departure 5), the rigid-body
 and hydraulic model (RigModel.rhs) and its fixed-step integrator (RigModel.step).
 """
 

@@ -1,6 +1,6 @@
 """Wave spectra (24)-(26) and the random-phase, random-frequency series (27)-(28).
 
-DESIGN "The paper, read carefully" point 6: each component's frequency is drawn
+docs/paper.md, departure 6: each component's frequency is drawn
 inside its bin (not at the bin centre), each phase in [0, 2 pi), from a seeded
 generator; A = 172.53 H^2 / T^4, B = 689.97 / T^4.
 """

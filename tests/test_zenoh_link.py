@@ -221,6 +221,7 @@ def test_encode_decode_roundtrip() -> None:
 @pytest.mark.parametrize("payload, encoding, reason", [
     (b'{"a": 1}', "text/plain", "encoding"),
     (b'{"a": 1}', "zenoh/bytes", "encoding"),
+    (b'{"a": 1}', "", "encoding"),
     (b'{"a": ', "application/json", "Expecting"),
     (b"\xff\xfe", "application/json", "utf-8"),
     (b"[1, 2]", "application/json", "not an object"),
@@ -228,7 +229,7 @@ def test_encode_decode_roundtrip() -> None:
     (b'{"a": NaN}', "application/json", "NaN"),
     (b"[" * 30_000 + b"]" * 30_000, "application/json", "RecursionError"),
     (b'{"a": "' + b"x" * MAX_PAYLOAD_BYTES + b'"}', "application/json", "exceeds"),
-], ids=["text-plain", "zenoh-bytes", "truncated", "not-utf8", "array", "number", "nan", "deep", "oversized"])
+], ids=["text-plain", "zenoh-bytes", "unset", "truncated", "not-utf8", "array", "number", "nan", "deep", "oversized"])
 def test_decode_json_raises_only_value_error(payload: bytes, encoding: str, reason: str) -> None:
     with pytest.raises(ValueError, match=reason):
         decode_json(payload, encoding)
@@ -371,15 +372,18 @@ def test_commands_get_one_reply_each(clients, keys, closer) -> None:
 
     json_enc = zenoh.Encoding.APPLICATION_JSON
     cases = [(b"{not json", json_enc, "Expecting"), (b"[1]", json_enc, "not an object"),
-             (b'{"a": 1}', "text/plain", "encoding"), (b'{"a": 1}', None, "encoding"),
-             (b'{"a": "' + b"x" * 70_000 + b'"}', json_enc, "exceeds")]
+             (b'{"a": 1}', "application/cbor", "encoding"), (b'{"a": 1}', "text/csv", "encoding"),
+             (b'{not json', None, "Expecting"), (b'{"a": "' + b"x" * 70_000 + b'"}', json_enc, "exceeds")]
     for payload, enc, reason in cases:
         replies = raw_query(op, keys.cmd("stop"), payload, enc)
         assert len(replies) == 1 and replies[0]["accepted"] is False and reason in replies[0]["reason"]
     assert raw_query(op, keys.cmd("stop"), None, None) == [{"accepted": True}]  # no payload: no args
+    # be liberal: a JSON object with the encoding unset (a plain session.get) or text/plain is a command
+    assert raw_query(op, keys.cmd("mode"), b'{"mode": "compensate"}', None) == [{"accepted": True, "mode": "compensate"}]
+    assert raw_query(op, keys.cmd("mode"), b'{"mode": "hold"}', "text/plain") == [{"accepted": True, "mode": "hold"}]
     replies = raw_query(op, keys.cmd_prefix + "/*", b"{}", json_enc)  # a wildcard is no command name
     assert len(replies) == 1 and "command name" in replies[0]["reason"]
-    assert server.malformed == 6 and server.handled == 6 and server.handler_errors == 2
+    assert server.malformed == 7 and server.handled == 8 and server.handler_errors == 2
 
     with pytest.raises(TimeoutError):
         send_command(op, Keys("nobody-" + keys.rig), "stop", {}, timeout_s=0.5)
