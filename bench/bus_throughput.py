@@ -328,7 +328,8 @@ def main() -> int:
           f"{', tcp_tune' if a.tcp_tune else ''}), 8-byte frames, {a.frames:,} frames x {a.repeats}; "
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     burst, paced, lat_med, lat_p99, losses = [], [], [], [], 0
-    with run_server_process(port=0) as srv:
+    # the transport's throughput: without wire time (a 1 Mbit/s wire carries at most ~7,400 8-byte frames/s)
+    with run_server_process(port=0, extra_args=["--no-wire-time"]) as srv:
         for _ in range(a.repeats):
             r = run_flow(srv.port, a.frames, 0)
             burst.append(r["rate"])

@@ -84,6 +84,7 @@ from devices.busload import (
     frame_bits,  # worst-case bits of a frame: one definition for gateway and bus
 )
 from simulated_bus.faults import BusFaults
+from simulated_bus.wire import Wire, arbitration_key
 
 __all__ = [
     "DEFAULT_BITRATE",
@@ -154,10 +155,11 @@ _STATE_NAMES = {_ST_HI: "handshake", _ST_OPEN: "open", _ST_RAW: "raw", _ST_CLOSI
 
 
 class _Channel:
-    __slots__ = ("bits", "clients", "frames", "frames_ext", "name", "snaps")
+    __slots__ = ("bits", "clients", "frames", "frames_ext", "name", "snaps", "wire")
 
-    def __init__(self, name: str, t0: float) -> None:
+    def __init__(self, name: str, t0: float, wire: Wire | None = None) -> None:
         self.name = name
+        self.wire = wire                    # None: no wire time (frames go out as they come)
         self.clients: list[_Client] = []   # raw clients, in join order
         self.frames = 0
         self.bits = 0
@@ -226,13 +228,19 @@ class VirtualBusServer:
     it are dropped and counted). ``hold_s`` is the pause after a rawmode ``< ok >``
     before frames flow. ``sndbuf`` sets SO_SNDBUF on client sockets (None: the
     kernel's autotuning). ``max_clients`` bounds the connections.
+
+    ``wire_time`` (default on): each channel serialises its frames at ``bitrate`` in
+    arbitration order and delivers each at the end of its time on the wire
+    (:mod:`simulated_bus.wire`); ``queue_frames`` also bounds the frames waiting for the
+    wire (beyond it they are dropped and counted). Off, frames are delivered as fast as
+    the sockets allow (throughput tests).
     Use as a context manager, or :meth:`start` / :meth:`stop`.
     """
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = 0,
                  channels: Sequence[str] | str = ("vcan0",), bitrate: int = DEFAULT_BITRATE,
                  queue_frames: int = DEFAULT_QUEUE_FRAMES, hold_s: float = DEFAULT_HOLD_S,
-                 sndbuf: int | None = None, max_clients: int = 64) -> None:
+                 sndbuf: int | None = None, max_clients: int = 64, wire_time: bool = True) -> None:
         if isinstance(channels, str):
             channels = [c for c in channels.split(",")]
         channels = [c.strip() for c in channels]
@@ -252,6 +260,8 @@ class VirtualBusServer:
         self.hold_s = float(hold_s)
         self.sndbuf = sndbuf
         self.max_clients = int(max_clients)
+        self.wire_time = bool(wire_time)
+        self._wall_off = time.time() - time.monotonic()   # monotonic -> wall clock, for frame stamps
         self._lsock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stopping = False
@@ -260,7 +270,7 @@ class VirtualBusServer:
         self._wake_w: socket.socket | None = None
         self._clients: dict[int, _Client] = {}
         self._channels: dict[bytes, _Channel] = {}
-        self._idcache: dict[bytes, tuple[bytes, int]] = {}
+        self._idcache: dict[bytes, tuple[bytes, int, int]] = {}   # token -> (id, extended, arbitration key)
         self._next_id = 1
         self._t0 = time.monotonic()
         self._accepted = 0
@@ -295,7 +305,10 @@ class VirtualBusServer:
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
         self._t0 = time.monotonic()
-        self._channels = {n.encode(): _Channel(n, self._t0) for n in self.channel_names}
+        self._channels = {n.encode(): _Channel(n, self._t0, Wire(self.bitrate, self.queue_frames)
+                                               if self.wire_time else None)
+                          for n in self.channel_names}
+        self._wall_off = time.time() - time.monotonic()
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name=f"vbus:{self.port}", daemon=True)
         self._thread.start()
@@ -368,13 +381,16 @@ class VirtualBusServer:
                     "mean_load_pct": round(100.0 * bits / up / self.bitrate, 3),
                     "clients": len(ch.clients),
                 }
+                if ch.wire is not None:
+                    chans[ch.name]["wire"] = ch.wire.stats()
         return {
-            "host": self.host, "port": self.port, "bitrate": self.bitrate,
+            "host": self.host, "port": self.port, "bitrate": self.bitrate, "wire_time": self.wire_time,
             "uptime_s": round(now - self._t0, 3), "window_s": window_s,
             "queue_frames": self.queue_frames, "channels": chans, "clients": clients,
             "accepted": self._accepted, "disconnects": self._disconnects, "rejected": self._rejected,
             "malformed": self._malformed_closed + sum(c["malformed"] for c in clients),
-            "drops": self._drops_closed + sum(c["drops"] for c in clients),
+            "drops": self._drops_closed + sum(c["drops"] for c in clients)
+            + sum(ch.wire.drops for ch in self._channels.values() if ch.wire is not None),
             "closed_clients": closed,
             "faults": {"active": self.faults.active, "commands": self.faults.commands,
                        "refused": self.faults.refused, "injected": self.faults.injected,
@@ -406,6 +422,11 @@ class VirtualBusServer:
                     nd = self.faults.next_due(now)
                     if nd is not None:
                         timeout = min(timeout, nd)
+                if self.wire_time:
+                    for ch in self._channels.values():
+                        due = ch.wire.next_due_s()
+                        if due is not None and due - now < timeout:
+                            timeout = due - now
                 events = sel.select(max(timeout, 0.0))
                 for key, mask in events:
                     c = key.data
@@ -429,6 +450,8 @@ class VirtualBusServer:
                 now = time.monotonic()
                 if self._delayed or self.faults.active:
                     self._release_faulty(now)
+                if self.wire_time:
+                    self._advance_wires(time.monotonic())
                 if held:
                     for c in [c for c in held if c.hold_until <= now]:
                         held.remove(c)
@@ -444,6 +467,7 @@ class VirtualBusServer:
                                 self._close(c)
                     dirty.clear()
                 if now >= next_snap:
+                    self._wall_off = time.time() - time.monotonic()
                     with self._lock:
                         for ch in self._channels.values():
                             ch.snaps.append((now, ch.frames, ch.bits))
@@ -630,6 +654,8 @@ class VirtualBusServer:
         ts = b""
         idcache = self._idcache
         BYTE = _BYTE
+        wire = ch.wire if ch is not None else None
+        t_arr = time.monotonic() if wire is not None else 0.0
         for p in parts:
             if p.startswith(b"< send "):
                 toks = p[2:].split()
@@ -657,9 +683,7 @@ class VirtualBusServer:
                 except KeyError:
                     c.malformed += 1
                     continue
-                if not ts:
-                    ts = b"%.6f" % time.time()
-                idb, ext = idt
+                idb, ext, key = idt
                 if self.faults.active and not ext:
                     r = self.faults.filter(ch.name, int(idb, 16), hexb, time.monotonic())
                     if r is None:
@@ -670,6 +694,11 @@ class VirtualBusServer:
                         self._delay_seq += 1
                         heapq.heappush(self._delayed, (due, self._delay_seq, ch, idb, n, hexb, c))
                         continue
+                if wire is not None:
+                    wire.offer(t_arr, key, _BITS[ext][n], (c, idb, hexb, n, ext))
+                    continue
+                if not ts:
+                    ts = b"%.6f" % time.time()
                 frames.append(b" ".join((b"< frame", idb, ts, hexb, b">")))
                 bits += _BITS[ext][n]
                 n_ext += ext
@@ -697,18 +726,18 @@ class VirtualBusServer:
         if frames:
             self._fanout(c, ch, frames, bits, n_ext)
 
-    def _parse_id(self, tok: bytes) -> tuple[bytes, int] | None:
+    def _parse_id(self, tok: bytes) -> tuple[bytes, int, int] | None:
         if not tok or tok.strip(_HEX) or len(tok) > 8:
             return None
         v = int(tok, 16)
         if len(tok) <= 3:
             if v > 0x7FF:
                 return None
-            r = (b"%03X" % v, 0)
+            r = (b"%03X" % v, 0, arbitration_key(v, False))
         else:
             if v > 0x1FFFFFFF:
                 return None
-            r = (b"%08X" % v, 1)
+            r = (b"%08X" % v, 1, arbitration_key(v, True))
         if len(self._idcache) > 8192:
             self._idcache.clear()
         self._idcache[tok] = r
@@ -733,6 +762,9 @@ class VirtualBusServer:
         dl = self._delayed
         while dl and dl[0][0] <= now:
             _due, _seq, ch, idb, n, hexb, src = heapq.heappop(dl)
+            if ch.wire is not None:
+                ch.wire.offer(now, arbitration_key(int(idb, 16), False), _BITS[0][n], (src, idb, hexb, n, 0))
+                continue
             b = batches.setdefault((id(ch), id(src)), (ch, src, [], [0]))
             b[2].append(b" ".join((b"< frame", idb, ts, hexb, b">")))
             b[3][0] += _BITS[0][n]
@@ -742,10 +774,35 @@ class VirtualBusServer:
                 ch = by_name[name]
                 b = batches.setdefault((id(ch), 0), (ch, None, [], [0]))
                 for cob, hexb in frames:
+                    if ch.wire is not None:
+                        n = len(hexb) // 2
+                        ch.wire.offer(now, arbitration_key(cob, False), _BITS[0][n], (None, b"%03X" % cob, hexb, n, 0))
+                        continue
                     b[2].append(b" ".join((b"< frame", b"%03X" % cob, ts, hexb, b">")))
                     b[3][0] += _BITS[0][len(hexb) // 2]
         for ch, src, frames, bits in batches.values():
-            self._fanout(src, ch, frames, bits[0], 0)
+            if frames:
+                self._fanout(src, ch, frames, bits[0], 0)
+
+    def _advance_wires(self, now: float) -> None:
+        """Deliver every frame whose time on the wire has ended, stamped with its end time;
+        consecutive frames of one sender go out as one batch (the order is the wire's)."""
+        off = self._wall_off
+        for ch in self._channels.values():
+            done = ch.wire.advance(now)
+            if not done:
+                continue
+            src = done[0][1][0]
+            frames: list[bytes] = []
+            bits = n_ext = 0
+            for t_end, (c, idb, hexb, n, ext) in done:
+                if c is not src:
+                    self._fanout(src, ch, frames, bits, n_ext)
+                    src, frames, bits, n_ext = c, [], 0, 0
+                frames.append(b" ".join((b"< frame", idb, b"%.6f" % (t_end + off), hexb, b">")))
+                bits += _BITS[ext][n]
+                n_ext += ext
+            self._fanout(src, ch, frames, bits, n_ext)
 
     def _fanout(self, src: _Client | None, ch: _Channel, frames: list[bytes], bits: int, n_ext: int) -> None:
         n = len(frames)
@@ -914,7 +971,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT}; 0: any free)")
     ap.add_argument("--channels", default="vcan0", help="comma-separated channel names (default vcan0)")
     ap.add_argument("--bitrate", type=int, default=DEFAULT_BITRATE,
-                    help="nominal bitrate for the load figure, bit/s (default 1000000)")
+                    help="bitrate of every channel, bit/s: the wire time and the load figure (default 1000000)")
+    ap.add_argument("--no-wire-time", dest="wire_time", action="store_false",
+                    help="deliver frames as fast as the sockets allow, without serialising them at the bitrate "
+                         "in arbitration order (throughput tests)")
     ap.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
                     help="print the bus statistics every S seconds (default: never)")
     ap.add_argument("--queue-frames", type=int, default=DEFAULT_QUEUE_FRAMES, metavar="N",
@@ -955,7 +1015,7 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
         apply_rt_priority(a.rt_priority, prog)      # before the server's thread: it inherits it
     try:
         server = VirtualBusServer(host=a.host, port=a.port, channels=a.channels, bitrate=a.bitrate,
-                                  queue_frames=a.queue_frames)
+                                  queue_frames=a.queue_frames, wire_time=a.wire_time)
         server.start()
     except (ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
@@ -972,7 +1032,7 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
             old[s] = signal.signal(s, on_signal)
     try:
         print(f"{prog}: listening on {server.host}:{server.port}, channels {','.join(server.channel_names)}, "
-              f"bitrate {server.bitrate} bit/s", flush=True)
+              f"bitrate {server.bitrate} bit/s, wire time {'on' if server.wire_time else 'off'}", flush=True)
         next_print = time.monotonic() + a.stats_interval if a.stats_interval > 0 else None
         while not stop.is_set() and server.running:
             wait = 0.5 if next_print is None else max(0.0, min(0.5, next_print - time.monotonic()))

@@ -127,9 +127,12 @@ def clients():
 
 @pytest.fixture
 def make_server():
+    """Factory of in-process servers; these tests are of the transport, so the wire time is
+    off unless a test asks for it (it is tested in tests/test_wire.py)."""
     made: list[VirtualBusServer] = []
 
     def make(**kw) -> VirtualBusServer:
+        kw.setdefault("wire_time", False)
         s = VirtualBusServer(**kw)
         made.append(s)
         return s.start()

@@ -1,0 +1,193 @@
+"""Wire time on the virtual bus: frames serialised at the bitrate, in arbitration order.
+
+The model (simulated_bus/wire.py) is tested in virtual time, exactly. The server is tested
+through raw sockets, using the stamps the bus puts on each frame. The bus stamps each
+frame with the end of its time on the wire, so the stamps are exact whatever the machine's
+load. Only the order and the completeness of delivery depend on the server's loop. Bitrates
+are low here (50 kbit/s) so that a burst lasts long compared with a stall of this machine.
+No assertion bounds a duration.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import time
+
+import pytest
+
+from devices.busload import frame_bits
+from simulated_bus.vbus import VirtualBusServer
+from simulated_bus.wire import Wire, arbitration_key
+
+
+# --------------------------------------------------------------------------- the model, virtual time
+def drain(w: Wire, t_s: float) -> list[tuple[float, object]]:
+    out = []
+    while (due := w.next_due_s()) is not None:
+        t_s = max(t_s, due)
+        out += w.advance(t_s)
+    return out
+
+
+def test_arbitration_key_orders_ids_and_standard_before_extended_of_the_same_base() -> None:
+    assert arbitration_key(0x080, False) < arbitration_key(0x181, False) < arbitration_key(0x7FF, False)
+    base = 0x123
+    ext_same_base = (base << 18) | 0x00001
+    assert arbitration_key(base, False) < arbitration_key(ext_same_base, True)
+    assert arbitration_key(ext_same_base, True) < arbitration_key(base + 1, False)
+    assert arbitration_key(base << 18, True) < arbitration_key((base << 18) | 1, True)
+
+
+def test_frames_waiting_together_leave_in_id_order_at_the_bit_time_spacing() -> None:
+    bitrate = 1_000_000
+    w = Wire(bitrate, max_queue=100)
+    ids = [0x7FF, 0x181, 0x080, 0x281, 0x000, 0x1A0]
+    for cid in ids:
+        w.offer(0.0, arbitration_key(cid, False), frame_bits(8), cid)
+    out = drain(w, 0.0)
+    assert [cid for _t, cid in out] == sorted(ids)
+    t_frame = frame_bits(8) / bitrate
+    assert [t for t, _ in out] == pytest.approx([t_frame * (k + 1) for k in range(len(ids))], abs=1e-12)
+    assert w.queued == len(ids) - 1 and w.max_wait_s == pytest.approx(t_frame * (len(ids) - 1))
+
+
+def test_a_started_frame_is_not_pre_empted_but_waiting_ones_are() -> None:
+    w = Wire(1_000_000, max_queue=100)
+    t8 = frame_bits(8) * 1e-6
+    w.offer(0.0, arbitration_key(0x700, False), frame_bits(8), "a1")
+    w.offer(0.0, arbitration_key(0x701, False), frame_bits(8), "a2")
+    assert w.advance(0.0) == []                      # a1 on the wire, a2 waiting
+    w.offer(0.5 * t8, arbitration_key(0x080, False), frame_bits(0), "sync")
+    out = drain(w, 0.5 * t8)
+    assert [x for _t, x in out] == ["a1", "sync", "a2"]
+    assert out[1][0] == pytest.approx(t8 + frame_bits(0) * 1e-6)
+
+
+def test_a_channel_carries_no_more_than_its_bitrate_and_the_excess_waits_or_is_counted() -> None:
+    bitrate, bits = 125_000, frame_bits(8)
+    w = Wire(bitrate, max_queue=500)
+    offered = 2000                                  # 2000 frames/s for 1 s: far above 125e3 / 135 = 926/s
+    for k in range(offered):
+        w.offer(k / offered, arbitration_key(0x200, False), bits, k)
+    got = w.advance(1.0)
+    assert len(got) <= int(1.0 * bitrate / bits) + 1
+    assert len(got) + len(w.pending) + len(w.inflight) + w.drops == offered
+    assert w.drops > 0 and w.queued > 0
+    assert [k for _t, k in got] == sorted(k for _t, k in got)      # one id: first come, first served
+
+
+# --------------------------------------------------------------------------- the server
+def raw_client(port: int) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port), timeout=10)
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    assert s.recv(256) == b"< hi >"
+    s.sendall(b"< open vcan0 >")
+    assert s.recv(256) == b"< ok >"
+    s.sendall(b"< rawmode >")
+    assert s.recv(256) == b"< ok >"
+    return s
+
+
+def read_frames(s: socket.socket, n: int, timeout_s: float = 60.0) -> list[tuple[int, float, str]]:
+    """(id, stamp s, hex data) of the next ``n`` frames; fails (does not hang) after ``timeout_s``."""
+    buf, out = b"", []
+    deadline = time.monotonic() + timeout_s
+    while len(out) < n:
+        s.settimeout(max(0.01, deadline - time.monotonic()))
+        try:
+            chunk = s.recv(65536)
+        except TimeoutError:
+            raise AssertionError(f"{len(out)} of {n} frames within {timeout_s} s") from None
+        assert chunk, "the bus closed the connection"
+        buf += chunk
+        *lines, buf = buf.split(b">")
+        for ln in lines:
+            tok = ln.split()
+            if tok[:2] == [b"<", b"frame"]:
+                out.append((int(tok[2], 16), float(tok[3]), tok[4].decode() if len(tok) > 4 else ""))
+    return out
+
+
+@pytest.fixture
+def wire_bus():
+    """A bus with wire time at 50 kbit/s (a 8-byte frame: 2.7 ms on the wire) and its sockets."""
+    socks: list[socket.socket] = []
+    with VirtualBusServer(port=0, bitrate=50_000, hold_s=0.0, wire_time=True) as srv:
+        def connect() -> socket.socket:
+            socks.append(raw_client(srv.port))
+            return socks[-1]
+        try:
+            yield srv, connect
+        finally:
+            for s in socks:
+                with contextlib.suppress(OSError):
+                    s.close()
+
+
+def send_line(s: socket.socket, frames: list[tuple[int, int]]) -> None:
+    """(id, dlc) frames in one write."""
+    s.sendall(b"".join(b"< send %03X %d %s >" % (cid, n, b" ".join([b"aa"] * n)) for cid, n in frames))
+
+
+def test_two_senders_bursts_arrive_in_id_order_spaced_by_their_bits(wire_bus) -> None:
+    srv, connect = wire_bus
+    rx, a, b = connect(), connect(), connect()
+    time.sleep(0.05)       # the rawmode hold (0 here) and the registration of all three
+    burst_a = [(0x700 + k, 8) for k in range(40)]          # 40 x 2.7 ms = 108 ms on the wire
+    burst_b = [(0x100 + k, 8) for k in (4, 2, 0, 3, 1)]     # sent second, in no particular order
+    send_line(a, burst_a)
+    send_line(b, burst_b)
+    got = read_frames(rx, len(burst_a) + len(burst_b))
+    ids = [cid for cid, _t, _d in got]
+    assert sorted(ids) == sorted(c for c, _ in burst_a + burst_b)                # nothing lost
+    pos_b = [ids.index(0x100 + k) for k in range(5)]
+    assert pos_b == sorted(pos_b)                                                  # b's in id order
+    assert max(pos_b) < ids.index(0x700 + 39)          # b's overtook a's frames that were still waiting
+    assert [c for c in ids if c >= 0x700] == [c for c, _ in burst_a]
+    t_frame = frame_bits(8) / srv.bitrate
+    gaps = [t2 - t1 for (_a, t1, _x), (_b, t2, _y) in zip(got, got[1:])]
+    assert min(gaps) >= t_frame - 2e-6                  # stamps: end of each frame on the wire (1 us rounding)
+    st = srv.stats()["channels"]["vcan0"]
+    assert st["frames"] == 45 and st["wire"]["queued"] >= 40 and st["wire"]["drops"] == 0
+
+
+def test_excess_over_the_bitrate_queues_and_is_counted_never_dropped_silently(wire_bus) -> None:
+    srv, connect = wire_bus
+    rx, tx = connect(), connect()
+    time.sleep(0.05)
+    n = 60                                             # 60 x 2.7 ms = 162 ms of wire for one write
+    send_line(tx, [(0x300, 8)] * n)
+    got = read_frames(rx, n)
+    stamps = [t for _c, t, _d in got]
+    t_frame = frame_bits(8) / srv.bitrate
+    assert stamps[-1] - stamps[0] >= (n - 1) * t_frame - 2e-6      # no faster than the wire allows
+    w = srv.stats()["channels"]["vcan0"]["wire"]
+    assert w["queued"] == n - 1 and w["max_waiting"] >= n - 1 and w["drops"] == 0
+    assert w["busy_s"] == pytest.approx(n * t_frame, rel=1e-6)
+
+
+def test_a_full_wire_queue_drops_and_counts() -> None:
+    with VirtualBusServer(port=0, bitrate=50_000, hold_s=0.0, queue_frames=10) as srv:
+        rx, tx = raw_client(srv.port), raw_client(srv.port)
+        try:
+            time.sleep(0.05)
+            send_line(tx, [(0x300, 8)] * 30)
+            got = read_frames(rx, 10)
+            st = srv.stats()
+            assert len(got) == 10 and st["channels"]["vcan0"]["wire"]["drops"] == 20
+            assert st["drops"] >= 20                               # in the bus totals too
+        finally:
+            rx.close()
+            tx.close()
+
+
+def test_wire_time_is_on_by_default_and_can_be_turned_off() -> None:
+    from simulated_bus import vbus
+
+    assert vbus._parser().parse_args([]).wire_time is True
+    assert vbus._parser().parse_args(["--no-wire-time"]).wire_time is False
+    with VirtualBusServer(port=0) as srv:
+        assert srv.stats()["wire_time"] is True and "wire" in srv.stats()["channels"]["vcan0"]
+    with VirtualBusServer(port=0, wire_time=False) as srv:
+        assert srv.stats()["wire_time"] is False and "wire" not in srv.stats()["channels"]["vcan0"]
