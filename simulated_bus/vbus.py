@@ -121,6 +121,16 @@ SOCKETCAND_LOGGER = "can.interfaces.socketcand.socketcand"
 _log = logging.getLogger(__name__)
 
 
+def _set_timer_slack_ns(ns: int) -> None:
+    """prctl(PR_SET_TIMERSLACK) for the calling thread (Linux; elsewhere nothing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, ctypes.c_ulong(ns), 0, 0, 0)   # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
 def quiet_socketcand_logger(level: int = logging.ERROR) -> None:
     """Lower python-can's socketcand client logger to ``level`` (default ERROR).
 
@@ -400,7 +410,10 @@ class VirtualBusServer:
     # ----------------------------------------------------------------- the loop
     def _run(self) -> None:
         # select(2) takes its timeout in microseconds (epoll and poll round up to whole
-        # milliseconds): delayed frames (fault injection) leave when they are due
+        # milliseconds): delayed frames (fault injection) leave when they are due, and the
+        # wire's frames at the end of their time on the wire. The kernel's default timer
+        # slack (50 us for a normal thread) would add up to that to every wake-up: 1 us here.
+        _set_timer_slack_ns(1000)
         sel = selectors.SelectSelector()
         self._sel = sel
         sel.register(self._lsock, selectors.EVENT_READ, None)
