@@ -34,6 +34,7 @@ class CycleFrame:
     cob_id: int
     dlc: int
     bits: int
+    kind: str = "sync"       # "sync", "tpdo" (devices -> gateway) or "rpdo" (gateway -> devices)
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +62,15 @@ class BusBudget:
         return self.bits_per_cycle / self.bitrate
 
     @property
+    def wire_floor_s(self) -> float:
+        """The shortest time from the start of SYNC to the end of the first valve RPDO (s): the
+        SYNC, every TPDO and the first RPDO back to back on the wire, worst-case stuffed. No
+        gateway can answer sooner, whatever it runs on."""
+        tpdo_bits = sum(f.bits for f in self.frames if f.kind == "tpdo")
+        rpdo_bits = next((f.bits for f in self.frames if f.kind == "rpdo"), 0)
+        return (self.frames[0].bits + tpdo_bits + rpdo_bits) / self.bitrate
+
+    @property
     def ok(self) -> bool:
         return self.load_frac <= self.max_load_frac
 
@@ -72,6 +82,7 @@ class BusBudget:
             "rate_hz": self.rate_hz,
             "bitrate": self.bitrate,
             "load_frac": self.load_frac,
+            "wire_floor_us": round(self.wire_floor_s * 1e6, 1),
             "max_load_frac": self.max_load_frac,
             "ok": self.ok,
         }
@@ -84,6 +95,8 @@ class BusBudget:
                      f"({self.frames_per_cycle} frames per cycle)")
         lines.append(f"load at {self.rate_hz:g} Hz and {self.bitrate / 1e6:g} Mbit/s: {100 * self.load_frac:.1f} % "
                      f"(limit {100 * self.max_load_frac:.0f} %): {'ok' if self.ok else 'OVER BUDGET'}")
+        lines.append(f"wire floor, SYNC -> first valve RPDO: {self.wire_floor_s * 1e6:.0f} us "
+                     "(SYNC, every TPDO and one RPDO back to back)")
         return "\n".join(lines)
 
 
@@ -92,9 +105,56 @@ def cycle_budget(rig: RigConfig, rate_hz: float | None = None) -> BusBudget:
     frames = [CycleFrame("SYNC", rig.gateway.sync_cob_id, 0, frame_bits(0))]
     for d in rig.devices:
         for p in d.tpdos:
-            frames.append(CycleFrame(f"{d.name} TPDO{p.number}", p.cob_id, p.dlc, frame_bits(p.dlc)))
+            frames.append(CycleFrame(f"{d.name} TPDO{p.number}", p.cob_id, p.dlc, frame_bits(p.dlc), "tpdo"))
     for d in rig.devices:
         for p in d.rpdos:
-            frames.append(CycleFrame(f"{d.name} RPDO{p.number}", p.cob_id, p.dlc, frame_bits(p.dlc)))
+            frames.append(CycleFrame(f"{d.name} RPDO{p.number}", p.cob_id, p.dlc, frame_bits(p.dlc), "rpdo"))
     return BusBudget(tuple(frames), rate_hz if rate_hz is not None else rig.gateway.rate_hz,
                      rig.bus.bitrate, rig.bus.max_load_frac)
+
+
+class SyncToRpdo:
+    """SYNC -> first RPDO of the same cycle, from bus timestamps (s).
+
+    Bus stamps mark the end of a frame on the wire. The SYNC's start is taken as its stamp
+    less ``sync_duration_s`` (its bits at the bitrate), so that the latency is measured as
+    :attr:`BusBudget.wire_floor_s` is defined: from the start of SYNC to the end of the RPDO.
+
+    :meth:`feed` every frame (COB-id, bus time) in bus order. Each SYNC starts a cycle; the
+    first frame after it with one of ``rpdo_ids`` ends it; a cycle with no RPDO before the
+    next SYNC counts as ``unanswered``. The last ``keep`` latencies are kept.
+    """
+
+    __slots__ = ("_t_sync", "latencies_s", "rpdo_ids", "sync_duration_s", "sync_id", "syncs", "unanswered")
+
+    def __init__(self, sync_id: int, rpdo_ids: tuple[int, ...] | frozenset[int], sync_duration_s: float = 0.0,
+                 keep: int = 200_000) -> None:
+        from collections import deque
+
+        self.sync_id = sync_id
+        self.sync_duration_s = sync_duration_s
+        self.rpdo_ids = frozenset(rpdo_ids)
+        self.latencies_s: deque[float] = deque(maxlen=keep)
+        self.syncs = 0
+        self.unanswered = 0
+        self._t_sync: float | None = None
+
+    def feed(self, cob_id: int, t_s: float) -> None:
+        if cob_id == self.sync_id:
+            if self._t_sync is not None:
+                self.unanswered += 1
+            self.syncs += 1
+            self._t_sync = t_s - self.sync_duration_s
+        elif self._t_sync is not None and cob_id in self.rpdo_ids:
+            self.latencies_s.append(t_s - self._t_sync)
+            self._t_sync = None
+
+    def percentiles_us(self) -> dict[str, float | int | None]:
+        """``sync_to_rpdo_p50_us``, ``sync_to_rpdo_p99_us`` (None without data), and the counts."""
+        xs = sorted(self.latencies_s)
+
+        def q(f: float) -> float | None:
+            return round(xs[min(len(xs) - 1, int(f * len(xs)))] * 1e6, 1) if xs else None
+
+        return {"sync_to_rpdo_p50_us": q(0.5), "sync_to_rpdo_p99_us": q(0.99), "sync_to_rpdo_cycles": len(xs),
+                "sync_unanswered": self.unanswered}

@@ -4,6 +4,9 @@ tell what the devices do (EMCY, heartbeats, valve status words) with their bus t
     with BusWatch("127.0.0.1", port, valve_tpdo_ids=(0x195, 0x196, 0x197)) as w:
         ...; w.frames; w.count(0x18B); w.emcy_since(t_s); w.local_port
 
+``probe`` (optional) sees every frame's (COB-id, bus time), e.g.
+:meth:`devices.busload.SyncToRpdo.feed` for the SYNC -> RPDO latency.
+
 It speaks the socketcand protocol itself (no python-can: it needs its own socket's
 local port to find itself in the bus server's per-client statistics, and a clean
 reconnect when the server restarts). It never sends a frame. When the server goes
@@ -11,7 +14,8 @@ away it reconnects by itself (every ``retry_s``); ``connections`` counts the
 sessions and ``frames`` restarts at 0 on each, so it matches the server's
 ``frames_out`` for this client (see :meth:`delivered_ok`).
 
-Frame times are the server's receive times (``time.time()`` of the bus process), s.
+Frame times are the server's stamps (``time.time()`` of the bus process), s: the end of the
+frame's time on the wire with wire time on, its receipt without.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import contextlib
 import socket
 import threading
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 __all__ = ["BusFrame", "BusWatch"]
@@ -57,8 +62,10 @@ class BusWatch:
     """Passive socketcand client in a background thread (see the module docstring)."""
 
     def __init__(self, host: str, port: int, channel: str = "vcan0",
-                 valve_tpdo_ids: tuple[int, ...] = (), retry_s: float = 0.1, keep_max: int = 200_000) -> None:
+                 valve_tpdo_ids: tuple[int, ...] = (), retry_s: float = 0.1, keep_max: int = 200_000,
+                 probe: Callable[[int, float], None] | None = None) -> None:
         self.host, self.port, self.channel = host, port, channel
+        self.probe = probe                 # called with (COB-id, bus time) for every frame, in bus order
         self.valve_ids = frozenset(valve_tpdo_ids)
         self.retry_s = retry_s
         self.keep_max = keep_max
@@ -184,5 +191,7 @@ class BusWatch:
                 self.frames_total += len(parsed)
                 for cob, t_s, data in parsed:
                     self.by_id[cob] += 1
+                    if self.probe is not None:
+                        self.probe(cob, t_s)
                     if _is_kept(cob, valve_ids) and len(self.kept) < self.keep_max:
                         self.kept.append(BusFrame(t_s, cob, data))

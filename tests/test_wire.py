@@ -191,3 +191,33 @@ def test_wire_time_is_on_by_default_and_can_be_turned_off() -> None:
         assert srv.stats()["wire_time"] is True and "wire" in srv.stats()["channels"]["vcan0"]
     with VirtualBusServer(port=0, wire_time=False) as srv:
         assert srv.stats()["wire_time"] is False and "wire" not in srv.stats()["channels"]["vcan0"]
+
+
+# --------------------------------------------------------------------------- SYNC -> RPDO, the floor
+def test_sync_to_rpdo_takes_the_first_rpdo_of_each_cycle_from_the_start_of_sync() -> None:
+    from devices.busload import SyncToRpdo
+
+    p = SyncToRpdo(0x080, (0x215, 0x216), sync_duration_s=55e-6)
+    frames = [(0x080, 1.000), (0x18B, 1.0003), (0x215, 1.0010), (0x216, 1.0011),    # cycle 1: 1.055 ms
+              (0x080, 1.002), (0x18B, 1.0025),                                     # cycle 2: no RPDO
+              (0x080, 1.004), (0x216, 1.0052), (0x215, 1.0053)]                    # cycle 3: first is 0x216
+    for cob, t in frames:
+        p.feed(cob, t)
+    assert list(p.latencies_s) == pytest.approx([1.055e-3, 1.255e-3])
+    got = p.percentiles_us()
+    assert got["sync_to_rpdo_cycles"] == 2 and got["sync_unanswered"] == 1
+    assert got["sync_to_rpdo_p50_us"] == pytest.approx(1255.0) and got["sync_to_rpdo_p99_us"] == pytest.approx(1255.0)
+
+
+def test_the_wire_floor_of_the_shipped_rig_is_sync_every_tpdo_and_one_rpdo() -> None:
+    from devices.busload import cycle_budget
+    from devices.config import load_rig_config
+
+    rig = load_rig_config(None)
+    b = cycle_budget(rig)
+    tpdo = [f for f in b.frames if f.kind == "tpdo"]
+    rpdo = [f for f in b.frames if f.kind == "rpdo"]
+    assert b.frames[0].name == "SYNC" and len(tpdo) == sum(len(d.tpdos) for d in rig.devices) > 0
+    assert [f.cob_id for f in rpdo] == [p.cob_id for d in rig.devices for p in d.rpdos]
+    assert b.wire_floor_s == pytest.approx((frame_bits(0) + sum(f.bits for f in tpdo) + rpdo[0].bits) / b.bitrate)
+    assert b.as_dict()["wire_floor_us"] == pytest.approx(b.wire_floor_s * 1e6, abs=0.1)
