@@ -5,10 +5,13 @@ Runs `hil demo` --repeats times for --duration s and prints, per run and as
 medians (min..max): loop lateness p99 (target <= 300 us), overruns (<= 0.5 % of
 cycles), compute p99 (<= 200 us), earth-frame error / heave (<= 5 %), gateway CPU
 (<= 40 % of one core), MRU age at use p99 (<= 20 ms at 100 Hz).
+SYNC -> first valve RPDO (bus stamps, wire time on), as its excess over the rig file's wire
+floor: p50 within 250 us, p99 within 1 ms of it.
 Baseline: before the demos, a bare Python loop with the gateway's period, timing
 rule (sleep, spin, skip missed deadlines) and scheduling priority, doing nothing,
 alone on the machine for --baseline-s: its lateness p99 and overrun fraction are
-the floor of this machine, what no program could beat here.
+the floor of this machine, what no program could beat here. Each timing figure is printed
+with its ratio to that floor.
 
     python bench/demo_targets.py [--duration 30] [--repeats 3] [--baseline-s 10]
 """
@@ -33,7 +36,21 @@ TARGETS = [  # key, label, scale, unit, limit (<=)
     ("error_ratio", "error / heave", 100.0, "%", 5.0),
     ("cpu_frac", "gateway CPU", 100.0, "% core", 40.0),
     ("mru_age_p99_ms", "MRU age p99", 1.0, "ms", 20.0),
+    # SYNC -> first valve RPDO, from the bus's own stamps, less the wire floor of the rig file (issue 13)
+    ("sync_to_rpdo_p50_over_floor_us", "SYNC->RPDO p50 - floor", 1.0, "us", 250.0),
+    ("sync_to_rpdo_p99_over_floor_us", "SYNC->RPDO p99 - floor", 1.0, "us", 1000.0),
 ]
+
+
+def _derived(s: dict) -> dict:
+    """The summary with the SYNC -> RPDO figures as excess over the wire floor."""
+    s = dict(s)
+    floor = s.get("wire_floor_us")
+    for q in ("p50", "p99"):
+        v = s.get(f"sync_to_rpdo_{q}_us")
+        if v is not None and floor is not None:
+            s[f"sync_to_rpdo_{q}_over_floor_us"] = v - floor
+    return s
 
 
 def _work(n: int) -> float:
@@ -116,7 +133,7 @@ def main() -> None:
           f"  a fixed {b['work_p50_us']:.0f} us (median) of Python work each cycle: p99 {b['work_p99_us']:.0f} us")
     runs = []
     for i in range(a.repeats):
-        s = run_demo(a.duration, None, progress=False)
+        s = _derived(run_demo(a.duration, None, progress=False))
         runs.append(s)
         vals = "  ".join(f"{lab} {s.get(k, float('nan')) * sc:.2f} {u}" for k, lab, sc, u, _ in TARGETS
                          if s.get(k) is not None)
@@ -131,7 +148,8 @@ def main() -> None:
             continue
         med = statistics.median(v)
         verdict = "no target" if lim is None else f"target <= {lim:g}: {'PASS' if med <= lim else 'FAIL'}"
-        base = f"; the bare loop's floor here {floor[k]:.2f}" if k in floor else ""
+        base = (f"; the bare loop's floor here {floor[k]:.2f}, ratio {med / floor[k]:.2f}"
+                if k in floor and floor[k] > 0 else "")
         print(f"{lab:18}: median {med:8.2f} {u:6} (min {min(v):.2f}, max {max(v):.2f}); {verdict}{base}")
 
 if __name__ == "__main__":
