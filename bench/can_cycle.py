@@ -15,11 +15,22 @@ rig at SCHED_FIFO 40 as hil demo runs them, the cycle at loop.rt_priority as hil
 run does); the target is judged on the second.
 
     python bench/can_cycle.py [--cycles 2500] [--repeats 3] [--rate 500]
+
+``--compare-kernel`` (where the kernel has vcan0: the QEMU guest of ../shared/vcan-vm)
+runs the same measurement, the same rig file and the same two processes (the rig and
+this one), once on kernel SocketCAN vcan0 (python-can ``socketcan`` at both ends) and
+once on the socketcand bus (``hil bus`` as a third process), one after the other, at
+normal priority, and prints both and their ratio. In the emulated guest that compares
+the two paths on one slow machine; it is not a figure for a rig PC:
+
+    ../shared/vcan-vm/run -- sh -c 'sysctl -w net.core.rmem_default=8388608; \
+        /work/venv/bin/python bench/can_cycle.py --compare-kernel --rate 20 --cycles 400'
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import statistics
@@ -34,6 +45,7 @@ import numpy as np
 from devices.config import default_rig_config, load_rig_config
 from devices.deviceset import DeviceSet
 from devices.valve import STATE_HOLD
+from hil.demo import demo_rig_text
 from hil.params import default_config
 from hil.rt import SIM_PRIORITY, sched_fifo
 from simulated_bus.proc import python_cmd, run_process
@@ -106,6 +118,46 @@ def cross_process(cycles: int, repeats: int, rate: float, rt: bool) -> float:
     return report(label + (f" ({note})" if rt and note else ""), runs)
 
 
+def one_path(cycles: int, repeats: int, rate: float, interface: str) -> tuple[float, float]:
+    """The rig process and this one on ``interface`` (socketcan: kernel vcan0; socketcand:
+    through ``hil bus``), normal priority, the demo's rig file at ``rate``. Returns the
+    median over runs of the median and of the p99 (us)."""
+    with contextlib.ExitStack() as stack:
+        port = 29536
+        if interface == "socketcand":
+            port = stack.enter_context(run_server_process(channels=("vcan0",))).port
+        tmp = stack.enter_context(tempfile.TemporaryDirectory())
+        rig_file = Path(tmp) / "rig.toml"
+        rig_file.write_text(demo_rig_text(port, True, interface, "vcan0", rate), encoding="utf-8")
+        rig = load_rig_config(rig_file)
+        stack.enter_context(run_process(python_cmd("-m", "hil", "rig", "--rig", str(rig_file)),
+                                        r"hil rig: \d+ simulated", start_timeout=300.0))
+        runs = []
+        for _ in range(repeats):
+            ds = DeviceSet(rig)
+            try:
+                ds.open()
+                ds.start_up()
+                ds.receive_inline()
+                runs.append(run_cycles(ds, cycles, rate))
+            finally:
+                ds.neutral()
+                ds.close()
+    report(f"{interface} vcan0, 2 processes" + (" + hil bus" if interface == "socketcand" else " (kernel)"), runs)
+    return (statistics.median(float(np.median(lat)) * 1e6 for lat, _ in runs),
+            statistics.median(float(np.percentile(lat, 99)) * 1e6 for lat, _ in runs))
+
+
+def compare_kernel(cycles: int, repeats: int, rate: float) -> None:
+    kernel = one_path(cycles, repeats, rate, "socketcan")
+    tcp = one_path(cycles, repeats, rate, "socketcand")
+    print(f"\nSYNC -> last TPDO at {rate:g} Hz: kernel vcan0 median {kernel[0]:.0f} us, p99 {kernel[1]:.0f} us; "
+          f"socketcand median {tcp[0]:.0f} us, p99 {tcp[1]:.0f} us; socketcand / kernel: median "
+          f"{tcp[0] / kernel[0]:.2f}x, p99 {tcp[1] / kernel[1]:.2f}x")
+    print("(two paths compared on one machine, here a software-emulated QEMU guest 20-30x slower than its "
+          "host: not a figure for a rig PC)")
+
+
 def in_process(cycles: int, repeats: int, rate: float) -> float:
     runs = []
     for k in range(repeats):
@@ -134,7 +186,15 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=2500)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rate", type=float, default=500.0)
+    ap.add_argument("--compare-kernel", action="store_true",
+                    help="kernel vcan0 vs the socketcand bus, same rig, one after the other (needs vcan0)")
     a = ap.parse_args()
+    if a.compare_kernel:
+        if not Path("/sys/class/net/vcan0").exists():
+            raise SystemExit("can_cycle: --compare-kernel needs vcan0 (run it in ../shared/vcan-vm/run)")
+        print(f"SYNC -> last TPDO, {a.cycles} cycles at {a.rate:g} Hz, {a.repeats} runs per path")
+        compare_kernel(a.cycles, a.repeats, a.rate)
+        return
     print(f"SYNC -> last TPDO, {a.cycles} cycles at {a.rate:g} Hz, {a.repeats} runs each")
     base = in_process(a.cycles, a.repeats, a.rate)
     plain = cross_process(a.cycles, a.repeats, a.rate, rt=False)

@@ -26,6 +26,13 @@ listener against the server's count for it.
 
 ``--product``: the product defaults (MRU stale 50 ms, a device silent after 50
 cycles, valve watchdogs 100/200 ms) instead of hil demo's stall-tolerant values.
+
+``--model [--policies P ...]``: no processes; the degraded-mode policies of the loop
+(hil.loop.DEGRADED_POLICIES) compared on the rig model in virtual time
+(hil.sim.SimHardware, deterministic): for each policy, fault and seed the
+excursion from the fault to the safe state (or over ``observe_s``), the base error
+before it, and the largest cycle-to-cycle command change after the input returns
+against the largest in normal cycles (docs/faults.md, "Degraded mode").
 Times are ``time.time()`` of this one machine (the gateway's, the bus's, the rig's).
 """
 
@@ -297,6 +304,108 @@ def nothing_lost(s: System) -> dict[str, Any]:
     return out
 
 
+# --------------------------------------------------------------------------- the rig model, virtual time
+#: fault -> (input frames that stop arriving (SimHardware labels) or "mru", share of cycles dropped)
+MODEL_FAULTS: dict[str, tuple[tuple[str, ...], float]] = {
+    "tpdo_drop_all": (("encoder1 TPDO1",), 1.0),      # also what wrong_dlc on ENC1 is to the loop
+    "sensor_silent": (("encoder2 TPDO1",), 1.0),
+    "pot_silent": (("pot3 TPDO1",), 1.0),
+    "pressure_silent": (("pressure TPDO1",), 1.0),
+    "tpdo_drop_30pct": (("pressure TPDO2",), 0.3),
+    "encoder_drop_30pct": (("encoder1 TPDO1",), 0.3),
+    "encoder_gap_20": (("encoder1 TPDO1",), 20),     # an int: that many cycles missing, then back
+    "mru_stale": (("mru",), 1.0),
+}
+
+
+def model_run(policy: str, fault: str, seed: int, t_fault_s: float = 9.0, observe_s: float = 1.5,
+              product: bool = False) -> dict[str, Any]:
+    """One fault on the rig model in virtual time: the loop in compensate from 0.2 s (ramp
+    3 s; the sea ramps in over 5 s), the fault at ``t_fault_s``, until the safe state is
+    confirmed or ``observe_s``. Figures in mm; ``du_*``: largest cycle-to-cycle change of
+    any spool command (fraction) in the 0.5 s before the fault and in the 0.2 s after the
+    input returned (gap faults)."""
+    import random
+
+    from hil.loop import ControlLoop
+    from hil.mru import MruFilter
+    from hil.params import load_config
+    from hil.sim import SimHardware
+    from simulated_bus.system import TOLERANT_CONTROL
+
+    over = {} if product else {k: dict(v) for k, v in TOLERANT_CONTROL.items()}
+    over.setdefault("sim", {})["seed"] = seed
+    cfg = load_config(overrides=over)
+    hw = SimHardware(cfg)
+    mru = MruFilter(cfg.mru)
+    loop = ControlLoop(cfg, hw, mru, clock=hw.clock, degraded_policy=policy)
+    rate = cfg.controller.rate_hz
+    frames, share = MODEL_FAULTS[fault]
+    rng = random.Random(seed)
+    seq = 0
+    k_fault = round(t_fault_s * rate)
+    k_end = k_fault + round(observe_s * rate)
+    gap = share if isinstance(share, int) else None
+    base, exc, du_norm, du_back = 0.0, 0.0, 0.0, 0.0
+    safe_k = None
+    u_prev = None
+    for k in range(k_end):
+        in_fault = k >= k_fault and (gap is None or k < k_fault + gap)
+        feed = not (in_fault and frames == ("mru",))
+        if k % 5 == 0 and feed:
+            (h, hd, ph, phd), _ = hw.motion(hw.t_s)
+            seq += 1
+            mru.offer({"t_s": hw.t_s, "seq": seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
+                       "pitch_rate_rad_s": phd}, hw.t_s)
+        if in_fault and frames != ("mru",):
+            hw.silent = set(frames) if (gap is not None or share >= 1.0 or rng.random() < share) else set()
+        else:
+            hw.silent = set()
+        if k == round(0.2 * rate):
+            loop.command("mode", {"mode": "compensate"})
+        loop.cycle()
+        u = loop.last_u
+        if u_prev is not None and k >= k_fault - round(0.5 * rate):
+            d = max(abs(a - b) for a, b in zip(u, u_prev))
+            if k < k_fault:
+                du_norm = max(du_norm, d)
+            elif gap is not None and k_fault + gap <= k < k_fault + gap + round(0.2 * rate):
+                du_back = max(du_back, d)
+        u_prev = u
+        if k >= k_fault - round(0.5 * rate):
+            err = hw.tool_error_m(loop.law.target)
+            if k < k_fault:
+                base = max(base, err)
+            elif safe_k is None:
+                exc = max(exc, err)
+        if k >= k_fault and safe_k is None and loop.safe and loop.safe_confirmed:
+            safe_k = k
+            break
+    return {"policy": policy, "fault": fault, "seed": seed, "base_mm": 1e3 * base, "excursion_mm": 1e3 * exc,
+            "safe": loop.safe, "to_safe_ms": 1e3 * (safe_k - k_fault) / rate if safe_k is not None else None,
+            "fault_text": loop.faults[0] if loop.faults else None, "du_normal": du_norm, "du_back": du_back}
+
+
+def model_comparison(policies, faults, seeds, product: bool = False, out=print) -> list[dict]:
+    """Every policy x fault x seed on the rig model; prints one line per policy and fault
+    (median / worst over the seeds) and returns the rows."""
+    rows = []
+    out(f"{'fault':20s} {'policy':14s} {'excursion mm':>14s} {'base mm':>9s} {'safe':>5s} {'to safe ms':>11s} "
+        f"{'du back/normal':>15s}   (median/worst over seeds {','.join(map(str, seeds))})")
+    for fault in faults:
+        for policy in policies:
+            rs = [model_run(policy, fault, sd, product=product) for sd in seeds]
+            rows += rs
+            exc = [r["excursion_mm"] for r in rs]
+            base = [r["base_mm"] for r in rs]
+            ts = [r["to_safe_ms"] for r in rs if r["to_safe_ms"] is not None]
+            du = max(r["du_back"] for r in rs), max(r["du_normal"] for r in rs)
+            out(f"{fault:20s} {policy:14s} {np.median(exc):6.2f}/{max(exc):6.2f} {np.median(base):4.2f}/{max(base):4.2f} "
+                f"{sum(r['safe'] for r in rs):>5d} {(f'{np.median(ts):.0f}' if ts else '-'):>11s} "
+                f"{du[0]:7.4f}/{du[1]:.4f}")
+    return rows
+
+
 # --------------------------------------------------------------------------- command line
 def _fmt(v: dict | None, scale: float = 1.0, digits: int = 0) -> str:
     if not v:
@@ -311,9 +420,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--product", action="store_true", help="product defaults instead of the stall-tolerant ones")
     ap.add_argument("--no-zenoh", action="store_true", help="only the CAN-side scenarios")
     ap.add_argument("--json", action="store_true", help="one JSON object instead of the table")
+    ap.add_argument("--model", action="store_true",
+                    help="compare the degraded-mode policies on the rig model in virtual time (no processes)")
+    ap.add_argument("--policies", nargs="*", metavar="P", help="with --model: these policies (default all)")
     a = ap.parse_args(argv)
     if a.repeats < 1:
         ap.error("--repeats must be >= 1")
+    if a.model:
+        from hil.loop import DEGRADED_POLICIES
+
+        bad = [p for p in (a.policies or []) if p not in DEGRADED_POLICIES]
+        if bad:
+            ap.error(f"--policies: {bad[0]!r} is not one of {', '.join(DEGRADED_POLICIES)}")
+        faults = [f for f in MODEL_FAULTS if not a.only or f in a.only]
+        rows = model_comparison(a.policies or DEGRADED_POLICIES, faults, list(range(a.repeats)), a.product,
+                                out=(lambda *_: None) if a.json else print)
+        if a.json:
+            print(json.dumps(rows))
+        return 0
     scenarios, run_zenoh, zenoh_names = list(CAN_SCENARIOS), None, set()
     if not a.no_zenoh:
         # the Zenoh side's scenarios run through their own runner (it settles compensation

@@ -3,7 +3,9 @@
 ``SCENARIOS`` (simulated_bus.system.Scenario) are run by the campaign (bench/faults.py);
 ``MEASURES`` maps a scenario name to its extra figures ``measure(system, t_fault, t_end)``.
 Run standalone, with the same figures (detection, time from fault to safe state, largest
-tool-point excursion, recovery, plus the extras) as medians / p99 over repeats:
+tool-point excursion from the fault to the safe state, or over the observation window
+where there is none, as on the CAN side; ``window_mm`` in the rows: over the whole
+window; recovery, plus the extras) as medians / p99 over repeats:
 
     python3 -m bench.faults_zenoh [--repeats 3] [--only NAME ...] [--json]
 
@@ -401,9 +403,14 @@ def _run_fault(s: System, sc: Scenario) -> dict[str, Any]:
     t_fault, t_end, row = observe_fault(s, sc)
     w = min(sc.observe_s, 2.0)
     earth = s.operator.last_state().get("mode") == "compensate" or sc.expect_safe
-    ex = excursion_m(s, t_fault, t_end) if "hold" not in sc.name else None     # hold: earth target is moot
+    # like the CAN side: from the fault to the safe state (the error the gateway is
+    # answerable for; after it the valves are neutral and the tool rides with the base)
+    safe_at = t_fault + row["safe_s"] if row.get("safe_s") is not None else t_end
+    ex = excursion_m(s, t_fault, safe_at) if "hold" not in sc.name else None     # hold: earth target is moot
     base = excursion_m(s, t_fault - 0.2 - min(w, 0.5), t_fault - 0.2) if earth else None
     row["excursion_mm"] = None if ex is None else 1e3 * ex
+    whole = excursion_m(s, t_fault, t_end) if "hold" not in sc.name else None
+    row["window_mm"] = None if whole is None else 1e3 * whole          # over the whole observation window
     row["baseline_mm"] = None if base is None else 1e3 * base
     if sc.name in MEASURES:
         row.update(MEASURES[sc.name](s, t_fault, t_end))

@@ -138,6 +138,7 @@ class GatewayConfig:
     rate_hz: float
     sync_cob_id: int
     sdo_timeout_s: float
+    listen_before_start_s: float = 0.3   # s the bus is listened to before the first frame (another master?)
 
 
 @dataclass(frozen=True, slots=True)
@@ -340,12 +341,22 @@ def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
     bus = BusConfig(interface, _str(b, "channel", "bus"), _int(b, "bitrate", "bus", 10_000, 8_000_000),
                     load, options)
     g = _table(_req(raw, "gateway", "rig"), "gateway")
-    _check_keys(g, {"node_id", "heartbeat_ms", "rate_hz", "sync_cob_id", "sdo_timeout_s"}, "gateway")
-    gw = GatewayConfig(_int(g, "node_id", "gateway", 1, 127), _int(g, "heartbeat_ms", "gateway", 1, 65535),
-                       _num(g, "rate_hz", "gateway", positive=True), _int(g, "sync_cob_id", "gateway", 1, 0x7FF, 0x80),
-                       _num(g, "sdo_timeout_s", "gateway", positive=True, default=0.5))
+    _check_keys(g, {"node_id", "heartbeat_ms", "rate_hz", "sync_cob_id", "sdo_timeout_s", "listen_before_start_s"},
+                "gateway")
+    hb_ms, rate = _int(g, "heartbeat_ms", "gateway", 1, 65535), _num(g, "rate_hz", "gateway", positive=True)
+    # default: 0.3 s, and never under 3 master heartbeat periods (another gateway like this one beats as often)
+    listen = _num(g, "listen_before_start_s", "gateway", positive=True, default=max(0.3, 3e-3 * hb_ms))
+    gw = GatewayConfig(_int(g, "node_id", "gateway", 1, 127), hb_ms, rate,
+                       _int(g, "sync_cob_id", "gateway", 1, 0x7FF, 0x80),
+                       _num(g, "sdo_timeout_s", "gateway", positive=True, default=0.5), listen)
     if gw.sdo_timeout_s > 60.0:
         raise ConfigError(f"gateway.sdo_timeout_s: {gw.sdo_timeout_s:g} must be <= 60 s")
+    if listen > 10.0:
+        raise ConfigError(f"gateway.listen_before_start_s: {listen:g} must be <= 10 s")
+    if listen < 2e-3 * hb_ms or listen < 3.0 / rate:
+        raise ConfigError(f"gateway.listen_before_start_s: {listen:g} s is shorter than two heartbeat periods "
+                          f"(gateway.heartbeat_ms = {hb_ms}) or three SYNC periods (gateway.rate_hz = {rate:g}): "
+                          "another master could go unheard")
     devs_raw = _req(raw, "devices", "rig")
     if not isinstance(devs_raw, dict) or not devs_raw:
         raise ConfigError("devices: must name at least one device")

@@ -10,10 +10,23 @@ calls our subscribers), SDO start-up uses canopen's SDO client against the
 devices' EDS files, and the per-cycle PDO path is plain ``struct``
 (:mod:`devices.pdo`). Bad frames (wrong DLC, undecodable payloads) and unknown
 COB-ids are counted and dropped: nothing from the bus raises into the loop.
+
+One master per bus. CAN has no sender address: the only defence is that the master
+watches for its own identifiers (SYNC, its heartbeat, the NMT command id 0x000,
+its valves' RPDOs, its SDO requests) coming from someone else. The gateway never
+receives its own frames: python-can interfaces deliver a bus's own frames back only
+with ``receive_own_messages``, and then mark them ``is_rx = False`` (socketcan,
+virtual, kvaser, pcan), which :class:`_Counter` skips; the project's virtual bus and
+a socketcand daemon send a client's frames to every *other* client, never back
+(``tests/test_one_master.py``). :meth:`DeviceSet.open` listens first and refuses to start
+(:class:`AnotherMasterError`) if such frames are on the bus before the first frame
+of its own; while running, the first one is a fault naming it (latched by the loop
+until the operator's reset) and each is counted (``BusStats.foreign``).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import queue
 import threading
@@ -32,7 +45,10 @@ from devices.cia301 import (
     HB_OPERATIONAL,
     HB_STATES,
     NMT_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
     NMT_START,
+    NMT_STOP,
     FrameError,
     cob_emcy,
     cob_heartbeat,
@@ -47,8 +63,10 @@ from devices.node import DeviceDriver, DeviceError
 from devices.socketcand import SocketcandBus
 from devices.valve import STATE_HOLD, ValveDriver, ValveStatus
 
-__all__ = ["BusStats", "CycleInputs", "DeviceSet", "FrameRecorder", "eds_path", "make_driver", "open_bus"]
+__all__ = ["AnotherMasterError", "BusOpenError", "BusStats", "CycleInputs", "DeviceSet", "FrameRecorder", "eds_path",
+           "gateway_filters", "make_driver", "open_bus"]
 
+_log = logging.getLogger(__name__)
 _EDS = {"cia406": "cia406_encoder.eds", "cia404": "cia404_analog.eds", "cia408": "cia408_valve.eds"}
 _DRIVERS = {"cia406": EncoderDriver, "cia404": AnalogDriver, "cia408": ValveDriver}
 
@@ -62,15 +80,93 @@ def make_driver(dev: Device) -> DeviceDriver:
     return _DRIVERS[dev.profile](dev)
 
 
-def open_bus(rig: RigConfig) -> can.BusABC:
+class BusOpenError(can.CanInitializationError):
+    """The bus could not be opened; ``str()`` is one line: interface, channel, the error
+    and what to check. A ``can.CanInitializationError``, so code that retries on
+    ``can.CanError`` (the rig's reconnect, the gateway's bus reopen) keeps working."""
+
+
+class AnotherMasterError(RuntimeError):
+    """Someone else speaks with the gateway's voice (SYNC, its heartbeat, NMT, its
+    RPDOs or SDO requests) before start-up; ``str()`` is one line naming what was heard."""
+
+
+def _bus_hint(rig: RigConfig) -> str:
+    b = rig.bus
+    if b.interface == "socketcand":
+        host, port = b.options.get("host", "127.0.0.1"), b.options.get("port", 29536)
+        return (f"is `hil bus` (or a socketcand daemon) running on {host}:{port} with channel {b.channel}? "
+                "(bus.options.host / port in the rig file)")
+    if b.interface == "socketcan":
+        return (f"does `ip link show {b.channel}` list it UP, bitrate set "
+                f"(`ip link set {b.channel} up type can bitrate {b.bitrate}`; vcan: `ip link add dev {b.channel} "
+                f"type vcan`)? does this kernel have SocketCAN?")
+    return (f"is the {b.interface} adapter connected, its driver and vendor library installed, channel "
+            f"{b.channel!r} right and bitrate {b.bitrate} that of the bus?")
+
+
+def open_bus(rig: RigConfig, can_filters: list[dict] | None = None) -> can.BusABC:
     """A python-can bus from the configuration (any interface python-can knows; for
-    ``socketcand`` this project's client, :mod:`devices.socketcand`)."""
+    ``socketcand`` this project's client, :mod:`devices.socketcand`). On ``socketcan`` the
+    socket never receives its own frames (``receive_own_messages`` off) and ``can_filters``
+    (python-can's form, e.g. :func:`gateway_filters`) are set in the kernel; elsewhere they
+    are not applied: what arrives is counted (unknown ids), not dropped unseen.
+
+    Raises :class:`BusOpenError` (one line: interface, channel, error, what to check)
+    whatever the interface raised (python-can's errors, ``OSError``, a missing vendor
+    library's ``ImportError``, a bad argument's ``ValueError``/``TypeError``)."""
     kwargs = dict(rig.bus.options)
-    if rig.bus.interface == "socketcand":
-        return SocketcandBus(channel=rig.bus.channel, **kwargs)
-    if rig.bus.interface not in ("virtual", "socketcan"):
-        kwargs.setdefault("bitrate", rig.bus.bitrate)
-    return can.Bus(interface=rig.bus.interface, channel=rig.bus.channel, **kwargs)
+    # python-can's interfaces log why they cannot work (e.g. "Kvaser canlib is unavailable.")
+    # when imported: held back here and made part of the one line if the open fails
+    held = _HeldWarnings()
+    can_log = logging.getLogger("can")
+    propagate = can_log.propagate
+    can_log.addHandler(held)
+    can_log.propagate = False
+    try:
+        if rig.bus.interface == "socketcand":
+            return SocketcandBus(channel=rig.bus.channel, **kwargs)
+        if rig.bus.interface == "socketcan":
+            kwargs.setdefault("receive_own_messages", False)
+            if can_filters is not None:
+                kwargs.setdefault("can_filters", can_filters)
+        elif rig.bus.interface != "virtual":
+            kwargs.setdefault("bitrate", rig.bus.bitrate)
+        return can.Bus(interface=rig.bus.interface, channel=rig.bus.channel, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - every interface fails in its own way: one line for all
+        err = "; ".join(" ".join(t.split()) for t in (str(exc) or type(exc).__name__, *held.texts))
+        held.texts.clear()
+        raise BusOpenError(f"bus {rig.bus.interface} {rig.bus.channel}: cannot open ({err}); "
+                           f"check: {_bus_hint(rig)}") from exc
+    finally:
+        can_log.removeHandler(held)
+        can_log.propagate = propagate
+        for text in held.texts:              # the bus opened: say them as python-can would have
+            _log.warning("%s", text)
+
+
+def gateway_filters(rig: RigConfig) -> list[dict]:
+    """Kernel filters for the gateway's socket (python-can's ``can_filters``), standard
+    frames only: the exact COB-ids it uses (the devices' TPDOs and SDO answers, and, to
+    hear another master, its valves' RPDOs and its SDO requests), NMT (0x000), SYNC and
+    EMCY (0x080-0x0FF) and every heartbeat (0x700-0x77F). The rest of a busy bus stays
+    in the kernel and costs the gateway's Python nothing."""
+    exact = {p.cob_id for d in rig.devices for p in (*d.tpdos, *d.rpdos)}
+    exact |= {c for d in rig.devices for c in (cob_sdo_tx(d.node_id), 0x600 + d.node_id)}
+    out = [{"can_id": c, "can_mask": 0x7FF, "extended": False} for c in sorted(exact)]
+    out += [{"can_id": 0x000, "can_mask": 0x7FF, "extended": False},
+            {"can_id": 0x080, "can_mask": 0x780, "extended": False},
+            {"can_id": 0x700, "can_mask": 0x780, "extended": False}]
+    return out
+
+
+class _HeldWarnings(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.texts: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.texts.append(record.getMessage())
 
 
 def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, bytes]]) -> None:
@@ -151,11 +247,16 @@ class BusStats:
     emcy: int = 0
     implausible: int = 0         # TPDOs dropped for a value outside its signal's [min, max]
     last_bad: str = ""
+    foreign_frames: int = 0      # frames on a COB-id only the gateway produces: someone else sent them
+    foreign: dict = field(default_factory=dict)        # "0x080" -> count
+    unknown_nodes: dict = field(default_factory=dict)  # node id -> last heartbeat state, nodes not in the rig file
 
     def as_dict(self) -> dict:
         return {"frames": self.frames, "bad_frames": self.bad_frames, "unknown_ids": self.unknown_ids,
                 "late_tpdos": self.late_tpdos, "missing_tpdos": self.missing_tpdos, "emcy": self.emcy,
-                "implausible": self.implausible, "last_bad": self.last_bad}
+                "implausible": self.implausible, "last_bad": self.last_bad,
+                "foreign_frames": self.foreign_frames, "foreign": dict(self.foreign),
+                "unknown_nodes": {str(k): v for k, v in list(self.unknown_nodes.items())}}
 
 
 @dataclass
@@ -229,12 +330,33 @@ class DeviceSet:
         for d in rig.devices:
             self._known.update((cob_heartbeat(d.node_id), cob_emcy(d.node_id), cob_sdo_tx(d.node_id)))
         self._valve_slot = {v.dev.name: self._slots[v.dev.tpdos[0].cob_id] for v in self.valves}
+        # the gateway's own voice: COB-ids only it produces -> what they are (see the module docstring)
+        gw = rig.gateway
+        self._own: dict[int, str] = {gw.sync_cob_id: f"SYNC 0x{gw.sync_cob_id:03X}",
+                                     cob_heartbeat(gw.node_id): f"heartbeat of node {gw.node_id} (the gateway's, "
+                                                                f"0x{cob_heartbeat(gw.node_id):03X})",
+                                     0x000: "NMT command"}
+        for v in self.valves:
+            for p in v.dev.rpdos:
+                self._own[p.cob_id] = f"{v.dev.name} RPDO 0x{p.cob_id:03X}"
+        for d in rig.devices:
+            self._own[0x600 + d.node_id] = f"{d.name} SDO request 0x{0x600 + d.node_id:03X}"
+        self._foreign_first: dict[int, tuple[float, str]] = {}    # cob -> (time.time(), text) of the first frame
+        self._voice_faults: dict[int, str] = {}    # cob -> fault text, since the last reset (while running)
+        self._voice_events: list[dict] = []        # health events not yet taken by pending_events()
+        self._unknown_new: list[int] = []          # unknown heartbeat nodes not yet reported
 
     # ------------------------------------------------------------------ bus
 
-    def open(self) -> None:
-        """Check the bus budget, open the bus (unless one was given) and start routing frames.
+    def open(self, listen_s: float | None = None) -> None:
+        """Check the bus budget, open the bus (unless one was given), listen, and start
+        routing frames.
 
+        The listen: ``listen_s`` (default ``gateway.listen_before_start_s``; 0: none) in
+        the caller's thread, before any frame of our own, then everything that arrived
+        by then; a frame on a COB-id only this gateway produces raises
+        :class:`AnotherMasterError` naming what was heard (someone else is the master;
+        nothing was sent). Heartbeats heard are kept (the census of :meth:`nodes_found`).
         Raises ConfigError if one cycle's frames exceed bus.max_load_frac at the
         configured rate and bitrate.
         """
@@ -245,7 +367,7 @@ class DeviceSet:
                               f"{budget.rate_hz:g} Hz and {budget.bitrate} bit/s, above "
                               f"{100 * budget.max_load_frac:.0f} %")
         if self._bus is None:
-            self._bus = open_bus(self.rig)
+            self._bus = open_bus(self.rig, can_filters=gateway_filters(self.rig))
         self.network.bus = self._bus
         self.network.listeners.append(_Counter(self))
         if self.recorder is not None:
@@ -264,6 +386,10 @@ class DeviceSet:
         for d in self.rig.devices:
             self.network.subscribe(cob_heartbeat(d.node_id), self._on_heartbeat)
             self.network.subscribe(cob_emcy(d.node_id), self._on_emcy)
+        if listen_s is None:
+            listen_s = self.rig.gateway.listen_before_start_s
+        if listen_s > 0:
+            self._listen(listen_s)
         self.network.connect()
 
     def send(self, cob_id: int, data: bytes) -> None:
@@ -274,12 +400,112 @@ class DeviceSet:
             msg.timestamp = time.time()
             self.recorder.record_sent(msg)
 
+    # ------------------------------------------------------------------ one master per bus
+
+    def _listen(self, duration_s: float) -> None:
+        """Receive and route frames in the caller's thread for ``duration_s``, then what is
+        already there (not left to a notifier thread's scheduling on a loaded machine:
+        every frame that reached us by the deadline is judged); AnotherMasterError if one
+        was on our own COB-ids. Sends nothing."""
+        bus, listeners = self._bus, self.network.listeners
+        end = time.monotonic() + duration_s
+        drain_end = end + duration_s        # bounded: a starved process on a busy bus never catches up
+        while True:
+            now = time.monotonic()
+            msg = bus.recv(max(end - now, 0.0)) if now < drain_end else None
+            if msg is None:
+                if time.monotonic() >= end:
+                    break
+                continue
+            for listener in listeners:
+                listener.on_message_received(msg)
+        self._refuse_if_foreign(f"in {duration_s:.2f} s of listening before start-up")
+
+    def _refuse_if_foreign(self, when: str) -> None:
+        with self._lock:
+            order = list(self._own)          # SYNC, our heartbeat, NMT, the RPDOs, SDO requests
+            heard = sorted(((cob, self.stats.foreign.get(f"0x{cob:03X}", 0), text)
+                            for cob, (_t, text) in self._foreign_first.items()), key=lambda h: order.index(h[0]))
+        if heard:
+            what = ", ".join(f"{text} x{n}" for _cob, n, text in heard)
+            raise AnotherMasterError(f"another master on bus {self.rig.bus.channel}: {what} {when}; not starting "
+                                     "(another `hil run` or a service tool on this bus? stop it first)")
+
+    def _foreign(self, msg: can.Message) -> None:
+        """A frame on one of our own COB-ids from someone else (the receive path's thread)."""
+        cob = msg.arbitration_id
+        text = self._own[cob]
+        if cob == 0x000:
+            data = bytes(msg.data)
+            cs = data[0] if data else -1
+            node = data[1] if len(data) > 1 else -1
+            cmd = {NMT_START: "start", NMT_STOP: "stop", NMT_PRE_OPERATIONAL: "pre-operational",
+                   NMT_RESET_NODE: "reset node", NMT_RESET_COMMUNICATION: "reset communication"}.get(
+                cs, f"command 0x{cs & 0xFF:02X}")
+            dev = self._by_node.get(node)
+            target = "all nodes" if node == 0 else (f"{dev.name} (node {node})" if dev else f"node {node}")
+            text = f"NMT {cmd} to {target}"
+        key = f"0x{cob:03X}"
+        now = time.time()
+        with self._lock:
+            st = self.stats
+            st.foreign_frames += 1
+            n = st.foreign[key] = st.foreign.get(key, 0) + 1
+            if cob not in self._foreign_first:
+                self._foreign_first[cob] = (now, text)
+            if self._running and cob not in self._voice_faults:
+                if cob in self._own and " RPDO " in self._own[cob]:
+                    fault = f"another master on the bus: {text} written by someone else"
+                else:
+                    fault = f"another master on the bus: {text} from someone else"
+                self._voice_faults[cob] = fault
+                self._voice_events.append({"t_s": now, "event": "foreign_frames", "cob_id": key, "count": n,
+                                           "first_t_s": self._foreign_first[cob][0], "fault": fault})
+
+    def _unknown_heartbeat(self, msg: can.Message) -> None:
+        node = msg.arbitration_id - 0x700
+        data = bytes(msg.data)
+        state = HB_STATES.get(data[0] & 0x7F, f"0x{data[0]:02X}") if len(data) == 1 else f"bad heartbeat {data.hex()}"
+        with self._lock:
+            if node not in self.stats.unknown_nodes:
+                self._unknown_new.append(node)
+            self.stats.unknown_nodes[node] = state
+
+    def pending_events(self) -> list[dict]:
+        """Health events of the receive path not yet taken: ``foreign_frames`` (the first
+        frame on each of our own COB-ids since the last reset: COB-id, count, time) and
+        ``unknown_node`` (a heartbeat from a node the rig file does not name)."""
+        if not self._voice_events and not self._unknown_new:
+            return []
+        with self._lock:
+            out, self._voice_events = self._voice_events, []
+            for node in self._unknown_new:
+                out.append({"t_s": time.time(), "event": "unknown_node", "node_id": node,
+                            "state": self.stats.unknown_nodes[node],
+                            "detail": f"node {node} produces a heartbeat but is not in the rig file"})
+            self._unknown_new = []
+        return out
+
+    def nodes_found(self) -> list[dict]:
+        """Every node heard on the bus: the configured ones (id, name, identity as checked
+        at start-up, last heartbeat state) and those not in the rig file (``known`` False)."""
+        with self._lock:
+            out = [{"node_id": d.node_id, "name": d.name, "known": True, "profile": d.profile,
+                    "identity": {"vendor_id": d.identity.vendor_id, "product_code": d.identity.product_code,
+                                 "revision": d.identity.revision},
+                    "state": HB_STATES.get(self._hb_state.get(d.node_id, -1), "silent")} for d in self.rig.devices]
+            out += [{"node_id": n, "name": None, "known": False, "state": st}
+                    for n, st in sorted(self.stats.unknown_nodes.items())]
+        return out
+
     # ------------------------------------------------------------------ start-up
 
     def start_up(self) -> None:
-        """NMT master start-up: pre-operational, SDO configuration of every device (identity
-        checked), master heartbeat on, NMT start, and wait until every device reports
-        OPERATIONAL in its heartbeat. Raises DeviceError naming the device at fault."""
+        """NMT master start-up (after :meth:`open`, which listened for another master):
+        pre-operational, SDO configuration of every device (identity checked), master
+        heartbeat on, NMT start, and wait until every device reports OPERATIONAL in its
+        heartbeat. Raises DeviceError naming the device at fault, AnotherMasterError if
+        another master was heard meanwhile."""
         gw = self.rig.gateway
         self.send(0x000, nmt_frame(NMT_PRE_OPERATIONAL, 0))
         time.sleep(0.02)
@@ -308,6 +534,7 @@ class DeviceSet:
         inp = self.read()
         self._reset_edge(inp.values)
         self.neutral()
+        self._refuse_if_foreign("during start-up")     # someone else began meanwhile: not two masters
         with self._lock:
             self._faults.clear()
         self._running = True
@@ -327,6 +554,7 @@ class DeviceSet:
         HOLD). Returns the valves reset. Faults still present come back at the next read."""
         with self._lock:
             self._faults.clear()
+            self._voice_faults.clear()          # a foreign frame after this is a new fault
             values = dict(zip(self.signal_names, self.values))
         return self._reset_edge(values)
 
@@ -514,7 +742,7 @@ class DeviceSet:
             self.stats.missing_tpdos += len(missing)
             values = dict(zip(self.signal_names, self.values))
             arrival = tuple(s.stamp if s.arrived else math.nan for s in self._slots.values())
-            faults = list(self._faults)
+            faults = [*self._voice_faults.values(), *self._faults] if self._voice_faults else list(self._faults)
         for d in self.rig.devices:
             last = self._hb_last.get(d.node_id)
             limit = self._hb_factor * d.heartbeat_ms / 1000.0
@@ -554,6 +782,7 @@ class DeviceSet:
     def clear_faults(self) -> None:
         with self._lock:
             self._faults.clear()
+            self._voice_faults.clear()
 
     # ------------------------------------------------------------------ shutdown
 
@@ -596,13 +825,26 @@ class _Heartbeat:
 
 
 class _Counter(can.Listener):
-    """Counts every received frame and the ones with an id no subscriber knows."""
+    """Counts every received frame and the ones with an id no subscriber knows; a data
+    frame on one of the gateway's own COB-ids (``DeviceSet._own``) is someone else's
+    (an echo of our own, ``is_rx`` False, is skipped); a heartbeat of a node the rig
+    file does not name is kept for the census."""
 
     def __init__(self, ds: DeviceSet) -> None:
         self.ds = ds
+        self.own = ds._own
 
     def on_message_received(self, msg: can.Message) -> None:
-        st = self.ds.stats
+        ds = self.ds
+        st = ds.stats
         st.frames += 1
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.arbitration_id not in self.ds._known:
+        cob = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or cob not in ds._known:
+            if not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id):
+                if cob in self.own:
+                    if msg.is_rx:                  # not an echo of our own frame
+                        ds._foreign(msg)
+                    return
+                if 0x701 <= cob <= 0x77F:
+                    ds._unknown_heartbeat(msg)
             st.unknown_ids += 1

@@ -53,7 +53,7 @@ def valve_feedforward(v_m_s: float, pa_pa: float, pb_pa: float, ps_pa: float, pt
                       area_a_m2: float, area_b_m2: float, k_valve: float, dp_min_pa: float) -> float:
     """Spool fraction u that gives cylinder velocity v at the measured pressures, D(p) of (23).
 
-    Two-chamber form of (19)-(22) (DESIGN point 5). For v >= 0 the valve meters
+    Two-chamber form of (19)-(22) (docs/paper.md, departure 5). For v >= 0 the valve meters
     supply -> A and B -> tank, so in steady flow
         A_A v = K u sqrt(p_s - p_A),   A_B v = K u sqrt(p_B - p_T),
     and eliminating the load:
@@ -62,7 +62,7 @@ def valve_feedforward(v_m_s: float, pa_pa: float, pb_pa: float, ps_pa: float, pt
         u = (v / K) sqrt((A_A^3 + A_B^3) / (A_A (p_A - p_T) + A_B (p_s - p_B))).
     With A_B -> 0 this is the paper's (22). K = Q_N / sqrt(dp_N) (m^3/s/sqrt(Pa)).
 
-    Guards (DESIGN point 4): the denominator is floored at dp_min (A_A + A_B), so
+    Guards (docs/paper.md, departure 4): the denominator is floored at dp_min (A_A + A_B), so
     (22)'s division by sqrt(|dp|) cannot explode; a non-finite pressure falls back
     to the null-load drop (p_s - p_T) / 2; the result is clipped to [-1, 1] and is
     never NaN or inf (a non-finite v gives 0, the neutral spool).
@@ -102,8 +102,13 @@ def pi_step(integral_m: float, err_m_s: float, dt_s: float, kp: float, ki: float
     u = u_ff + kp e + ki I, I += e dt. The integral I (m) is frozen while u is
     saturated and e would drive it further into saturation (conditional
     integration), so it never winds up while the valve is at full stroke.
+    A non-finite error (a bad input upstream) is not integrated: I is held and the
+    output is u_ff + ki I (neutral if u_ff is not finite either), so one bad cycle
+    cannot leave the integrator NaN or infinite.
     Returns (u clipped to [-1, 1], new I).
     """
+    if err_m_s - err_m_s != 0.0:           # NaN or +-inf: I held
+        return clip_spool(u_ff + ki * integral_m), integral_m
     u = u_ff + kp * err_m_s + ki * integral_m
     if (u >= 1.0 and err_m_s > 0.0) or (u <= -1.0 and err_m_s < 0.0):
         return clip_spool(u), integral_m

@@ -8,8 +8,10 @@
     hil run                the control process: devices over CAN, MRU over Zenoh, the law at a fixed rate
     hil demo               all of the above on loopback, each its own process, with a summary and plots
     hil monitor            a live terminal view of a running gateway over Zenoh
-    hil record / report    telemetry to a file; the summary and plots from such a file
+    hil record / report    telemetry to a file (JSON lines or MCAP); the summary and plots from such a file
+    hil dashboard          the operator's page in a browser on 127.0.0.1 (and --foxglove: Foxglove WebSocket)
     hil tune               tune the controller's gains on the rig model; a [controller] fragment for --config
+    hil operability        the sea-state envelope (Hs x T) of the rig and gains, on Dask; CSV, JSON, heatmap
     hil calibrate REC      fit the rig model's uncertain parameters to a recording (calibrated TOML, Fig. 9/10 plots)
 
 A configuration error (a file that is missing or not TOML; a missing, misspelt,
@@ -64,6 +66,8 @@ _OPTION_RULES: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "max_saturation": ("must be in [0, 1]", lambda v: 0 <= v <= 1),
     "zenoh_port": ("must be a TCP port in 1..65535", lambda v: 1 <= v <= 65535),
     "port": ("must be a TCP port in 0..65535 (0: any free)", lambda v: 0 <= v <= 65535),
+    "dashboard": ("must be a TCP port in 0..65535 (0: any free)", lambda v: v is None or 0 <= v <= 65535),
+    "foxglove_port": ("must be a TCP port in 0..65535 (0: any free)", lambda v: 0 <= v <= 65535),
 }
 
 
@@ -136,7 +140,7 @@ def _live_checks(params, rig, rig_path: str | None) -> None:
             f"{100 * b.max_load_frac:.0f} % (see hil busload)"))
 
 
-_PARAMS_COMMANDS = ("sim", "run", "rig", "platform", "tune", "calibrate", "report")
+_PARAMS_COMMANDS = ("sim", "run", "rig", "platform", "tune", "calibrate", "report", "dashboard")
 
 
 def _preflight(a: argparse.Namespace) -> None:
@@ -273,10 +277,18 @@ def _cmd_tune(a: argparse.Namespace) -> int:
     return main_tune(a)
 
 
+def _cmd_operability(a: argparse.Namespace) -> int:
+    from hil.operability import main_operability
+
+    return main_operability(a)
+
+
 def _cmd_demo(a: argparse.Namespace) -> int:
     from hil.demo import main_demo
 
-    return main_demo(a.duration, a.out, a.json, not a.no_progress, a.config)
+    return main_demo(a.duration, a.out, a.json, not a.no_progress, a.config, interface=a.interface,
+                     channel=a.channel, rate_hz=a.rate, bus_port=a.bus_port, zenoh_port=a.zenoh_port,
+                     write_config=a.write_config, dashboard_port=a.dashboard)
 
 
 def _cmd_monitor(a: argparse.Namespace) -> int:
@@ -304,8 +316,9 @@ def _cmd_record(a: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    rec = Recorder(session, zl.Keys(a.rig_name), a.out)
-    print(f"hil record: hil/{a.rig_name}/... -> {a.out}; Ctrl-C stops", file=sys.stderr, flush=True)
+    fmt = a.format or ("mcap" if str(a.out).endswith(".mcap") else "jsonl")
+    rec = Recorder(session, zl.Keys(a.rig_name), a.out, format=fmt)
+    print(f"hil record: hil/{a.rig_name}/... -> {a.out} ({fmt}); Ctrl-C stops", file=sys.stderr, flush=True)
     try:
         stop.wait(a.duration)
     finally:
@@ -326,6 +339,8 @@ def _cmd_report(a: argparse.Namespace) -> int:
         rec = load_recording(a.file)
     except OSError as exc:
         raise ConfigError(f"{a.file}: cannot read ({exc.strerror})") from None
+    except ValueError as exc:                      # a damaged MCAP file
+        raise ConfigError(str(exc)) from None
     m = cfg.manipulator
     s = summarize(rec, m.q_min, m.q_max, cfg.loop.ramp_s)
     out = Path(a.out) if a.out else Path(a.file).with_suffix("")
@@ -336,6 +351,31 @@ def _cmd_report(a: argparse.Namespace) -> int:
         s["plots"] = [str(p) for p in write_plots(out, data, TIMESERIES_COLUMNS, m.q_min, m.q_max)]
     print(json.dumps(s) if a.json else json.dumps(s, indent=2))
     return 0 if "error" not in s else 1
+
+
+def _cmd_dashboard(a: argparse.Namespace) -> int:
+    import zenoh
+
+    from hil.dashboard import check_host, limits_from_config, run_dashboard
+
+    try:
+        check_host(a.host, a.allow_non_loopback)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if a.foxglove:
+        from hil.foxglove_bridge import foxglove_available
+
+        reason = foxglove_available()
+        if reason:
+            raise ConfigError(f"--foxglove: {reason}")
+    limits = limits_from_config(load_config(a.config), _rig(a.rig))
+    session = zenoh.open(_zenoh_config(a))
+    try:
+        return run_dashboard(session, a.rig_name, host=a.host, port=a.port, limits=limits,
+                             foxglove_port=a.foxglove_port if a.foxglove else None, duration_s=a.duration,
+                             allow_non_loopback=a.allow_non_loopback)
+    finally:
+        session.close()
 
 
 def _cmd_router(a: argparse.Namespace) -> int:
@@ -398,6 +438,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
     import time
 
     from devices.config import load_rig_config
+    from devices.deviceset import AnotherMasterError, BusOpenError
     from devices.node import DeviceError
     from hil.gateway import GatewayProcess, install_signal_handlers
 
@@ -410,6 +451,18 @@ def _cmd_run(a: argparse.Namespace) -> int:
         except DeviceError as exc:
             print(f"hil run: device start-up failed: {exc}", file=sys.stderr)
             return 3
+        except (BusOpenError, AnotherMasterError) as exc:     # one line, nothing sent on the bus
+            print(f"hil run: {_one_line(str(exc))}", file=sys.stderr)
+            return 2
+        for n in gw.ds.nodes_found():                         # who answered, and who is there unasked
+            if n["known"]:
+                i = n["identity"]
+                print(f"hil run: node {n['node_id']} {n['name']} ({n['profile']}, vendor 0x{i['vendor_id']:08X} "
+                      f"product 0x{i['product_code']:08X} revision 0x{i['revision']:08X}, identity checked): "
+                      f"{n['state']}", file=sys.stderr)
+            else:
+                print(f"hil run: node {n['node_id']} is not in the rig file but produces a heartbeat "
+                      f"({n['state']}): unknown node on the bus, not used", file=sys.stderr)
         install_signal_handlers(gw)
         if a.start_mode != "idle":
             def request() -> None:
@@ -449,7 +502,13 @@ def _cmd_rig(a: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     runner = RigRunner(rig, params, platform=platform, epoch_s=a.epoch)
-    runner.start()
+    from devices.deviceset import BusOpenError
+
+    try:
+        runner.start()
+    except BusOpenError as exc:                               # one line: interface, channel, error, what to check
+        print(f"hil rig: {_one_line(str(exc))}", file=sys.stderr)
+        return 2
     from hil.gateway import realtime_tuning
 
     realtime_tuning()
@@ -626,6 +685,21 @@ def _parser() -> argparse.ArgumentParser:
     de.add_argument("--config", metavar="FILE", help="parameters over the defaults (as for hil sim)")
     de.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     de.add_argument("--no-progress", action="store_true")
+    de.add_argument("--interface", default="socketcand", metavar="NAME",
+                    help="python-can interface of the rig and the gateway (default socketcand: the virtual bus, "
+                         "`hil bus`; socketcan: kernel SocketCAN, e.g. vcan0, and no bus process)")
+    de.add_argument("--channel", default="vcan0", metavar="CH", help="CAN channel (default vcan0)")
+    de.add_argument("--rate", type=float, metavar="HZ", help="SYNC and control rate (default: the rig file's "
+                                                             "500 Hz; e.g. 20 in a slow emulated guest)")
+    de.add_argument("--bus-port", type=int, metavar="P", help="the virtual bus's port on 127.0.0.1 (default: a free one)")
+    de.add_argument("--zenoh-port", type=int, metavar="P", help="the Zenoh router's port on 127.0.0.1 "
+                                                                "(default: a free one)")
+    de.add_argument("--write-config", metavar="DIR",
+                    help="do not run: write the demo's rig.toml and config.toml (its tolerance of a busy "
+                         "machine) to DIR and print the by-hand commands that use them")
+    de.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
+                    help="serve the operator's page on http://127.0.0.1:PORT/ for the run (default port 8080; "
+                         "0: a free one) and print its URL")
     de.set_defaults(func=_cmd_demo)
 
     from hil.tune import add_tune_arguments
@@ -639,6 +713,17 @@ def _parser() -> argparse.ArgumentParser:
     add_tune_arguments(tu)
     tu.set_defaults(func=_cmd_tune)
 
+    from hil.operability import add_operability_arguments
+
+    op = sub.add_parser("operability", help="the sea-state envelope of the rig and gains over Hs x T, on Dask",
+                        description="Runs the closed loop of hil sim (vectorised batches as Dask tasks: a "
+                                    "LocalCluster on 127.0.0.1, or --scheduler) over a grid of sea states and "
+                                    "seeds; per cell error RMS/peak, error/heave, margins to the joint limits, "
+                                    "spool saturation and whether it is operable. Writes operability.csv, "
+                                    ".json and a heatmap .png. Exit: 0 done, 2 configuration error.")
+    add_operability_arguments(op)
+    op.set_defaults(func=_cmd_operability)
+
     mo = sub.add_parser("monitor", help="live terminal view of a running gateway over Zenoh")
     mo.add_argument("--interval", type=float, default=0.5, metavar="S", help="redraw period (default 0.5 s)")
     mo.add_argument("--once", action="store_true", help="print one view and exit")
@@ -647,17 +732,41 @@ def _parser() -> argparse.ArgumentParser:
     mo.set_defaults(func=_cmd_monitor)
 
     rc = sub.add_parser("record", help="record a gateway's telemetry (state, health, MRU, tracker) to a file")
-    rc.add_argument("--out", required=True, metavar="FILE", help="JSON-lines recording to write")
+    rc.add_argument("--out", required=True, metavar="FILE", help="recording to write (JSON lines, or MCAP)")
+    rc.add_argument("--format", choices=("jsonl", "mcap"),
+                    help="file format (default: mcap if FILE ends in .mcap, else jsonl); MCAP opens in Foxglove")
     rc.add_argument("--duration", type=float, metavar="S")
     _add_zenoh_args(rc)
     rc.set_defaults(func=_cmd_record)
 
     rp = sub.add_parser("report", help="summary and plots (Fig. 7, 9, 10, 11) from a recording")
-    rp.add_argument("file", metavar="FILE", help="a recording of hil record or hil demo (telemetry.jsonl)")
+    rp.add_argument("file", metavar="FILE",
+                    help="a recording of hil record or hil demo (telemetry.jsonl or telemetry.mcap)")
     rp.add_argument("--out", metavar="DIR", help="where to write the plots (default: next to FILE)")
     rp.add_argument("--config", metavar="FILE", help="parameters over the defaults (joint limits, ramp)")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(func=_cmd_report)
+
+    da = sub.add_parser("dashboard", help="the operator's live page in a browser (and Foxglove WebSocket)",
+                        description="Serves, on http://127.0.0.1:PORT/, one page (no network needed) with the "
+                                    "gateway's live telemetry from Zenoh: tool-point error, base motion, joints "
+                                    "against their limits, spools, pressures, loop health, mode, faults, health "
+                                    "events, and buttons that send the cmd/... commands and show the reply. "
+                                    "--foxglove also serves the telemetry on the Foxglove WebSocket protocol "
+                                    "(Foxglove, PlotJuggler).")
+    da.add_argument("--port", type=int, default=8080, help="HTTP port on 127.0.0.1 (default 8080; 0: any free)")
+    da.add_argument("--host", default="127.0.0.1", help="address to bind (loopback only unless "
+                                                         "--allow-non-loopback)")
+    da.add_argument("--allow-non-loopback", action="store_true",
+                    help="let --host be a non-loopback address (the page has command buttons, no login)")
+    da.add_argument("--foxglove", action="store_true", help="also serve ws://127.0.0.1:FOXGLOVE_PORT")
+    da.add_argument("--foxglove-port", type=int, default=8765, help="Foxglove WebSocket port (default 8765)")
+    da.add_argument("--config", metavar="FILE", help="parameters over the defaults (joint limits, margins, MRU)")
+    da.add_argument("--rig", metavar="FILE", help="rig configuration, for the bus-load estimate "
+                                                  "(default: the shipped rig)")
+    da.add_argument("--duration", type=float, metavar="S")
+    _add_zenoh_args(da)
+    da.set_defaults(func=_cmd_dashboard)
 
     ro = sub.add_parser("router", help="a Zenoh router on 127.0.0.1 for the other processes to connect to",
                         description="A Zenoh session in router mode listening on tcp/127.0.0.1:PORT, multicast "

@@ -10,6 +10,15 @@ and this process records every telemetry sample. After ``duration_s`` the gatewa
 stops (valves neutral), then every other process is stopped by its pid, in
 reverse order, also on Ctrl-C or an error. The summary comes from the recording
 (error from the tracker), the gateway's loop statistics and the bus statistics.
+
+At start it says where everything is (:class:`DemoEndpoints`: the bus, the router,
+and commands to paste into another terminal: ``python3 -m can.viewer`` on the bus,
+``python3 -m hil monitor`` on the router); ``bus_port`` and ``zenoh_port`` fix the
+ports (default: free ones). With ``interface="socketcan"``, ``channel="vcan0"`` the
+rig and the gateway use kernel SocketCAN instead of ``hil bus`` (no bus process),
+and ``rate_hz`` sets the SYNC rate (e.g. 20 Hz in a slow QEMU guest).
+:func:`write_by_hand` writes the demo's rig file and configuration for the
+README's by-hand recipe and returns its commands.
 """
 
 from __future__ import annotations
@@ -19,11 +28,13 @@ import json
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 from hil import zenoh_link as zl
-from hil.params import load_config
+from hil.params import ConfigError, load_config
 from hil.progress import ProgressBar
 from hil.recording import (
     TIMESERIES_COLUMNS,
@@ -35,7 +46,8 @@ from hil.recording import (
 from hil.rt import SIM_PRIORITY
 from simulated_bus.proc import python_cmd, run_process
 
-__all__ = ["DEMO_RIG_REPLACEMENTS", "demo_overrides", "demo_rig_text", "format_demo_summary", "run_demo", "to_toml"]
+__all__ = ["DEMO_RIG_REPLACEMENTS", "DemoEndpoints", "demo_overrides", "demo_rig_text", "format_demo_summary",
+           "run_demo", "to_toml", "write_by_hand"]
 
 RIG_NAME = "demo"
 
@@ -44,9 +56,17 @@ def _free_port() -> int:
     return zl.free_tcp_port()
 
 
-#: the valves' watchdogs raised to match demo.toml's tolerance of VM stalls (rig.toml text replacements)
+#: the valves' watchdogs raised to match demo.toml's tolerance of VM stalls, and the SDO answer
+#: timeout of the start-up (a loaded 2-core machine holds the simulated nodes up for longer than
+#: the product's 0.5 s): rig.toml text replacements
 DEMO_RIG_REPLACEMENTS = {"setpoint_timeout_ms = 100": "setpoint_timeout_ms = 400",
-                         "consumer_heartbeat_ms = 200": "consumer_heartbeat_ms = 600"}
+                         "consumer_heartbeat_ms = 200": "consumer_heartbeat_ms = 600",
+                         "sdo_timeout_s = 0.5": "sdo_timeout_s = 2.0"}
+
+#: ``hil demo`` and its by-hand recipe also slow the devices' heartbeats from 100 to 200 ms: the
+#: gateway calls a device silent after 3 periods, and 300 ms was seen to pass on a 2-core VM at a
+#: load of 30 (one minute by hand: "devices.pot3: heartbeat silent for more than 300 ms")
+DEMO_DEVICE_HEARTBEAT = (r"(?m)^heartbeat_ms = 100\b", "heartbeat_ms = 200")
 
 
 def demo_overrides() -> dict:
@@ -56,28 +76,142 @@ def demo_overrides() -> dict:
     return tomllib.loads(resources.files("hil").joinpath("data", "demo.toml").read_text(encoding="utf-8"))
 
 
-def demo_rig_text(bus_port: int, tolerant: bool = True) -> str:
+def demo_rig_text(bus_port: int, tolerant: bool = True, interface: str = "socketcand", channel: str = "vcan0",
+                  rate_hz: float | None = None) -> str:
     """The shipped rig.toml on the virtual bus at ``bus_port``; with ``tolerant`` the valve
-    watchdogs of :data:`DEMO_RIG_REPLACEMENTS`."""
+    watchdogs of :data:`DEMO_RIG_REPLACEMENTS`. Another python-can ``interface`` (e.g.
+    ``socketcan`` on kernel ``vcan0``) replaces the bus section's interface and channel and
+    drops its socketcand options (``bus_port`` is then unused); ``rate_hz`` replaces
+    ``gateway.rate_hz`` (the SYNC rate, Hz)."""
     text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
     text = text.replace("port = 29536", f"port = {bus_port}")
     if tolerant:
         for a, b in DEMO_RIG_REPLACEMENTS.items():
             text = text.replace(a, b)
+    if interface != "socketcand" or channel != "vcan0":
+        text = _replace_once(text, r'(?m)^interface = "socketcand"', f'interface = "{interface}"')
+        text = _replace_once(text, r'(?m)^channel = "vcan0"', f'channel = "{channel}"')
+    if interface != "socketcand":          # the [bus.options] table holds socketcand's host, port, tcp_tune
+        text = _replace_once(text, r"(?ms)^\[bus\.options\][^\[]*", "")
+    if rate_hz is not None:
+        text = _replace_once(text, r"(?m)^rate_hz = [0-9.]+", f"rate_hz = {float(rate_hz)!r}")
     return text
 
 
-def _demo_config(out: Path, user_config: str | None) -> Path:
-    """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``."""
+def _demo_rig(bus_port: int, interface: str, channel: str, rate_hz: float | None) -> str:
+    """The rig file of ``hil demo`` and of its by-hand recipe: tolerant, device heartbeats at 200 ms."""
+    text = demo_rig_text(bus_port, True, interface, channel, rate_hz)
+    import re
+
+    return re.sub(*DEMO_DEVICE_HEARTBEAT, text)
+
+
+def _replace_once(text: str, pattern: str, repl: str) -> str:
+    import re
+
+    out, n = re.subn(pattern, repl, text, count=1)
+    if n != 1:      # the shipped rig.toml changed shape: say so rather than run another bus
+        raise ValueError(f"hil/data/rig.toml: no line matches {pattern!r}")
+    return out
+
+
+def _demo_config(out: Path, user_config: str | None, rate_hz: float | None = None,
+                 name: str = "demo-config.toml") -> Path:
+    """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``.
+    At a ``rate_hz`` below the telemetry rate, telemetry comes at the loop rate."""
     from hil.params import merge_overrides, raw_defaults, read_toml
 
     base = demo_overrides()
     if user_config:
         base = _deep_merge(base, read_toml(user_config))
-    merge_overrides(raw_defaults(), base)  # refuses unknown keys, naming them
-    path = out / "demo-config.toml"
+    merged = merge_overrides(raw_defaults(), base)  # refuses unknown keys, naming them
+    if rate_hz is not None and merged["loop"]["telemetry_hz"] > rate_hz:
+        base = _deep_merge(base, {"loop": {"telemetry_hz": float(rate_hz)}})
+    path = out / name
     path.write_text(to_toml(base), encoding="utf-8")
     return path
+
+
+def _check_rate(rate_hz: float | None) -> None:
+    import math
+
+    if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0.0):
+        raise ConfigError(f"--rate: {rate_hz} must be a rate > 0 Hz")
+
+
+def _port_or_free(port: int | None, option: str) -> int:
+    """``port`` if 127.0.0.1 has it free (ConfigError naming ``option`` if not), else a free one."""
+    import socket
+
+    if port is None:
+        return _free_port()
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"{option}: {port} must be a TCP port in 1..65535")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise ConfigError(f"{option}: 127.0.0.1:{port} is not free ({exc.strerror})") from None
+    return port
+
+
+@dataclass(frozen=True)
+class DemoEndpoints:
+    """Where the demo's bus and router are, and how to attach to them."""
+
+    interface: str
+    channel: str
+    bus_port: int | None           # the virtual bus (socketcand protocol) on 127.0.0.1; None on other interfaces
+    zenoh_port: int                # the Zenoh router, tcp/127.0.0.1
+    rig_name: str = RIG_NAME
+
+    @property
+    def viewer_command(self) -> str:
+        if self.interface == "socketcand":
+            return (f"python3 -m can.viewer -i socketcand -c {self.channel} "
+                    f"--bus-kwargs host=127.0.0.1 port={self.bus_port}")
+        return f"python3 -m can.viewer -i {self.interface} -c {self.channel}"
+
+    @property
+    def monitor_command(self) -> str:
+        return f"python3 -m hil monitor --zenoh-port {self.zenoh_port} --rig-name {self.rig_name}"
+
+    def lines(self) -> list[str]:
+        if self.interface == "socketcand":
+            bus = f"virtual CAN bus (hil bus, socketcand protocol) on 127.0.0.1:{self.bus_port}, channel {self.channel}"
+        else:
+            bus = f"python-can {self.interface} channel {self.channel} (no hil bus)"
+        out = [f"hil demo: CAN bus       {bus}",
+               f"hil demo: Zenoh router  tcp/127.0.0.1:{self.zenoh_port}, keys hil/{self.rig_name}/...",
+               f"hil demo: attach with   {self.viewer_command}",
+               f"hil demo:          and  {self.monitor_command}"]
+        if self.interface == "socketcan":
+            out.append(f"hil demo:           or  candump -t a {self.channel}")
+        return out
+
+
+def write_by_hand(out_dir: str | Path, bus_port: int = 29536, zenoh_port: int = 7447, config: str | None = None,
+                  interface: str = "socketcand", channel: str = "vcan0", rate_hz: float | None = None) -> str:
+    """The README's by-hand recipe with the demo's tolerances: writes ``out_dir``/rig.toml
+    (the valves' watchdogs of :data:`DEMO_RIG_REPLACEMENTS`) and ``out_dir``/config.toml
+    (hil/data/demo.toml, and ``config`` over it) and returns the commands, one a line."""
+    _check_rate(rate_hz)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = _demo_config(out, config, rate_hz, name="config.toml")
+    load_config(cfg)
+    rig = out / "rig.toml"
+    rig.write_text(_demo_rig(bus_port, interface, channel, rate_hz), encoding="utf-8")
+    z = "" if zenoh_port == 7447 else f" --zenoh-port {zenoh_port}"     # keys hil/rig1/... (the default)
+    rt = f" --rt-priority {SIM_PRIORITY}"
+    lines = [f"hil router{z}{rt} &"]
+    if interface == "socketcand":
+        lines.append(f"hil bus --port {bus_port}{rt} &")
+    lines += ["T=$(python3 -c 'import time; print(time.time() + 5)')",
+              f"hil rig --rig {rig} --config {cfg} --platform --epoch $T --tracker{z}{rt} &",
+              f"hil platform --config {cfg} --epoch $T{z}{rt} &",
+              f"hil run --rig {rig} --config {cfg} --start-mode compensate{z}"]
+    return "\n".join(lines)
 
 
 def _deep_merge(a: dict, b: dict) -> dict:
@@ -104,31 +238,63 @@ def to_toml(d: dict, prefix: str = "") -> str:
 
 
 def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progress: bool = True,
-             config: str | None = None) -> dict:
+             config: str | None = None, *, interface: str = "socketcand", channel: str = "vcan0",
+             rate_hz: float | None = None, bus_port: int | None = None, zenoh_port: int | None = None,
+             announce: Callable[[DemoEndpoints], None] | None = None, dashboard_port: int | None = None,
+             on_dashboard: Callable[[str], None] | None = None) -> dict:
+    """Run the demo (module docstring); ``announce(endpoints)`` is called once the router
+    and the bus are up, before the rig and the gateway start. Returns the summary.
+    Telemetry goes to ``telemetry.jsonl`` and, with the same samples, ``telemetry.mcap``
+    (hil.mcap_io). With ``dashboard_port`` (0: a free one) the operator's page
+    (hil.dashboard) is served on 127.0.0.1 for the run; ``on_dashboard(url)`` hears where."""
+    _check_rate(rate_hz)
+    socketcand = interface == "socketcand"
+    zport = _port_or_free(zenoh_port, "--zenoh-port")
+    bport = _port_or_free(bus_port, "--bus-port") if socketcand else None
     out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="hil-demo-"))
     out.mkdir(parents=True, exist_ok=True)
-    config_path = _demo_config(out, config)
+    config_path = _demo_config(out, config, rate_hz)
     cfg = load_config(config_path)
-    zport, bport = _free_port(), _free_port()
+    endpoints = DemoEndpoints(interface, channel, bport, zport)
     zargs = ["--zenoh-port", str(zport), "--rig-name", RIG_NAME]
     cfg_args = ["--config", str(config_path)]
     rig_toml = out / "rig.toml"
-    rig_toml.write_text(demo_rig_text(bport), encoding="utf-8")
+    rig_toml.write_text(_demo_rig(bport or 29536, interface, channel, rate_hz), encoding="utf-8")
     rt = ["--rt-priority", str(SIM_PRIORITY)]      # the simulated devices, as separate hardware (hil.rt)
     epoch = time.time() + 3.0
     recording = out / "telemetry.jsonl"
     gw_lines: list[str] = []
     bus_stats: dict = {}
+    from devices.busload import SyncToRpdo, cycle_budget
+    from devices.config import load_rig_config
+
+    budget = cycle_budget(load_rig_config(rig_toml))
+    latency = SyncToRpdo(budget.frames[0].cob_id, [f.cob_id for f in budget.frames if f.kind == "rpdo"],
+                         sync_duration_s=budget.frames[0].bits / budget.bitrate)
     with contextlib.ExitStack() as stack:
         stack.enter_context(run_process(python_cmd("-m", "hil", "router", *zargs, *rt), r"hil router:"))
-        bus = stack.enter_context(run_process(
-            python_cmd("-m", "hil", "bus", "--port", str(bport), *rt), r"listening on"))
+        if socketcand:
+            stack.enter_context(run_process(
+                python_cmd("-m", "hil", "bus", "--port", str(bport), *rt), r"listening on"))
+            from simulated_bus.buswatch import BusWatch  # SYNC -> RPDO from the bus's own stamps
+
+            stack.enter_context(BusWatch("127.0.0.1", bport, channel, keep_max=0, probe=latency.feed))
+        if announce is not None:
+            announce(endpoints)
         import zenoh
 
         session = zenoh.open(zl.make_config("client", port=zport))
         stack.callback(session.close)
-        recorder = Recorder(session, zl.Keys(RIG_NAME), recording)
+        recorder = Recorder(session, zl.Keys(RIG_NAME), recording, mcap_path=recording.with_suffix(".mcap"))
         stack.callback(recorder.close)
+        if dashboard_port is not None:
+            from hil.dashboard import DashboardServer, limits_from_config
+
+            dash = DashboardServer(session, zl.Keys(RIG_NAME), port=dashboard_port,
+                                   limits=limits_from_config(cfg)).start()
+            stack.callback(dash.close)
+            if on_dashboard is not None:
+                on_dashboard(dash.url)
         stack.enter_context(run_process(python_cmd(
             "-m", "hil", "rig", "--rig", str(rig_toml), "--platform", "--epoch", repr(epoch), "--tracker",
             *cfg_args, *zargs, *rt), r"hil rig: \d+ simulated"))
@@ -143,7 +309,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             while gw.alive() and time.monotonic() - t0 < duration_s + 20.0:
                 el = time.monotonic() - t0
                 bar(min(1.0, el / duration_s))
-                if not bus_stats and el > 0.8 * duration_s:
+                if socketcand and not bus_stats and el > 0.8 * duration_s:
                     with contextlib.suppress(OSError, ValueError):
                         from simulated_bus.vbus import query_stats
 
@@ -154,7 +320,6 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             bar.close()
         gw.stop(10.0)
         gw_lines = list(gw.lines)
-        del bus
     rec = load_recording(recording)
     m = cfg.manipulator
     summary = summarize(rec, m.q_min, m.q_max, cfg.loop.ramp_s)
@@ -163,11 +328,17 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
         summary["gateway_error"] = " | ".join(gw_lines[-5:])
     else:
         for k in ("loop_lateness_p99_us", "overrun_frac", "compute_p99_us", "mru_age_p99_ms", "cycles",
-                  "overruns", "skipped", "skipped_frac", "incomplete", "faults", "mru_rejected", "bus", "cpu_frac"):
+                  "overruns", "skipped", "skipped_frac", "incomplete", "faults", "mru_rejected", "bus", "cpu_frac",
+                  "compute_p50_us", "loop_lateness_p50_us", "stages_us"):
             summary[k] = gw_stats.get(k)
-    ch = bus_stats.get("channels", {}).get("vcan0") if bus_stats else None
+    summary["wire_floor_us"] = round(budget.wire_floor_s * 1e6, 1)
+    if socketcand:
+        summary.update(latency.percentiles_us())
+    ch = bus_stats.get("channels", {}).get(channel) if bus_stats else None
     summary["bus_load_frac"] = ch["load_pct"] / 100.0 if ch else float("nan")
     summary["bus_frames_s"] = ch["frames_s"] if ch else float("nan")
+    summary["bus"] = {"interface": interface, "channel": channel, **(summary.get("bus") or {})}
+    summary["endpoints"] = {"bus_port": bport, "zenoh_port": zport, "rate_hz": rate_hz}
     summary["out_dir"] = str(out)
     data = to_timeseries(rec)
     if len(data):
@@ -205,14 +376,37 @@ def format_demo_summary(s: dict) -> str:
         ]
     else:
         lines.append(f"gateway                no statistics: {s.get('gateway_error', '')}")
-    lines.append(f"CAN bus                {s['bus_frames_s']:.0f} frames/s, load {100 * s['bus_load_frac']:.1f} % "
-                 f"of 1 Mbit/s")
+    if s["bus_frames_s"] == s["bus_frames_s"]:          # measured by the virtual bus
+        lines.append(f"CAN bus                {s['bus_frames_s']:.0f} frames/s, load {100 * s['bus_load_frac']:.1f} % "
+                     f"of 1 Mbit/s")
+    else:
+        bus = s.get("bus") or {}
+        lines.append(f"CAN bus                load not measured on {bus.get('interface', 'this interface')} "
+                     f"(candump {bus.get('channel', '')} shows the frames)")
+    if s.get("sync_to_rpdo_p50_us") is not None:
+        lines.append(f"SYNC -> valve RPDO     p50 {s['sync_to_rpdo_p50_us']:.0f} us, p99 {s['sync_to_rpdo_p99_us']:.0f} us "
+                     f"(bus stamps; wire floor {s['wire_floor_us']:.0f} us)")
+    if s.get("stages_us"):
+        lines.append("cycle stages p50/p99   " + ", ".join(f"{k} {v['p50']:.0f}/{v['p99']:.0f}"
+                                                          for k, v in s["stages_us"].items()) + " us")
     lines.append(f"written to             {s['out_dir']}")
     return "\n".join(lines)
 
 
-def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config: str | None) -> int:
-    s = run_demo(duration_s, out_dir, progress, config)
+def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config: str | None, *,
+              interface: str = "socketcand", channel: str = "vcan0", rate_hz: float | None = None,
+              bus_port: int | None = None, zenoh_port: int | None = None, write_config: str | None = None,
+              dashboard_port: int | None = None) -> int:
+    if write_config is not None:
+        print(write_by_hand(write_config, bus_port or 29536, zenoh_port or 7447, config, interface, channel, rate_hz))
+        return 0
+
+    def announce(e: DemoEndpoints) -> None:
+        print("\n".join(e.lines()), file=sys.stderr, flush=True)
+
+    s = run_demo(duration_s, out_dir, progress, config, interface=interface, channel=channel, rate_hz=rate_hz,
+                 bus_port=bus_port, zenoh_port=zenoh_port, announce=announce, dashboard_port=dashboard_port,
+                 on_dashboard=lambda url: print(f"hil demo: dashboard {url}", file=sys.stderr, flush=True))
     print(json.dumps(s) if as_json else format_demo_summary(s))
     if "error" in s:
         print("hil demo: the gateway never compensated long enough to measure it", file=sys.stderr)

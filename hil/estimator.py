@@ -4,11 +4,18 @@ qd_k = qd_{k-1} + alpha ((q_k - q_{k-1}) / dt - qd_{k-1}),  alpha = dt / (tau + 
 tau = 1 / (2 pi f_c): a first-order low-pass (cut-off f_c, Hz) on the backward
 difference. Encoder counts and potentiometer steps make the raw difference noisy;
 the filter trades that for a phase lag of about atan(f / f_c).
+
+A position that is not finite (NaN, +-inf: a bad reading, or an input the loop
+marks as missing this cycle) is skipped: that joint's estimate and its last good
+position are held, and it is counted in ``skipped``. When a good position comes
+back after a gap of n periods, the difference is taken over the gap,
+(q_k - q_last_good) / (n dt), so the estimate neither jumps nor stays poisoned.
+A joint has no estimate (0) until it has had two good positions.
 """
 
 from __future__ import annotations
 
-from math import pi
+from math import nan, pi
 
 __all__ = ["VelocityEstimator"]
 
@@ -16,25 +23,31 @@ __all__ = ["VelocityEstimator"]
 class VelocityEstimator:
     """Filtered backward difference for three joints (rad/s, rad/s, m/s)."""
 
-    __slots__ = ("_alpha", "_inv_dt", "_q", "qd")
+    __slots__ = ("_alpha", "_gap", "_inv_dt", "_q", "qd", "skipped")
 
     def __init__(self, dt_s: float, cutoff_hz: float) -> None:
         tau = 1.0 / (2.0 * pi * cutoff_hz)
         self._alpha = dt_s / (tau + dt_s)
         self._inv_dt = 1.0 / dt_s
-        self._q: list[float] | None = None
+        self._q = [nan, nan, nan]          # last good position per joint (nan: none yet)
+        self._gap = [1, 1, 1]              # periods since it
         self.qd = [0.0, 0.0, 0.0]
+        self.skipped = [0, 0, 0]           # non-finite positions skipped, per joint
 
     def update(self, q: tuple[float, float, float] | list[float]) -> list[float]:
-        """Feed the positions of this cycle; returns the velocity estimate (same list each call)."""
-        prev = self._q
-        qd = self.qd
-        if prev is None:
-            self._q = [q[0], q[1], q[2]]
-            return qd
+        """Feed the positions of this cycle (rad, rad, m; non-finite = no position this
+        cycle); returns the velocity estimate (rad/s, rad/s, m/s; the same list each call)."""
+        prev, gap, qd = self._q, self._gap, self.qd
         a, k = self._alpha, self._inv_dt
         for i in range(3):
             qi = q[i]
-            qd[i] += a * ((qi - prev[i]) * k - qd[i])
+            if qi - qi != 0.0:             # NaN or +-inf: skipped, estimate and position held
+                self.skipped[i] += 1
+                gap[i] += 1
+                continue
+            p = prev[i]
+            if p == p:
+                qd[i] += a * ((qi - p) * k / gap[i] - qd[i])
             prev[i] = qi
+            gap[i] = 1
         return qd

@@ -7,6 +7,12 @@ the signal names of the rig configuration and the loop's measurements.
            command queryable -> ControlLoop.command; liveliness token.
 SIGINT, SIGTERM and any exception put the valves in the safe state (neutral,
 HOLD) before exit and flush every recording.
+
+One master per rig: before its first frame the gateway listens on the bus
+(``DeviceSet.open``) and asks Zenoh for a live gateway token of its rig name
+(:func:`refuse_if_gateway_alive`); either raises ``AnotherMasterError`` with
+nothing sent. While running, the device set's faults for frames on our own
+COB-ids come with ``foreign_frames`` health events (COB-id, count, time).
 """
 
 from __future__ import annotations
@@ -21,14 +27,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 from devices.config import RigConfig
-from devices.deviceset import DeviceSet, FrameRecorder
+from devices.deviceset import AnotherMasterError, DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus
 from hil.loop import ControlLoop, Measurement
 from hil.mru import MruFilter
 from hil.params import Config
 from hil.rt import IO_BELOW_LOOP, sched_fifo
 
-__all__ = ["DeviceSetHardware", "GatewayProcess", "live_config"]
+__all__ = ["DeviceSetHardware", "GatewayProcess", "live_config", "refuse_if_gateway_alive"]
 
 _Q = ("q1_rad", "q2_rad", "q3_m")
 _PA = ("pa1_pa", "pa2_pa", "pa3_pa")
@@ -53,6 +59,9 @@ class DeviceSetHardware:
         self._status = tuple(v.dev.tpdos[0].signals[0].name for v in ds.valves)
         self._spool = tuple(v.dev.tpdos[0].signals[1].name for v in ds.valves)
         self._valve_names = tuple(v.dev.name for v in ds.valves)
+        # input frame (the device set's label) -> its signals: a missing frame's values are stale
+        self._frame_signals = {f"{d.name} TPDO{p.number}": tuple(sig.name for sig in p.signals)
+                               for d in ds.rig.devices for p in d.tpdos}
         self._reopen = reopen
         self.retry_s = retry_s
         self._on_event = on_event
@@ -131,6 +140,9 @@ class DeviceSetHardware:
         inp = self.ds.read()
         if self.ds.lost is not None:
             self._announce()                 # in the cycle that reads the loss, before the safe state
+        for ev in self.ds.pending_events():  # another master's frames (COB-id, count, time), unknown nodes
+            if self._on_event is not None:
+                self._on_event(ev)
         v = inp.values
         spool = tuple(v[n] for n in self._spool)
         neutral = True
@@ -144,11 +156,26 @@ class DeviceSetHardware:
                     neutral = False
                     break
         missing = inp.missing
+        stale = tuple(n for label in missing for n in self._frame_signals.get(label, ())) if missing else ()
         return Measurement(tuple(v[n] for n in _Q), tuple(v[n] for n in _PA), tuple(v[n] for n in _PB),
-                           v.get("ps_pa", math.nan), spool, missing, inp.faults, neutral)
+                           v.get("ps_pa", math.nan), spool, missing, inp.faults, neutral, stale)
 
     def write(self, u: tuple[float, float, float], active: bool) -> None:
         self.ds.write(u, STATE_ACTIVE if active else STATE_HOLD)
+
+
+def refuse_if_gateway_alive(session, keys, timeout_s: float = 5.0) -> None:
+    """Raise AnotherMasterError if a gateway's liveliness token ``hil/<rig>/alive/gateway``
+    is already declared on Zenoh (another ``hil run`` for this rig name is running).
+
+    ``timeout_s`` bounds the liveliness query; the router answers at once with what it
+    knows (no token: an empty answer, no wait), so the bound only matters on a loaded
+    machine, where a short one lets the answer come too late and the token go unseen."""
+    for reply in session.liveliness().get(keys.alive, timeout=timeout_s):
+        if reply.ok is not None:
+            raise AnotherMasterError(f"another gateway is alive on Zenoh for rig {keys.rig!r} "
+                                     f"({reply.ok.key_expr} is declared); not starting (stop it first, or use "
+                                     "another --rig-name for another rig)")
 
 
 def live_config(cfg: Config, rig: RigConfig) -> Config:
@@ -186,14 +213,27 @@ class GatewayProcess:
             self._closers.append(self.recorder.stop)
         self._closers.append(self._close_devices)
         rt = self.cfg.loop.rt_priority
-        if rt > IO_BELOW_LOOP:      # every thread made from here (canopen, Zenoh, publishers) inherits it
-            sched_fifo(rt - IO_BELOW_LOOP)
-        self._ds0 = self._open_devices()
         import zenoh
 
         keys = zl.Keys(self.rig_name)
-        session = zenoh.open(self.zenoh_config if self.zenoh_config is not None else zl.make_config("client"))
-        self._closers.append(session.close)
+        # one master per rig: listen on the bus, then ask Zenoh for a live gateway of this
+        # rig, both before the first frame of our own (AnotherMasterError: nothing was sent).
+        # The listen runs at normal priority: a gateway that refuses never competes with the
+        # running one's devices at real-time priority (the notifier thread stays normal too;
+        # the cycle's thread owns the bus once the loop runs).
+        ds = DeviceSet(self.rig, recorder=self.recorder)
+        try:
+            ds.open()                   # listens first: AnotherMasterError, nothing sent
+            if rt > IO_BELOW_LOOP:      # every thread made from here (Zenoh, publishers) inherits it
+                sched_fifo(rt - IO_BELOW_LOOP)
+            session = zenoh.open(self.zenoh_config if self.zenoh_config is not None else zl.make_config("client"))
+            self._closers.append(session.close)
+            refuse_if_gateway_alive(session, keys)
+            ds.start_up()
+        except BaseException:
+            ds.close(stop_recorder=False)
+            raise
+        self._ds0 = ds
         state_pub = zl.Publisher(session, keys.state)
         health_pub = zl.Publisher(session, keys.health)
         self._closers += [state_pub.close, health_pub.close]

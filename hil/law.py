@@ -10,7 +10,7 @@
     u               = w_ff D(p) v_ref + PI(v_ref - v), clipped      Fig. 5, (19)-(23)
 
 The null-space velocity descends the joint-limit cost (15) in the metric of W
-(DESIGN point 2; (14) as printed ascends it). Scaling the gradient by W^-1 makes
+(docs/paper.md, departure 2; (14) as printed ascends it). Scaling the gradient by W^-1 makes
 the projected self-motion (I - J_W^+ J) W^-1 dh/dq a descent direction at every
 pose, because (I - J_W^+ J) W^-1 is symmetric positive semi-definite; the plain
 -k dh/dq of the paper, projected by the W-weighted (13), raises h at some poses.

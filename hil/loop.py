@@ -17,6 +17,21 @@ non-blocking publisher every ``1 / telemetry_hz``.
 The hardware is anything with the :class:`Hardware` methods: the CANopen device
 set (``hil.gateway``), or a mock. The law never sees it.
 
+Inputs (:data:`INPUTS`, by signal name) are conditioned before anything stateful
+sees them. A non-finite value (NaN, +-inf) is skipped: the last good value of that
+input is held, the velocity estimate skips it (hil.estimator), and it is counted
+(``nonfinite_inputs`` in telemetry); the same input non-finite for
+``loop.missing_cycles_fault`` cycles in a row is the fault "<input>: not finite for
+... ms" and the safe state. Until an input has had one good value the valves stay
+neutral. An input the hardware reports as not this cycle's (``Measurement.stale``:
+its frame missing or late) is degraded in the same way; a cycle with a degraded
+joint runs the degraded policy (``degraded_policy``; docs/faults.md, "Degraded
+mode"): by default the joint is predicted from its last good position and the law's
+joint velocity reference, the PI integrators are frozen and the feed-forward goes
+on; a degraded pressure is held (it only shapes the feed-forward). Telemetry says so
+(``degraded``: which inputs, for how many cycles). The latched safe state and its
+thresholds are unchanged: degraded is between healthy and safe.
+
 Modes: ``idle`` (valves neutral), ``hold`` (tool point fixed in the base frame),
 ``compensate`` (fixed in the earth frame, entered with a ramp). The safe state:
 valves neutral (HOLD, spool 0), mode idle, the fault published, then confirmed
@@ -45,9 +60,21 @@ from hil.mru import MruFilter
 from hil.params import Config
 from hil.reference import tool_point_earth
 
-__all__ = ["COMPENSATE", "HOLD", "IDLE", "MODES", "ControlLoop", "Hardware", "LoopStats", "Measurement"]
+__all__ = ["COMPENSATE", "DEGRADED_POLICIES", "HOLD", "IDLE", "INPUTS", "MODES", "ControlLoop", "Hardware",
+           "LoopStats", "Measurement"]
 
 IDLE = "idle"
+INPUTS = ("q1_rad", "q2_rad", "q3_m", "pa1_pa", "pa2_pa", "pa3_pa", "pb1_pa", "pb2_pa", "pb3_pa", "ps_pa")
+"""The measurement's inputs by signal name (the rig configuration's names), in the order
+q, pa, pb, ps of :class:`Measurement`."""
+DEGRADED_POLICIES = ("predict_ref", "predict_est", "hold_command", "neutral", "last_value")
+"""What a cycle with a joint missing or non-finite does (docs/faults.md, "Degraded mode"):
+``predict_ref`` (the default, chosen by measurement) the joint from its last good
+position and the law's joint velocity reference (what the valves were told), PI
+integrators frozen, feed-forward on; ``predict_est`` the same with the estimated
+velocity held from the last good cycle; ``hold_command`` the last spool command;
+``neutral`` spool 0 at once; ``last_value`` the law on the last value as if it were
+fresh (the behaviour before issue 17)."""
 MODES = (IDLE, HOLD, COMPENSATE)
 _COMMAND_FIELDS: dict[str, tuple[str, ...]] = {"mode": ("mode",), "reset": ()}
 RESET_WAIT_S = 5.0          # a reset waits this long for a fault-free cycle (valve fault reset, node re-init)
@@ -65,6 +92,7 @@ class Measurement:
     missing: dict[str, float]                  # frames not arrived this cycle -> seconds since their last one
     faults: tuple[str, ...]                    # device faults (EMCY, heartbeat, valve fault states)
     valves_neutral: bool                       # every valve reports a neutral state and spool
+    stale: tuple[str, ...] = ()                # inputs (INPUTS names) whose value is not this cycle's
 
 
 class Hardware(Protocol):
@@ -72,6 +100,14 @@ class Hardware(Protocol):
     def wait_inputs(self, timeout_s: float) -> bool: ...
     def read(self) -> Measurement: ...
     def write(self, u: tuple[float, float, float], active: bool) -> None: ...
+
+
+#: the stages of one cycle, in order, each timed every cycle (LoopStats.stage):
+#: sync = start_cycle (SYNC and master heartbeat out), wait = waiting for the cycle's inputs,
+#: read = receive and decode, checks = conditioning, velocity estimate, commands and fault checks,
+#: law = the tool-point law, write = encode and send the valve commands, telemetry = the state
+#: sample built and handed to the publisher (every telemetry_hz-th cycle, 0 otherwise)
+STAGES = ("sync", "wait", "read", "checks", "law", "write", "telemetry")
 
 
 class LoopStats:
@@ -82,11 +118,14 @@ class LoopStats:
         self.lateness = array("d", bytes(8 * size))
         self.compute = array("d", bytes(8 * size))
         self.mru_age = array("d", bytes(8 * size))
+        self.stage = {name: array("d", bytes(8 * size)) for name in STAGES}
+        self._stage_list = [self.stage[name] for name in STAGES]
         self.n = 0
         self.overruns = 0          # cycles that ended after the next deadline
         self.skipped = 0           # deadlines skipped because of them (>= overruns)
         self.incomplete = 0        # cycles whose inputs were not all there by the collect deadline
-        self.nonfinite = 0         # cycles with a non-finite measurement (valves held neutral)
+        self.nonfinite = 0         # cycles with a non-finite input (its last good value held)
+        self.degraded = 0          # cycles with an input missing or non-finite (degraded mode)
 
     def record(self, lateness: float, compute: float, mru_age: float) -> None:
         i = self.n % self.size
@@ -95,9 +134,30 @@ class LoopStats:
         self.mru_age[i] = mru_age
         self.n += 1
 
-    def _window(self, a: array) -> np.ndarray:
+    def record_stages(self, t: list[float]) -> None:
+        """The cycle's stage boundaries (perf_counter s): ``len(STAGES) + 1`` of them; call
+        before :meth:`record` of the same cycle."""
+        i = self.n % self.size
+        for k, buf in enumerate(self._stage_list):
+            buf[i] = t[k + 1] - t[k]
+
+    def _window(self, a: array, last: int | None = None) -> np.ndarray:
         n = min(self.n, self.size)
+        if last is not None and last < n:        # the most recent ``last`` entries of the ring
+            i = self.n % self.size
+            idx = np.arange(i - last, i) % self.size
+            return np.frombuffer(a, dtype=float)[idx]
         return np.frombuffer(a, dtype=float)[:n].copy()
+
+    def stages_us(self, last: int | None = None) -> dict[str, dict[str, float]]:
+        """p50 and p99 of each stage (us), over the last ``last`` cycles (default: the ring)."""
+        out = {}
+        for name in STAGES:
+            x = self._window(self.stage[name], last)
+            out[name] = ({"p50": round(float(np.percentile(x, 50)) * 1e6, 1),
+                          "p99": round(float(np.percentile(x, 99)) * 1e6, 1)} if x.size else
+                         {"p50": float("nan"), "p99": float("nan")})
+        return out
 
     def summary(self) -> dict:
         """Percentiles over the last ``size`` cycles (computed here, outside the cycle)."""
@@ -116,6 +176,7 @@ class LoopStats:
             "skipped_frac": self.skipped / deadlines if deadlines else 0.0,
             "incomplete": self.incomplete,
             "nonfinite": self.nonfinite,
+            "degraded": self.degraded,
             "loop_lateness_p50_us": pct(lat, 50, 1e6),
             "loop_lateness_p99_us": pct(lat, 99, 1e6),
             "loop_lateness_max_us": float(lat.max() * 1e6) if lat.size else float("nan"),
@@ -123,6 +184,7 @@ class LoopStats:
             "compute_p99_us": pct(comp, 99, 1e6),
             "mru_age_p50_ms": pct(age, 50, 1e3),
             "mru_age_p99_ms": pct(age, 99, 1e3),
+            "stages_us": self.stages_us(),
         }
 
 
@@ -133,7 +195,11 @@ class ControlLoop:
                  publish: Callable[[dict], None] | None = None,
                  publish_health: Callable[[dict], None] | None = None,
                  clock: Callable[[], float] = time.time,
-                 extra_telemetry: Callable[[], dict] | None = None) -> None:
+                 extra_telemetry: Callable[[], dict] | None = None,
+                 degraded_policy: str = "predict_ref") -> None:
+        if degraded_policy not in DEGRADED_POLICIES:
+            raise ValueError(f"degraded_policy: {degraded_policy!r} is not one of {', '.join(DEGRADED_POLICIES)}")
+        self.degraded_policy = degraded_policy
         self.cfg = cfg
         self.hw = hardware
         self.mru = mru
@@ -157,8 +223,19 @@ class ControlLoop:
         self.last_m: Measurement | None = None
         self.safe_confirmed = False
         self._k = 0                                # cycles run by cycle()
+        self._ts = [0.0] * (len(STAGES) + 1)       # this cycle's stage boundaries (perf_counter s)
+        self._stages_pub: dict = {}                # per-stage p50/p99 for telemetry, refreshed once a second
+        self._stages_at = 0
         self._miss: dict[str, list] = {}           # input label -> [consecutive misses, last cycle missed, share]
         self._reset_cycles = 0                     # > 0 while a reset waits for a fault-free cycle
+        # input conditioning, per INPUTS entry
+        self._good = [math.nan] * len(INPUTS)      # last good (finite, this cycle's) value
+        self._bad_run = [0] * len(INPUTS)          # consecutive cycles non-finite
+        self._deg_run = [0] * len(INPUTS)          # consecutive cycles missing or non-finite
+        self.nonfinite_inputs = [0] * len(INPUTS)  # non-finite values skipped, total
+        self._qpred = [math.nan] * 3               # predicted joint positions while degraded
+        self.q_used = (math.nan, math.nan, math.nan)   # the joint positions the cycle used
+        self._mru_deg = 0                          # consecutive compensate cycles, MRU older than max_predict_s
 
     # ------------------------------------------------------------------ commands (any thread)
 
@@ -231,7 +308,7 @@ class ControlLoop:
             if self.publish_health is not None:
                 self.publish_health({"t_s": self.clock(), "event": "safe_state", "fault": reason})
 
-    def _apply_commands(self, m: Measurement, mru4) -> None:
+    def _apply_commands(self, q: tuple[float, float, float], mru4) -> None:
         while True:
             try:
                 kind, arg = self._commands.get_nowait()
@@ -253,10 +330,15 @@ class ControlLoop:
             elif kind == "mode" and not self.stopped and not self.safe:
                 if arg == self.mode:
                     continue                       # already there: nothing re-captured, no new ramp
+                if arg != IDLE and not all(v - v == 0.0 for v in q):
+                    if self.publish_health is not None:
+                        self.publish_health({"t_s": self.clock(), "event": "mode_refused", "mode": arg,
+                                             "detail": "no finite reading of every joint yet: nothing to capture"})
+                    continue
                 if arg == COMPENSATE:
-                    self.law.capture_target(m.q, mru4, COMPENSATE, self.cfg.loop.ramp_s)
+                    self.law.capture_target(q, mru4, COMPENSATE, self.cfg.loop.ramp_s)
                 elif arg == HOLD:
-                    self.law.capture_target(m.q, mru4, HOLD)
+                    self.law.capture_target(q, mru4, HOLD)
                 self.mode = arg
 
     def _misses(self, m: Measurement) -> str | None:
@@ -281,18 +363,54 @@ class ControlLoop:
                         f"(> {100 * self.cfg.loop.late_share_fault:.0f} %)")
         return None
 
-    def _check(self, m: Measurement, now: float, now_mono: float) -> str | None:
+    def _condition(self, m: Measurement) -> tuple[list[float], list[int], str | None]:
+        """This cycle's inputs: the value where it is this cycle's and finite, else the last
+        good one. Returns (values in INPUTS order, indices of the degraded inputs, the
+        non-finite fault or None). Counts non-finite values per input, and the cycle in
+        ``stats.nonfinite`` if it had one."""
+        raw = (*m.q, *m.pa, *m.pb, m.ps_pa)
+        stale = m.stale
+        good, deg_run = self._good, self._deg_run
+        deg: list[int] = []
+        fault = None
+        bad = False
+        for j in range(len(INPUTS)):
+            v = raw[j]
+            if stale and INPUTS[j] in stale:
+                pass                                 # not this cycle's: held, degraded
+            elif v - v == 0.0:                       # finite
+                good[j] = v
+                self._bad_run[j] = 0
+                deg_run[j] = 0
+                continue
+            else:                                    # NaN or +-inf: skipped, held, counted
+                bad = True
+                self.nonfinite_inputs[j] += 1
+                self._bad_run[j] += 1
+                n = self._bad_run[j]
+                if fault is None and n >= self.cfg.loop.missing_cycles_fault:
+                    fault = (f"{INPUTS[j]}: not finite for {1e3 * n * self.period_s:.0f} ms "
+                             f"(>= {self.cfg.loop.missing_cycles_fault} cycles)")
+            deg_run[j] += 1
+            deg.append(j)
+        if bad:
+            self.stats.nonfinite += 1
+        return good, deg, fault
+
+    def _check(self, m: Measurement, q_used, nonfinite: str | None, now: float, now_mono: float) -> str | None:
         if m.faults:
             return m.faults[0]
         if m.missing:
             missing = self._misses(m)
             if missing is not None:
                 return missing
+        if nonfinite is not None:
+            return nonfinite
         man, marg = self.cfg.manipulator, self.cfg.loop.limit_margin
         for i in range(3):
-            q = m.q[i]
+            q = q_used[i]
             if not math.isfinite(q):
-                continue       # no reading yet: counted as missing above, the law is skipped
+                continue       # no good reading yet: the law is skipped
             if not man.q_min[i] + marg[i] <= q <= man.q_max[i] - marg[i]:
                 return f"joint {i + 1}: q = {q:.4f} within {marg[i]} of its limits [{man.q_min[i]}, {man.q_max[i]}]"
         if self.mode == COMPENSATE and self.mru.stale(now, now_mono):
@@ -304,26 +422,51 @@ class ControlLoop:
 
         Returns (perf_counter at read, clock time, the MRU prediction used)."""
         hw = self.hw
+        ts = self._ts
+        ts[0] = time.perf_counter()
         hw.start_cycle()
+        ts[1] = time.perf_counter()
         hw.wait_inputs(self.cfg.loop.collect_frac * self.period_s)
-        t_c0 = time.perf_counter()
+        t_c0 = ts[2] = time.perf_counter()
         m = hw.read()
-        self.last_m = m
+        ts[3] = time.perf_counter()
         if m.missing:
             self.stats.incomplete += 1
         now, now_mono = self.clock(), time.monotonic()
         mru4 = self.mru.predict(now, now_mono)
         self._k += 1
-        self._apply_commands(m, mru4)
-        qd = self.est.update(m.q)
-        fault = self._check(m, now, now_mono)
+        v, deg, nonfinite = self._condition(m)
+        q_deg = [j for j in deg if j < 3]
+        if q_deg:                                  # the estimator skips what is not this cycle's
+            q_est = [v[0], v[1], v[2]]
+            for j in q_deg:
+                q_est[j] = math.nan
+            qd = self.est.update(q_est)
+        else:
+            qd = self.est.update(m.q)              # every joint this cycle's and finite
+        q = self._joints(v, q_deg, qd)
+        self.q_used = q
+        if deg:
+            self.stats.degraded += 1
+            self.last_m = Measurement(q, (v[3], v[4], v[5]), (v[6], v[7], v[8]), v[9], m.spool, m.missing,
+                                      m.faults, m.valves_neutral, m.stale)
+        else:
+            self.last_m = m
+        self._apply_commands(q, mru4)
+        fault = self._check(m, q, nonfinite, now, now_mono)
         if self._reset_cycles:
             self._finish_reset(fault, now)
         elif fault is not None and not self.safe:
             self._enter_safe(fault)
-        finite = all(math.isfinite(v) for v in (*m.q, *m.pa, *m.pb))
-        if not finite:
-            self.stats.nonfinite += 1
+        finite = all(x - x == 0.0 for x in v[:9])  # every input has had a good value
+        if self.mode == COMPENSATE and self.mru.age(now, now_mono) > self.mru.limits.max_predict_s:
+            self._mru_deg += 1                     # the reference no longer predicted: degraded
+        else:
+            self._mru_deg = 0
+        policy = self.degraded_policy if q_deg else None
+        if policy is None and self._mru_deg and self.degraded_policy in ("predict_ref", "predict_est"):
+            policy = "predict_ref"                 # the joints are fresh: only the integration frozen
+        ts[5] = ts[4] = time.perf_counter()          # checks done; the law's stage starts
         if self.mode == IDLE or self.safe or self.stopped or not finite:
             u = (0.0, 0.0, 0.0)
             hw.write(u, False)
@@ -332,11 +475,46 @@ class ControlLoop:
                 if self.publish_health is not None:
                     self.publish_health({"t_s": now, "event": "safe_state_confirmed",
                                          "fault": self.faults[-1] if self.faults else "stop"})
-        else:
-            u = self.law.step(m.q, (qd[0], qd[1], qd[2]), m.pa, m.pb, mru4)
+        elif policy is None or policy == "last_value":
+            u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4)
+            ts[5] = time.perf_counter()
+            hw.write(u, True)
+        elif policy == "hold_command":
+            u = self.last_u
+            hw.write(u, True)
+        elif policy == "neutral":
+            u = (0.0, 0.0, 0.0)
+            hw.write(u, True)
+        else:                                      # predict_ref, predict_est: feedback integration frozen
+            integ = self.law.integral
+            held = (integ[0], integ[1], integ[2])
+            u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4)
+            integ[0], integ[1], integ[2] = held
+            ts[5] = time.perf_counter()
             hw.write(u, True)
         self.last_u = u
+        ts[6] = time.perf_counter()
         return t_c0, now, mru4
+
+    def _joints(self, v: list[float], q_deg: list[int], qd) -> tuple[float, float, float]:
+        """The joint positions the cycle uses: this cycle's where good; for a degraded
+        joint under ``predict_ref`` its last good position advanced each cycle by the law's
+        joint velocity reference (``predict_est``: by the velocity estimate, held since
+        the last good cycle) while the law runs, else the last good position."""
+        if not q_deg:
+            return v[0], v[1], v[2]
+        q = [v[0], v[1], v[2]]
+        policy = self.degraded_policy
+        running = self.mode != IDLE and not self.safe and not self.stopped
+        if running and policy in ("predict_ref", "predict_est"):     # idle: nothing moves it, held
+            qp = self._qpred
+            rate = self.law.qd_ref if policy == "predict_ref" else qd
+            for j in q_deg:
+                if self._deg_run[j] == 1 or qp[j] != qp[j]:
+                    qp[j] = v[j]                   # the last good position
+                qp[j] += rate[j] * self.period_s
+                q[j] = qp[j]
+        return q[0], q[1], q[2]
 
     def run(self, duration_s: float | None = None) -> dict:
         """Run cycles at absolute deadlines until stop() or duration; returns the stats summary."""
@@ -355,11 +533,14 @@ class ControlLoop:
             t0 = time.monotonic()
             lateness = t0 - deadline
             t_c0, now, mru4 = self.cycle()
-            compute = time.perf_counter() - t_c0
-            self.stats.record(lateness, compute, self.mru.age(now, time.monotonic()))
+            ts = self._ts
+            compute = ts[6] - t_c0
             k += 1
             if self.publish is not None and k % self._decim == 0:
                 self.publish(self.telemetry(now, mru4))
+            ts[7] = time.perf_counter()
+            self.stats.record_stages(ts)
+            self.stats.record(lateness, compute, self.mru.age(now, time.monotonic()))
             deadline += period
             behind = time.monotonic() - deadline
             if behind > 0.0:                       # overrun: skip the missed deadlines
@@ -373,6 +554,16 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ telemetry
 
+    def _stages_recent(self) -> dict:
+        """Per-stage p50/p99 (us) over the last second of cycles, recomputed once a second
+        (in the idle part of the period, like the rest of the telemetry)."""
+        n = self.stats.n
+        per_s = max(1, int(round(1.0 / self.period_s)))
+        if n and (not self._stages_pub or n - self._stages_at >= per_s):
+            self._stages_pub = self.stats.stages_us(last=min(n, per_s, self.stats.size))
+            self._stages_at = n
+        return self._stages_pub
+
     def telemetry(self, now: float, mru4) -> dict:
         """The state sample published on hil/<rig>/state (field names carry units; a value
         that is not available or not finite is null)."""
@@ -381,7 +572,7 @@ class ControlLoop:
     def _telemetry(self, now: float, mru4) -> dict:
         m, law = self.last_m, self.law
         e = self.cfg.manipulator.base_offset_m
-        x = law.tool_point(m.q) if m is not None else (math.nan, math.nan)
+        x = law.tool_point(self.q_used) if m is not None else (math.nan, math.nan)
         xe = tool_point_earth(x[0], x[1], mru4[0], mru4[2], e)
         err = (xe[0] - law.target[0], xe[1] - law.target[1]) if self.mode == COMPENSATE else (math.nan, math.nan)
         return {
@@ -398,7 +589,13 @@ class ControlLoop:
             "mru_age_s": self.mru.age(now, time.monotonic()),
             "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "skipped": self.stats.skipped,
                      "incomplete": self.stats.incomplete,
-                     "nonfinite": self.stats.nonfinite},
+                     "nonfinite": self.stats.nonfinite, "degraded": self.stats.degraded,
+                     "stages_us": self._stages_recent()},
+            "nonfinite_inputs": dict(zip(INPUTS, self.nonfinite_inputs)),
+            "degraded": {"active": any(self._deg_run) or self._mru_deg > 0,
+                         "inputs": {**{INPUTS[j]: n for j, n in enumerate(self._deg_run) if n},
+                                    **({"mru": self._mru_deg} if self._mru_deg else {})},
+                         "policy": self.degraded_policy},
             "mru_filter": self.mru.counters(),
             **(self.extra_telemetry() if self.extra_telemetry is not None else {}),
         }

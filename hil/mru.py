@@ -86,6 +86,7 @@ class MruFilter:
         self.last_reason = ""
         self.resyncs = 0
         self.intruders: Counter[str] = Counter()   # samples from sources other than the locked one
+        self.nonfinite_fields: Counter[str] = Counter()   # samples rejected as non-finite, by field
         self._on_event = on_event
         self._last_rejecting_event = -math.inf
 
@@ -105,9 +106,11 @@ class MruFilter:
         return False, detail
 
     def counters(self) -> dict:
-        """Accepted, rejected by reason, re-synchronisations, intruding sources (for telemetry)."""
+        """Accepted, rejected by reason, re-synchronisations, intruding sources, non-finite
+        samples by field (for telemetry)."""
         return {"accepted": self.accepted, "rejected": dict(self.rejected), "last_reason": self.last_reason,
-                "resyncs": self.resyncs, "source": self.source, "intruders": dict(self.intruders)}
+                "resyncs": self.resyncs, "source": self.source, "intruders": dict(self.intruders),
+                "nonfinite_fields": dict(self.nonfinite_fields)}
 
     def offer(self, d: object, rx_s: float) -> tuple[bool, str]:
         """Validate a decoded payload; returns (accepted, reason)."""
@@ -123,6 +126,7 @@ class MruFilter:
             elif isinstance(v, bool) or not isinstance(v, (int, float)):
                 return self._reject("malformed", f"mru.{f}: {v!r} is not a number", rx_s)
             elif not math.isfinite(v):
+                self.nonfinite_fields[f] += 1
                 return self._reject("nonfinite", f"mru.{f}: {v!r} is not finite", rx_s)
             vals[f] = v
         source = d.get("source", "")

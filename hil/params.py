@@ -550,6 +550,12 @@ def check_live(cfg: Config, rate_hz: float, rate_field: str = "controller.rate_h
         raise ConfigError(f"loop.spin_s: {lp.spin_s:g} s must be shorter than the {1e3 * rest_s:.3g} ms left of the "
                           f"{1e3 * period_s:.3g} ms period after loop.collect_frac = {lp.collect_frac:g} "
                           f"(at {rate_field} = {rate_hz:g})")
+    man, marg, q0 = cfg.manipulator, lp.limit_margin, cfg.sim.q0
+    for i in range(3):             # the loop's own limit check (hil.loop), on the start position
+        if not man.q_min[i] + marg[i] <= q0[i] <= man.q_max[i] - marg[i]:
+            raise ConfigError(f"sim.q0[{i}]: {q0[i]:g} lies within loop.limit_margin[{i}] = {marg[i]:g} of the "
+                              f"joint limits geometry.q_min[{i}]..q_max[{i}] = {man.q_min[i]:g}..{man.q_max[i]:g}: "
+                              "the gateway would fault on its first cycle")
 
 
 def raw_defaults() -> dict[str, Any]:

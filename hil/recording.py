@@ -4,6 +4,9 @@ A recording is JSON lines, one Zenoh sample each:
     {"key": "hil/rig1/state", "rx_s": <UNIX time of receipt>, "data": {...}}
 for the keys state, health, tracker (the simulated rig's true tool point) and
 mru. Writing happens on a thread fed by a queue, so subscribers never block.
+The same samples can go, from the same queue, to an MCAP file (hil.mcap_io:
+one channel per key, JSON with JSON schemas, what Foxglove opens); a recording
+is either format, and ``load_recording`` reads both (by the file's magic).
 
 ``summarize`` turns a recording into the compensation summary of ``hil sim``:
 the earth-frame tool-point error (from the tracker when present, the laser
@@ -29,14 +32,36 @@ __all__ = ["TIMESERIES_COLUMNS", "Recorder", "load_recording", "summarize", "to_
 
 
 class Recorder:
-    """Subscribe to a rig's keys and append every sample to a JSON-lines file."""
+    """Subscribe to a rig's keys and append every sample to a JSON-lines file at ``path``
+    (None: none) and/or an MCAP file at ``mcap_path`` (None: none), both from one queue,
+    so the two hold the same samples in the same order with the same receive times.
 
-    def __init__(self, session, keys: zl.Keys, path: str | Path, extra_keys: Iterable[str] = ()) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "w", encoding="utf-8")
+    ``format="mcap"`` writes ``path`` itself as MCAP (``hil record --format mcap``).
+    """
+
+    def __init__(self, session, keys: zl.Keys, path: str | Path | None, extra_keys: Iterable[str] = (), *,
+                 mcap_path: str | Path | None = None, format: str = "jsonl") -> None:
+        if format not in ("jsonl", "mcap"):
+            raise ValueError(f"format: {format!r} is not one of jsonl, mcap")
+        if format == "mcap":
+            path, mcap_path = None, path
+        if path is None and mcap_path is None:
+            raise ValueError("Recorder: give path or mcap_path")
+        self.path = Path(path) if path is not None else None
+        self.mcap_path = Path(mcap_path) if mcap_path is not None else None
+        self._fh = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "w", encoding="utf-8")
+        self._mcap = None
+        if self.mcap_path is not None:
+            from hil.mcap_io import McapSink
+
+            self._mcap = McapSink(self.mcap_path)
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.count = 0
+        self.errors = 0
+        self.last_error: str | None = None
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
         self._subs = []
@@ -49,19 +74,36 @@ class Recorder:
             if item is None:
                 break
             k, rx, d = item
-            self._fh.write(json.dumps({"key": k, "rx_s": rx, "data": d}) + "\n")
-            self.count += 1
+            try:
+                if self._fh is not None:
+                    self._fh.write(json.dumps({"key": k, "rx_s": rx, "data": d}) + "\n")
+                if self._mcap is not None:
+                    self._mcap.write(k, rx, d)
+                self.count += 1
+            except (OSError, ValueError, TypeError) as exc:   # a full disk must not kill the thread
+                self.errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
 
     def close(self) -> None:
         for s in self._subs:
             s.close()
         self._q.put(None)
         self._thread.join(5.0)
-        self._fh.close()
+        if self._fh is not None:
+            self._fh.close()
+        if self._mcap is not None:
+            self._mcap.close()
 
 
 def load_recording(path: str | Path) -> dict[str, list[tuple[float, dict]]]:
-    """{key suffix ("state", "health", "tracker", "mru"): [(rx_s, data), ...]}; bad lines skipped."""
+    """{key suffix ("state", "health", "tracker", "mru"): [(rx_s, data), ...]}; bad lines skipped.
+
+    Reads JSON lines or MCAP (hil.mcap_io), told apart by the file's first bytes.
+    Raises OSError if the file cannot be read, ValueError for a damaged MCAP file."""
+    from hil.mcap_io import is_mcap, load_mcap
+
+    if is_mcap(path):
+        return load_mcap(path)
     out: dict[str, list[tuple[float, dict]]] = {"state": [], "health": [], "tracker": [], "mru": []}
     with open(path, encoding="utf-8") as fh:
         for line in fh:

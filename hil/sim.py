@@ -157,9 +157,11 @@ class SimHardware:
 
     Each ``write`` holds the spool commands for one control period and integrates
     the rig over it; ``read`` returns the sensors' quantised, noisy readings.
-    ``clock()`` is the virtual time (s). ``silent`` names devices whose frames
-    are reported missing (fault injection); the valves report neutral unless
-    commanded active.
+    ``clock()`` is the virtual time (s). ``silent`` names input frames (labels as
+    the device set's, "encoder1 TPDO1", ...: the shipped rig configuration's TPDOs)
+    that do not arrive (fault injection): as on the bus, they are reported missing,
+    and their signals keep the last value that arrived and are named in
+    ``Measurement.stale``. The valves report neutral unless commanded active.
     """
 
     def __init__(self, cfg: Config, platform: PlatformMotion | None = None) -> None:
@@ -176,6 +178,12 @@ class SimHardware:
         self.silent: set[str] = set()
         self._silent_cycles: dict[str, int] = {}
         self.faults: tuple[str, ...] = ()
+        from devices.config import default_rig_config
+
+        self.frames: dict[str, tuple[str, ...]] = {
+            f"{d.name} TPDO{p.number}": tuple(sig.name for sig in p.signals)
+            for d in default_rig_config().devices for p in d.tpdos}
+        self._last: dict[str, float] = {}          # signal -> last value that "arrived"
 
     def clock(self) -> float:
         return self.t_s
@@ -215,7 +223,17 @@ class SimHardware:
         for k in self.silent:
             self._silent_cycles[k] = self._silent_cycles.get(k, 0) + 1
         missing = {k: n * self.period_s for k, n in self._silent_cycles.items()}
-        return Measurement(q, (p[0], p[2], p[4]), (p[1], p[3], p[5]), p[6], spool, missing, self.faults, neutral)
+        now = {"q1_rad": q[0], "q2_rad": q[1], "q3_m": q[2], "pa1_pa": p[0], "pb1_pa": p[1], "pa2_pa": p[2],
+               "pb2_pa": p[3], "pa3_pa": p[4], "pb3_pa": p[5], "ps_pa": p[6]}
+        stale: tuple[str, ...] = ()
+        if self.silent:
+            stale = tuple(n for k in self.silent for n in self.frames.get(k, ()) if n in now)
+            for n in stale:
+                now[n] = self._last.get(n, float("nan"))
+        self._last.update(now)
+        return Measurement((now["q1_rad"], now["q2_rad"], now["q3_m"]), (now["pa1_pa"], now["pa2_pa"], now["pa3_pa"]),
+                           (now["pb1_pa"], now["pb2_pa"], now["pb3_pa"]), now["ps_pa"], spool, missing, self.faults,
+                           neutral, stale)
 
     def write(self, u: tuple[float, float, float], active: bool) -> None:
         self.active = active

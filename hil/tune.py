@@ -77,6 +77,11 @@ Evaluation in parallel, two ways (``--backend``; ``bench/tune.py`` measures both
               too). Its cost per cycle is nearly flat in the batch size, so it
               wins when a batch is large (an iteration is about (2n + 2) x runs
               per candidate).
+    dask:     the vector batches (and the held-out ``run_sim`` runs) as tasks on Dask
+              (:class:`hil.executor.DaskExecutor`, the executor of ``hil operability``): a
+              LocalCluster of ``--workers`` processes on 127.0.0.1, or ``--scheduler
+              tcp://HOST:PORT``; the same figures as vector, on as many machines as the
+              cluster has.
     The held-out evaluation at the end always uses ``run_sim`` itself.
 
 After the search
@@ -270,7 +275,7 @@ DEFAULT_SEAS: tuple[dict[str, Any], ...] = (
     {"significant_height_m": 2.5, "mean_period_s": 8.0, "spectrum": "pm"},
     {"significant_height_m": 3.0, "mean_period_s": 9.0, "spectrum": "jonswap"},
 )
-"""Default sea states: the DESIGN's H = 2-3 m, T = 7-9 s, the shipped one in the middle."""
+"""Default sea states: the H = 2-3 m, T = 7-9 s, the shipped one in the middle."""
 
 
 def sea_label(sea: dict[str, Any]) -> str:
@@ -401,28 +406,42 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
         scen_idx[j] = scen_keys.setdefault((c.sea, c.sim.seed), len(scen_keys))
         noise_idx[j] = seed_keys.setdefault(c.sim.seed, len(seed_keys))
     nu = len(scen_keys)
-    plat = np.empty((11, n_cycles, nu))  # h hd ph phd phdd ax ay xr1 xr2 xdr1 xdr2
     target = np.empty((2, nu))
-    heave_rms = np.empty(nu)
+    sum_h2 = np.zeros(nu)
     fx0, fy0 = forward_kinematics(x0[0], x0[1], x0[2], l1, l2)
+    motions = []
+    phases: dict[Any, dict] = {}
     for (sea, seed), u in scen_keys.items():
         pm = PlatformMotion(sea, e, seed)
         p0 = pm.sample(np.array([0.0]))
-        tx, ty = tool_point_earth(fx0, fy0, float(p0.heave_m[0]), float(p0.pitch_rad[0]), e)
-        target[:, u] = (tx, ty)
-        ps = pm.sample(t)
-        h, hd, ph, phd = ps.heave_m, ps.heave_rate_m_s, ps.pitch_rad, ps.pitch_rate_rad_s
-        cph, sph = np.cos(ph), np.sin(ph)
-        px = tx + e * cph
-        py = ty - h + e * sph
-        pxd = -e * sph * phd
-        pyd = -(hd - e * cph * phd)
-        plat[0:7, :, u] = (h, hd, ph, phd, ps.pitch_acc_rad_s2, ps.base_acc_x_m_s2, ps.base_acc_y_m_s2)
-        plat[7, :, u] = cph * px + sph * py
-        plat[8, :, u] = -sph * px + cph * py
-        plat[9, :, u] = phd * (-sph * px + cph * py) + cph * pxd + sph * pyd
-        plat[10, :, u] = phd * (-cph * px - sph * py) - sph * pxd + cph * pyd
-        heave_rms[u] = float(np.sqrt(np.mean(h**2)))
+        target[:, u] = tool_point_earth(fx0, fy0, float(p0.heave_m[0]), float(p0.pitch_rad[0]), e)
+        # the series of one seed share their frequencies and phases (only the amplitudes follow the
+        # spectrum): cos and sin of (w t + eps), most of the platform's cost, once per chunk for all of them
+        grp = phases.setdefault((seed, sea.components, sea.omega_min_rad_s, sea.omega_max_rad_s), {})
+        pm.series = _SharedPhaseSeries(pm.series, grp)
+        motions.append(pm)
+
+    def plat_block(k0: int, k1: int) -> np.ndarray:
+        # platform motion and reference of cycles k0..k1-1, sampled per chunk as run_sim does (a whole
+        # long run at once costs ~6x more time and 11 x n_cycles x 8 bytes per scenario):
+        # (11, C, nu) = h hd ph phd phdd ax ay xr1 xr2 xdr1 xdr2
+        out = np.empty((11, k1 - k0, nu))
+        for u, pm in enumerate(motions):
+            ps = pm.sample(t[k0:k1])
+            tx, ty = target[:, u]
+            h, hd, ph, phd = ps.heave_m, ps.heave_rate_m_s, ps.pitch_rad, ps.pitch_rate_rad_s
+            cph, sph = np.cos(ph), np.sin(ph)
+            px = tx + e * cph
+            py = ty - h + e * sph
+            pxd = -e * sph * phd
+            pyd = -(hd - e * cph * phd)
+            out[0:7, :, u] = (h, hd, ph, phd, ps.pitch_acc_rad_s2, ps.base_acc_x_m_s2, ps.base_acc_y_m_s2)
+            out[7, :, u] = cph * px + sph * py
+            out[8, :, u] = -sph * px + cph * py
+            out[9, :, u] = phd * (-sph * px + cph * py) + cph * pxd + sph * pyd
+            out[10, :, u] = phd * (-cph * px - sph * py) - sph * pxd + cph * pyd
+            sum_h2[u] += float(h @ h)
+        return out
     per_meas = 8  # SensorModel.raw draws pot, then pA1 pB1 pA2 pB2 pA3 pB3 p_supply
     need = (n_cycles + 1) * per_meas
     noise = np.empty((len(seed_keys), n_cycles + 1, per_meas))
@@ -542,7 +561,7 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
         k = 0
         while k < n_cycles:
             kn = min(n_cycles, k + chunk)
-            blk = plat[:, k:kn][:, :, scen_idx]  # (11, C, n)
+            blk = plat_block(k, kn)[:, :, scen_idx]  # (11, C, n)
             for j in range(kn - k):
                 kk = k + j
                 h, hd, ph, phd, phdd, aax, aay, xr1, xr2, xdr1, xdr2 = blk[:, j]
@@ -719,7 +738,7 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
     out = []
     for j in range(n):
         u = scen_idx[j]
-        hr = float(heave_rms[u])
+        hr = math.sqrt(float(sum_h2[u]) / n_cycles)
         err_rms = math.sqrt((sum_ex2[j] + sum_ey2[j]) / n_cycles)
         s = {
             "duration_s": float(n_cycles * dt_c),
@@ -745,6 +764,37 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
             s["error_ratio"] = math.nan
         out.append(s)
     return out
+
+
+class _SharedPhaseSeries:
+    """A :class:`simulated_bus.waves.WaveSeries` whose ``derivatives`` reuse cos / sin of (w t + eps)
+    from ``cache`` when another series of the same seed has just computed them for the same times.
+    Same arithmetic as ``WaveSeries.derivatives`` (so the same figures, bit for bit)."""
+
+    def __init__(self, series, cache: dict) -> None:
+        self.series = series
+        self.amplitude_m = series.amplitude_m
+        self.omega_rad_s = series.omega_rad_s
+        self.phase_rad = series.phase_rad
+        self.cache = cache
+
+    def derivatives(self, t_s, order: int = 3):
+        import numpy as np
+
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        c = self.cache
+        if (c.get("t") is None or c["t"].shape != t.shape or not np.array_equal(c["t"], t)
+                or not np.array_equal(c["omega"], self.omega_rad_s) or not np.array_equal(c["phase"], self.phase_rad)):
+            arg = np.outer(t, self.omega_rad_s) + self.phase_rad
+            cs, sn = np.cos(arg), np.sin(arg)
+            c.update(t=t.copy(), omega=self.omega_rad_s, phase=self.phase_rad, basis=(cs, -sn, -cs, sn))
+        basis = c["basis"]
+        out = np.empty((order + 1, t.size))
+        wk = self.amplitude_m.copy()
+        for k in range(order + 1):
+            out[k] = basis[k % 4] @ wk
+            wk = wk * self.omega_rad_s
+        return out
 
 
 # --------------------------------------------------------------------------- parallel evaluation
@@ -809,17 +859,24 @@ class Evaluator:
     ``backend="process"``: one :func:`hil.sim.run_sim` per configuration in a process
     pool; ``"vector"``: :func:`batch_run` over the configurations, split into
     ``workers`` batches run in the pool. ``workers=1`` runs in this process.
-    Worker processes are spawned once (single-threaded BLAS) and reused. Use as a
-    context manager, or call :meth:`close`.
+    Worker processes are spawned once (single-threaded BLAS) and reused. ``"dask"``: the
+    vector batches (and ``"process"`` runs, one ``run_sim`` each) as tasks on
+    :class:`hil.executor.DaskExecutor` (a LocalCluster of ``workers`` processes, or
+    ``scheduler``). Use as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self, backend: str = "vector", workers: int = 2) -> None:
-        if backend not in ("process", "vector"):
-            raise ConfigError(f"tune.backend: {backend!r} must be 'process' or 'vector'")
+    def __init__(self, backend: str = "vector", workers: int = 2, scheduler: str | None = None) -> None:
+        if backend not in ("process", "vector", "dask"):
+            raise ConfigError(f"tune.backend: {backend!r} must be 'process', 'vector' or 'dask'")
         if workers < 1:
             raise ConfigError(f"tune.workers: {workers} must be >= 1")
         self.backend = backend
         self.workers = workers
+        self._dask = None
+        if backend == "dask":
+            from hil.executor import DaskExecutor
+
+            self._dask = DaskExecutor(scheduler, workers)
         self._pool = None
         self._done = None
         self.runs = 0
@@ -835,10 +892,14 @@ class Evaluator:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        if self._dask is not None:
+            self._dask.close()
 
     def start(self) -> None:
         """Start the worker processes now (otherwise at the first parallel run)."""
-        if self.workers > 1:
+        if self._dask is not None:
+            self._dask.start()
+        elif self.workers > 1:
             self._ensure_pool()
 
     def _ensure_pool(self):
@@ -881,6 +942,9 @@ class Evaluator:
         total = sum(c.sim.duration_s for c in cfgs)
         self.runs += len(cfgs)
         self.sim_s += total
+        if self._dask is not None:
+            prog = None if progress is None else (lambda done, n: progress(done / n))
+            return self._dask.run(cfgs, prog, scalar=backend == "process")
         if backend == "vector":
             groups: dict[Any, list[int]] = {}
             for i, c in enumerate(cfgs):
@@ -1222,9 +1286,12 @@ def add_tune_arguments(p: argparse.ArgumentParser) -> None:
                    help="share of cycles with a saturated spool allowed before the penalty (default 0.01)")
     p.add_argument("--min-margin", type=float, nargs=3, metavar=("RAD", "RAD", "M"),
                    help="required margin to the joint limits (default: loop.limit_margin)")
-    p.add_argument("--backend", default="vector", choices=("vector", "process"),
+    p.add_argument("--backend", default="vector", choices=("vector", "process", "dask"),
                    help="vector: numpy over (candidate, scenario) in each worker; process: one run_sim per "
-                        "worker task (default vector: faster here, see bench/tune.py)")
+                        "worker task; dask: the vector batches as Dask tasks (a LocalCluster of --workers, or "
+                        "--scheduler) (default vector: faster here, see bench/tune.py)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="with --backend dask: an existing Dask scheduler (default: a LocalCluster on 127.0.0.1)")
     p.add_argument("--workers", type=int, default=2, metavar="N", help="worker processes (default 2)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--no-progress", action="store_true")
@@ -1296,7 +1363,9 @@ def main_tune(a: argparse.Namespace) -> int:
     say(f"hil tune: {len(space)} gains, {len(seas)} sea states x seeds {','.join(map(str, seeds))} x "
         f"{a.duration:g} s + {len(robust)} runs with the feedback gains x{a.gain_margin:g} "
         f"({len(scen) + len(robust)} runs per candidate), backend {a.backend} x {a.workers} workers")
-    with Evaluator(a.backend, a.workers) as ev:
+    if getattr(a, "scheduler", None) and a.backend != "dask":
+        raise ConfigError("tune.scheduler: needs --backend dask")
+    with Evaluator(a.backend, a.workers, getattr(a, "scheduler", None)) as ev:
         bar = ProgressBar("hil tune: search", enabled=not a.no_progress)
 
         def on_it(i: int, fx: float) -> None:

@@ -19,7 +19,17 @@ reconnects by itself, retrying every ``reconnect_s``, while the model keeps
 running; the nodes keep their NMT and valve states, as real devices on a cut
 cable do (a valve's heartbeat consumer trips meanwhile: FAULT_HOLD, neutral).
 After the reconnect the heartbeats start again. ``link_losses`` and
-``reconnects`` count this.
+``reconnects`` count this. On kernel SocketCAN (``socketcan``: vcan, or can0 on
+a bench) ``ip link set vcan0 down`` is such a loss: the socket's next receive
+fails with "Network is down" and the runner reconnects once the link is up again.
+
+Any python-can interface will do: the rig opens its bus as the gateway does
+(:func:`devices.deviceset.open_bus`); on ``socketcan`` with the acceptance
+filters of CANopen devices (:func:`device_filters`), so that a flood of other
+ids stays in the kernel. A node reset over the bus (NMT "reset node" or "reset
+communication", e.g. ``cansend vcan0 000#810D``) resets that simulated node as a
+real one does (:meth:`SimulatedNode.reset_node`: boot-up message, defaults,
+PRE-OPERATIONAL).
 """
 
 from __future__ import annotations
@@ -41,7 +51,22 @@ from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import REST, RigModel
 from simulated_bus.sensors import SensorModel
 
-__all__ = ["RigRunner"]
+__all__ = ["RigRunner", "device_filters"]
+
+_NMT_RESETS = (0x81, 0x82)     # NMT reset node, reset communication
+
+
+def device_filters(rig: RigConfig) -> list[dict]:
+    """The acceptance filters of the simulated devices together (python-can's
+    ``can_filters``; applied in the kernel on ``socketcan``): NMT (0x000), SYNC, the
+    valves' RPDOs, each node's SDO requests (0x600 + id) and the heartbeats (0x700-0x77F,
+    the valves consume the master's), standard frames only."""
+    exact = {0x000, rig.gateway.sync_cob_id}
+    exact |= {p.cob_id for d in rig.devices for p in d.rpdos}
+    exact |= {0x600 + d.node_id for d in rig.devices}
+    out = [{"can_id": c, "can_mask": 0x7FF, "extended": False} for c in sorted(exact)]
+    out.append({"can_id": 0x700, "can_mask": 0x780, "extended": False})
+    return out
 
 
 class RigRunner:
@@ -102,8 +127,9 @@ class RigRunner:
     def start(self) -> None:
         """Connect, power the nodes up (boot-up message, PRE-OPERATIONAL) and start the clock."""
         if self._bus is None:
-            self._bus = open_bus(self.rig)
+            self._bus = open_bus(self.rig, can_filters=device_filters(self.rig))
         self.network.bus = self._bus
+        self.network.subscribe(0x000, self._on_nmt)
         self.network.connect()
         for n in self.nodes:
             n.node.nmt.send_command(0x81)   # reset: boot-up message
@@ -114,6 +140,15 @@ class RigRunner:
         if self._own_bus:
             self._link_thread = threading.Thread(target=self._watch_link, name="rig-link", daemon=True)
             self._link_thread.start()
+
+    def _on_nmt(self, cob_id: int, data: bytearray, timestamp: float) -> None:
+        """An NMT reset from the bus (canopen's NMT slave only changes the state): the
+        addressed node (or every node, id 0) resets as a real device does."""
+        if len(data) < 2 or data[0] not in _NMT_RESETS:
+            return
+        for n in self.nodes:
+            if data[1] in (0, n.dev.node_id):
+                n.reset_node()
 
     # ------------------------------------------------------------------ the bus link
     def _link_lost(self) -> bool:
@@ -158,7 +193,7 @@ class RigRunner:
                 # probe first: python-can's connect spins for 10 s without sleeping on a refused port
                 if self._server_listening():
                     try:
-                        bus = open_bus(self.rig)
+                        bus = open_bus(self.rig, can_filters=device_filters(self.rig))
                     except Exception:  # noqa: BLE001 - not there yet: retry
                         bus = None
                     if bus is not None:

@@ -1,7 +1,72 @@
-"""Test-wide settings: hypothesis runs derandomized (the same examples every run)."""
+"""Test-wide settings and shared fixtures.
 
+- hypothesis runs derandomized (the same examples every run);
+- ``--reverse`` (or ``HIL_TEST_ORDER=reverse``) runs the collected tests in reversed
+  order, to show that no test relies on what an earlier one left;
+- ``rig_and_gateway``: the simulated rig and a device set on a python-can `virtual` channel.
+
+Helpers that are not fixtures: tests/helpers.py.
+"""
+
+from __future__ import annotations
+
+import os
+
+import can
+import pytest
 from hypothesis import settings
 
 settings.register_profile("deterministic", derandomize=True, max_examples=200, deadline=None,
                           print_blob=True)
 settings.load_profile("deterministic")
+
+_ORDERS = ("forward", "reverse")
+
+
+def pytest_addoption(parser):
+    parser.addoption("--reverse", action="store_true", default=False,
+                     help="run the collected tests in reversed order (also: HIL_TEST_ORDER=reverse)")
+
+
+def _order(config) -> str:
+    env = os.environ.get("HIL_TEST_ORDER", "").strip().lower() or "forward"
+    if env not in _ORDERS:
+        raise pytest.UsageError(f"HIL_TEST_ORDER: {env!r} is not one of {', '.join(_ORDERS)}")
+    return "reverse" if config.getoption("--reverse") else env
+
+
+def pytest_configure(config):
+    _order(config)                       # a bad HIL_TEST_ORDER stops the run before collection
+
+
+def pytest_report_header(config):
+    return f"test order: {_order(config)}"
+
+
+def pytest_collection_modifyitems(session, config, items):
+    if _order(config) == "reverse":
+        items.reverse()
+
+
+@pytest.fixture
+def rig_and_gateway():
+    """(rig config, runner, device set, channel): the simulated rig started, the device set opened."""
+    from devices.deviceset import DeviceSet
+    from hil.params import default_config
+    from simulated_bus.rig_runner import RigRunner
+    from tests.helpers import new_channel, virtual_rig
+
+    ch = new_channel("e2e")
+    rig = virtual_rig(ch)
+    runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
+    ds = DeviceSet(rig, bus=can.Bus(interface="virtual", channel=ch))
+    buses = [runner._bus, ds._bus]
+    try:
+        runner.start()
+        ds.open()
+        yield rig, runner, ds, ch
+    finally:
+        ds.close()
+        runner.stop()
+        for b in buses:
+            b.shutdown()

@@ -175,3 +175,13 @@ def test_pi_integrates_when_unsaturated_and_freezes_outward_at_saturation():
     assert i == pytest.approx(-1e-4) and u == pytest.approx(0.65 - 60.0 * 1e-4)
     u, i = pi_step(-0.01, -0.01, 0.002, 5.0, 60.0, -0.9)
     assert (u, i) == (-1.0, -0.01)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_pi_holds_its_integral_on_a_nonfinite_error(bad):
+    u, i = pi_step(0.001, bad, 0.002, 5.0, 60.0, 0.1)      # not integrated: u = u_ff + ki I
+    assert i == 0.001 and u == pytest.approx(0.1 + 60.0 * 0.001)
+    u, i = pi_step(0.001, bad, 0.002, 5.0, 60.0, math.nan)  # no feed-forward either: neutral
+    assert i == 0.001 and u == 0.0
+    u, i = pi_step(i, 0.01, 0.002, 5.0, 60.0, 0.1)          # the next good error integrates on
+    assert i == pytest.approx(0.001 + 2e-5) and math.isfinite(u)

@@ -247,7 +247,7 @@ def test_params_contradictions_are_named(user, field):
 @pytest.mark.parametrize("user,rate_hz,field", [
     ({"loop": {"telemetry_hz": 600.0}}, 500.0, "loop.telemetry_hz"),
     ({"loop": {"telemetry_hz": 200.0}}, 100.0, "loop.telemetry_hz"),
-    ({"loop": {"spin_s": 0.001}}, 500.0, "loop.spin_s"),                       # 0.5 x 2 ms left: 1 ms
+    ({"loop": {"spin_s": 0.001}}, 500.0, "loop.spin_s"),                       # 0.25 x 2 ms left: 0.5 ms
     ({"loop": {"collect_frac": 0.9, "spin_s": 0.0003}}, 500.0, "loop.spin_s"),  # 0.2 ms left < 0.3 ms spin
     ({"loop": {"spin_s": 0.0003}}, 2000.0, "loop.spin_s"),                     # 0.25 ms left < 0.3 ms
 ])
@@ -257,7 +257,7 @@ def test_live_loop_settings_against_the_loop_rate(user, rate_hz, field):
     assert msg.startswith(field) and "gateway.rate_hz" in msg
 
 
-@pytest.mark.parametrize("user,rate_hz", [({}, 500.0), ({}, 1000.0), ({"loop": {"spin_s": 0.0009}}, 500.0),
+@pytest.mark.parametrize("user,rate_hz", [({}, 500.0), ({}, 1000.0), ({"loop": {"spin_s": 0.0004}}, 500.0),
                                           ({"loop": {"telemetry_hz": 500.0}}, 500.0)])
 def test_live_loop_settings_that_fit(user, rate_hz):
     check_live(load_config(overrides=user), rate_hz)      # raises if refused
@@ -302,8 +302,8 @@ RIG = _shipped("rig.toml")
 RIG_LEAVES = _leaves(RIG)
 # keys the rig file may leave out (spec: devices/config.py defaults them)
 RIG_OPTIONAL = {"bus.max_load_frac", "bus.options", "bus.options.host", "bus.options.port", "bus.options.tcp_tune",
-                "gateway.sync_cob_id", "gateway.sdo_timeout_s", "offset", "setpoint_timeout_ms", "tpdo.rpdo",
-                "min", "max"}
+                "gateway.sync_cob_id", "gateway.sdo_timeout_s", "gateway.listen_before_start_s", "offset",
+                "setpoint_timeout_ms", "tpdo.rpdo", "min", "max"}
 RIG_NEGATIVE_OK = {"scale", "offset", "min"}
 RIG_ZERO_OK = {"heartbeat_ms", "vendor_id", "product_code", "revision", "offset", "setpoint_timeout_ms", "min", "max"}
 

@@ -257,8 +257,8 @@ FIELD_ERRORS = [
      "devices.encoder1.tpdo[0].signals[0].object: '0x6004:-1' is outside 0x1000..0xFFFF:0..255"),
     # unknown keys, at every level
     ("bus.bitrat", 1, "bus.bitrat: unknown key (known here: bitrate, channel, interface, max_load_frac, options)"),
-    ("gateway.rate", 1, "gateway.rate: unknown key (known here: heartbeat_ms, node_id, rate_hz, sdo_timeout_s, "
-                        "sync_cob_id)"),
+    ("gateway.rate", 1, "gateway.rate: unknown key (known here: heartbeat_ms, listen_before_start_s, node_id, "
+                        "rate_hz, sdo_timeout_s, sync_cob_id)"),
     ("devices.encoder1.heartbeat", 100, "devices.encoder1.heartbeat: unknown key"),
     ("devices.encoder1.identity.vendor", 1,
      "devices.encoder1.identity.vendor: unknown key (known here: product_code, revision, serial, vendor_id)"),

@@ -1,71 +1,25 @@
 """Drivers (DeviceSet) against the simulated CANopen nodes (RigRunner) on a python-can
 `virtual` bus in one process: start-up, SYNC cycles, valve watchdogs, bad frames,
-recording. Waits are bounded polls on conditions, not timing assertions.
+recording. Waits are bounded polls on conditions, not timing assertions. The
+``rig_and_gateway`` fixture is in tests/conftest.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import time
 
 import can
 import pytest
 
-from devices.config import default_rig_config
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
 from hil.params import default_config
 from simulated_bus.rig_runner import RigRunner
-
-_channels = itertools.count()
-
-
-def virtual_rig(channel: str):
-    """The default rig on a python-can virtual channel, valve watchdogs well above the VM's stalls."""
-    rig = default_rig_config()
-    devs = tuple(dataclasses.replace(d, consumer_heartbeat_ms=400, setpoint_timeout_ms=400)
-                 if d.profile == "cia408" else d for d in rig.devices)
-    return dataclasses.replace(rig, devices=devs,
-                               bus=dataclasses.replace(rig.bus, interface="virtual", channel=channel, options={}))
-
-
-def wait_for(cond, timeout_s: float = 3.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return cond()
-
-
-@pytest.fixture
-def rig_and_gateway():
-    """(rig config, runner, device set, channel): the simulated rig started, the device set opened."""
-    ch = f"e2e{next(_channels)}"
-    rig = virtual_rig(ch)
-    runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
-    ds = DeviceSet(rig, bus=can.Bus(interface="virtual", channel=ch))
-    buses = [runner._bus, ds._bus]
-    try:
-        runner.start()
-        ds.open()
-        yield rig, runner, ds, ch
-    finally:
-        ds.close()
-        runner.stop()
-        for b in buses:
-            b.shutdown()
-
-
-def cycle(ds: DeviceSet, u=(0.0, 0.0, 0.0), state=STATE_HOLD):
-    ds.sync()
-    assert ds.wait(2.0), "TPDOs of the cycle did not all arrive within 2 s"
-    inp = ds.read()
-    ds.write(u, state)
-    return inp
+from simulated_bus.system import wait_for
+from tests.helpers import cycle, new_channel, virtual_rig
 
 
 def test_start_up_and_a_full_sync_cycle(rig_and_gateway):
@@ -103,7 +57,7 @@ def test_active_valve_follows_its_setpoint_and_holds_neutral_otherwise(rig_and_g
 
 
 def test_wrong_identity_is_refused_naming_the_device():
-    ch = f"e2e{next(_channels)}"
+    ch = new_channel("e2e")
     rig = virtual_rig(ch)
     runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
     enc = rig.device("encoder2")
@@ -189,7 +143,7 @@ def test_boot_up_mid_run_is_a_fault(rig_and_gateway):
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf", ".log"])
 def test_recording_keeps_every_frame(tmp_path, suffix):
-    ch = f"e2e{next(_channels)}"
+    ch = new_channel("e2e")
     rig = virtual_rig(ch)
     runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
     path = tmp_path / f"rec{suffix}"

@@ -6,7 +6,6 @@ reset, a valve that reset mid-run counted as neutral."""
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import struct
 import tomllib
 
@@ -19,9 +18,8 @@ from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
 from hil.gateway import DeviceSetHardware
 from hil.params import default_config
 from simulated_bus.rig_runner import RigRunner
-from tests.test_devices_e2e import cycle, rig_and_gateway, virtual_rig, wait_for  # noqa: F401 (a fixture)
-
-_channels = itertools.count()
+from simulated_bus.system import wait_for
+from tests.helpers import cycle, new_channel, virtual_rig
 
 
 def _pressure_slot(ds: DeviceSet):
@@ -55,15 +53,15 @@ def test_signal_min_must_be_below_max():
 
 
 @pytest.fixture
-def started(rig_and_gateway):  # noqa: F811 - the imported fixture, by name
-    """(rig, runner, device set): test_devices_e2e's system, the device set started up."""
+def started(rig_and_gateway):
+    """(rig, runner, device set): conftest's rig_and_gateway, the device set started up."""
     rig, runner, ds, _ = rig_and_gateway
     ds.start_up()
     return rig, runner, ds
 
 
 def test_recording_goes_on_after_the_cycle_takes_the_bus(tmp_path):
-    ch = f"faults{next(_channels)}"
+    ch = new_channel("faults")
     rig = virtual_rig(ch)
     runner = RigRunner(rig, default_config(), bus=can.Bus(interface="virtual", channel=ch))
     path = tmp_path / "inline.blf"

@@ -8,8 +8,6 @@ runs over SocketCAN. Every child process is stopped by its pid, also on failure.
 from __future__ import annotations
 
 import signal
-import time
-from importlib import resources
 from pathlib import Path
 
 import pytest
@@ -18,24 +16,9 @@ from devices.config import load_rig_config
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
 from simulated_bus.proc import python_cmd, run_process
+from simulated_bus.system import wait_for
 from simulated_bus.vbus import run_server_process
-
-RIG_READY = r"hil rig: \d+ simulated devices"
-
-
-def rig_file(tmp_path: Path, port: int | None = None, interface: str | None = None) -> Path:
-    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-    if port is not None:
-        text = text.replace("port = 29536", f"port = {port}")
-    # function, not timing: valve watchdogs well above the VM's stalls (the heartbeat test stops the beat)
-    text = text.replace("setpoint_timeout_ms = 100", "setpoint_timeout_ms = 400")
-    text = text.replace("consumer_heartbeat_ms = 200", "consumer_heartbeat_ms = 400")
-    if interface == "socketcan":
-        text = text.replace('interface = "socketcand"', 'interface = "socketcan"')
-        text = text.replace('host = "127.0.0.1"\nport = 29536\n', "")
-    p = tmp_path / "rig.toml"
-    p.write_text(text, encoding="utf-8")
-    return p
+from tests.helpers import RIG_READY, rig_file
 
 
 def cycle(ds: DeviceSet, u=(0.0, 0.0, 0.0), state=STATE_HOLD, timeout_s: float = 2.0):
@@ -44,15 +27,6 @@ def cycle(ds: DeviceSet, u=(0.0, 0.0, 0.0), state=STATE_HOLD, timeout_s: float =
     inp = ds.read()
     ds.write(u, state)
     return ok, inp
-
-
-def wait_for(cond, timeout_s: float = 5.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 @pytest.fixture

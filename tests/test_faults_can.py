@@ -3,9 +3,14 @@
 
 First the fault layer itself, in-process (validation, seeded drops, delays, DLC
 rewrites, injections through a real server). Then one whole system (simulated_bus.
-system: router, bus, rig, platform, gateway as processes) for the module, the tests
-in file order, each starting from "compensating, no fault". No timing assertions:
-waits are bounded polls; the timing figures are bench/faults.py's.
+system: router, bus, rig, platform, gateway as processes) shared by the module. No
+test relies on another's leftovers (they pass in any order: ``pytest --reverse``):
+each one first brings the system back to "every process running, no bus rule, no
+silent device, compensating, no fault" (:func:`_compensating`), injects the frames it
+counts and compares counters as before/after differences. No timing assertions: waits
+are bounded polls, and rates and counts are compared with what the test measures (the
+bus's load, its per-client drops, the cycles that ran); the timing figures are
+bench/faults.py's.
 
 Recovery is checked where it is designed: after the fault ends, ``reset`` and compensation
 resumes (for a latched valve the gateway sends the CiA 408 fault-reset edge; for a node
@@ -14,15 +19,17 @@ reset it re-initialises the device set).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
 import can
 import pytest
 
+from devices.busload import frame_bits
 from devices.socketcand import SocketcandBus
 from simulated_bus.faults import BusFaults, send_bus_fault
-from simulated_bus.system import System, wait_for
+from simulated_bus.system import PROCESS_ORDER, TOLERANT_CONTROL, System, local_ports, wait_for
 from simulated_bus.vbus import VirtualBusServer
 
 RIG = "fcan"
@@ -123,9 +130,30 @@ def system(tmp_path_factory):
         assert not p.alive(), f"{name} still running"
 
 
+def _ready(s: System) -> None:
+    """Every process running (a test that failed half-way may have left one stopped), no bus
+    rule or injection, no silent device in the rig."""
+    for name in PROCESS_ORDER:
+        if not s.alive(name):
+            s.start_process(name)
+    assert s.bus_fault({"op": "clear"})["ok"]
+    st: dict = {}
+
+    def link_up() -> bool:
+        nonlocal st
+        with contextlib.suppress(TimeoutError):
+            st = s.rig_fault({"op": "status"})
+        return bool(st.get("link_up"))
+
+    assert wait_for(link_up, 15.0, 0.2), st
+    for dev, node in st["nodes"].items():
+        if node["silent"] or node["silent_heartbeat"]:
+            assert s.rig_fault({"op": "resume", "device": dev})["ok"]
+
+
 def _compensating(s: System) -> float:
-    """No bus rule, compensating, not safe; returns time.time()."""
-    s.bus_fault({"op": "clear"})
+    """The system ready (:func:`_ready`), compensating, not safe; returns time.time()."""
+    _ready(s)
     for _ in range(3):
         assert s.compensate(15.0), s.operator.last_state().get("faults")
         t = time.time()
@@ -160,8 +188,32 @@ def _no_safe_since(s: System, t0: float) -> bool:
     return not s.operator.health_since(t0, "safe_state") and not s.operator.last_state().get("safe")
 
 
+def _gateway_bus(s: System) -> dict:
+    """The gateway's receive counters as its telemetry last published them (hil.gateway)."""
+    return s.operator.last_state().get("bus") or {}
+
+
+def _gateway_port(s: System) -> int:
+    """The local port of the running gateway's bus connection (it changes when the bus is reopened)."""
+    ports = local_ports(s.procs["gateway"].pid, s.bus_port)
+    assert ports, "the gateway has no connection to the bus"
+    return ports[0]
+
+
+def _gateway_client(st: dict, port: int) -> dict:
+    """The bus server's record of the gateway's connection (open or closed) on local ``port``."""
+    rows = [c for c in (*st["closed_clients"], *st["clients"]) if c["peer"].endswith(f":{port}")]
+    assert rows, (port, st["clients"], st["closed_clients"])
+    return rows[-1]
+
+
+def _injections_done(s: System, timeout_s: float = 10.0) -> None:
+    assert wait_for(lambda: not s.bus_fault({"op": "list"})["injections"], timeout_s)
+
+
 def test_fault_channels_refuse_bad_commands(system):
     s = system
+    _compensating(s)
     ans = s.bus_fault({"op": "delay", "cob_id": ENC1})
     assert ans == {"ok": False, "error": "delay_ms: required"}
     for cmd, field in (({"op": "silent", "device": "encoder9"}, "device"), ({"op": "launch"}, "op"),
@@ -171,142 +223,210 @@ def test_fault_channels_refuse_bad_commands(system):
         assert ans["ok"] is False and ans["error"].startswith(field), (cmd, ans)
     st = s.rig_fault({"op": "status"})
     assert st["ok"] and st["link_up"] and all(n["nmt"] == "OPERATIONAL" for n in st["nodes"].values())
+    assert s.bus_fault({"op": "list"})["rules"] == []              # the refused commands left nothing
 
 
 def test_a_silent_sensor_enters_the_safe_state_and_recovers(system):
     s = system
     t0 = _compensating(s)
     assert s.rig_fault({"op": "silent", "device": "encoder2"})["ok"]
-    ev = _safe_event(s, t0)
-    assert "encoder2" in ev["fault"], ev                  # its TPDO (silent / missing) or its heartbeat
-    assert _confirmed(s, t0)                                         # valves report neutral on the bus
-    assert s.operator.command("mode", mode="hold")["accepted"] is False    # latched
-    assert s.rig_fault({"op": "resume", "device": "encoder2"})["ok"]
+    try:
+        ev = _safe_event(s, t0)
+        assert "encoder2" in ev["fault"], ev                  # its TPDO (silent / missing) or its heartbeat
+        assert _confirmed(s, t0)                                         # valves report neutral on the bus
+        assert s.operator.command("mode", mode="hold")["accepted"] is False    # latched
+    finally:
+        assert s.rig_fault({"op": "resume", "device": "encoder2"})["ok"]
     assert s.compensate(15.0), s.operator.last_state().get("faults")
 
 
 def test_a_share_of_dropped_tpdos_is_held_not_a_fault(system):
+    """10 % of PRESS2's TPDOs dropped: the loop holds the last value, no fault, as long as the
+    machine's own late reads leave room for 10 % more below loop.late_share_fault. That room is
+    measured here (the share of cycles with an input missing at the read, just before the
+    drop): on a machine too loaded for it, the designed reaction is PRESS2's late-share
+    fault, and then only the rule's counters are checked. (bench/faults.py tpdo_drop_30pct
+    measures it.)"""
     s = system
     t0 = _compensating(s)
-    # 10 %: with this VM's own late reads (often 20-30 % of cycles) a 30 % drop may push the
-    # share of missed reads past the 50 % fault limit (bench/faults.py tpdo_drop_30pct measures it)
+    limit = TOLERANT_CONTROL["loop"]["late_share_fault"]
+    cycles0, incomplete0 = _run_cycles(s, 500)
+    own_share = incomplete0 / cycles0                                 # an upper bound of PRESS2's own
     assert s.bus_fault({"op": "drop", "cob_id": PRESS2, "share": 0.1, "seed": 5})["ok"]
-    _run_cycles(s, 500)
-    rule = s.bus_fault({"op": "list"})["rules"][0]
-    assert rule["matched"] >= 400 and 0.05 < rule["dropped"] / rule["matched"] < 0.15
-    assert _no_safe_since(s, t0), s.operator.health_since(t0)
+    try:
+        cycles, _ = _run_cycles(s, 500)
+        rule = s.bus_fault({"op": "list"})["rules"][0]
+    finally:
+        assert s.bus_fault({"op": "clear"})["ok"]
+    assert rule["matched"] >= 0.8 * cycles, (rule, cycles)           # one PRESS2 TPDO per SYNC the rig answered
+    assert 0.05 < rule["dropped"] / rule["matched"] < 0.15, rule
+    if own_share + 0.1 < limit - 0.15:                                # room for the drop, with a margin
+        # no fault of PRESS2's (a stall of this shared machine may trip another input's check:
+        # not this test's fault, tests/test_faults_zenoh.py's other_fault does the same)
+        mine = [ev for ev in s.operator.health_since(t0, "safe_state") if ev["fault"].startswith("pressure TPDO2")]
+        assert mine == [], (own_share, mine)
 
 
 def test_late_tpdos_enter_the_safe_state(system):
-    """pot3's TPDO 3 ms late (1.5 periods at 500 Hz): it lands about 1.3 ms after the next
-    SYNC, after that cycle's 1 ms read, and is stamped before the SYNC of the cycle that
+    """pot3's TPDO 3.2 ms late at 500 Hz: with its answer about 0.5 ms after SYNC (wire
+    time included) it lands about 1.7 ms after the next SYNC, after that cycle's 1.5 ms
+    read (loop.collect_frac 0.75), and is stamped before the SYNC of the cycle that
     receives it -> missing at most reads -> the late-share fault. (A delay that lands inside a later cycle's
     collect window looks like a slow answer to that cycle's SYNC: no PDO without a SYNC
     counter tells them apart; bench/faults.py's tpdo_late_5ms.)"""
     s = system
     t0 = _compensating(s)
-    assert s.bus_fault({"op": "delay", "cob_id": POT3, "delay_ms": 3.0})["ok"]
+    assert s.bus_fault({"op": "delay", "cob_id": POT3, "delay_ms": 3.2})["ok"]
     try:
-        ev = _safe_event(s, t0, 5.0)
+        ev = _safe_event(s, t0, 15.0)             # a bound: ~2.8 x missing_cycles_fault cycles, slower when loaded
         assert ev["fault"].startswith("pot3 TPDO1: "), ev
-        assert s.bus_fault({"op": "list"})["rules"][0]["delayed"] >= 100
+        rule = s.bus_fault({"op": "list"})["rules"][0]
+        assert rule["delayed"] > 0 and rule["delayed"] == rule["matched"], rule     # every pot3 frame, late
     finally:
         assert s.bus_fault({"op": "clear"})["ok"]
-        assert s.compensate(15.0), s.operator.last_state().get("faults")
+    assert s.compensate(15.0), s.operator.last_state().get("faults")
 
 
 def test_wrong_dlc_frames_are_dropped_then_the_device_is_silent(system):
     s = system
     t0 = _compensating(s)
+    bad0 = _gateway_bus(s)["bad_frames"]
     assert s.bus_fault({"op": "dlc", "cob_id": ENC1, "dlc": 2})["ok"]
-    ev = _safe_event(s, t0)
-    assert ev["fault"].startswith("encoder1 TPDO1: "), ev        # silent / late or missing
-    assert _confirmed(s, t0)
-    assert s.bus_fault({"op": "clear"})["ok"]
+    try:
+        ev = _safe_event(s, t0)
+        assert ev["fault"].startswith("encoder1 TPDO1: "), ev        # silent / late or missing
+        assert _confirmed(s, t0)
+        rewritten = s.bus_fault({"op": "list"})["rules"][0]["rewritten"]
+        assert rewritten > 0
+        assert wait_for(lambda: _gateway_bus(s)["bad_frames"] - bad0 >= rewritten)   # each one refused, counted
+    finally:
+        assert s.bus_fault({"op": "clear"})["ok"]
     assert s.compensate(15.0)
 
 
 def test_garbage_of_the_wrong_length_on_known_ids_is_counted_not_used(system):
     s = system
     t0 = _compensating(s)
+    bad0, inj0 = _gateway_bus(s)["bad_frames"], s.bus_stats()["faults"]["injected"]
     for cob in (ENC1, PRESS1, VALVE_TPDO[0]):
         assert s.bus_fault({"op": "garbage", "cob_id": cob, "count": 100, "rate_hz": 500, "dlc": 3, "seed": cob})["ok"]
-    assert wait_for(lambda: not s.bus_fault({"op": "list"})["injections"], 10.0)
+    _injections_done(s)
+    assert s.bus_stats()["faults"]["injected"] - inj0 == 300
+    assert wait_for(lambda: _gateway_bus(s)["bad_frames"] - bad0 >= 300)
     _run_cycles(s, 50)
+    assert _gateway_bus(s)["bad_frames"] - bad0 == 300                  # every one refused, nothing else
     assert _no_safe_since(s, t0), s.operator.health_since(t0)
-    # bad_frames counted by the gateway: checked against the bus's counts in test_counts_and_nothing_lost
 
 
 def test_a_flood_of_unknown_ids_at_bus_capacity_is_counted(system):
     """Every flood frame reaches the gateway and is counted as an unknown id; the loop keeps
-    cycling. Whether the extra receive work (~7000 frames/s) costs it enough reads to trip the
+    cycling. Whether the extra receive work (~4000 frames/s) costs it enough reads to trip the
     missing-input checks depends on the machine: bench/faults.py's unknown_id_flood measures it;
-    if it does, the fault names an input frame (never an error)."""
+    if it does, the fault names an input frame, a TPDO or a heartbeat (never an error)."""
     s = system
     t0 = _compensating(s)
-    before = (s.operator.last_state().get("bus") or {}).get("unknown_ids", 0)
+    port = _gateway_port(s)
+    st0 = s.bus_stats()
+    unknown0, drops0, inj0 = _gateway_bus(s)["unknown_ids"], _gateway_client(st0, port)["drops"], st0["faults"]["injected"]
     ans = s.bus_fault({"op": "flood", "rate_hz": "capacity", "duration_s": 1.5, "seed": 2})
-    assert ans["ok"] and ans["injection"]["rate_hz"] > 3000        # fills what 1 Mbit/s leaves
-    assert wait_for(lambda: not s.bus_fault({"op": "list"})["injections"], 10.0)
-    injected = s.bus_stats()["faults"]["injected"]
+    assert ans["ok"], ans
+    # "capacity": what the nominal bitrate leaves over the load of the last second, as this
+    # test measured it just before (the load moves a little in between: 5 % of the bitrate)
+    per_frame = frame_bits(8, False)
+    free_hz = (st0["bitrate"] - st0["channels"]["vcan0"]["bits_s"]) / per_frame
+    assert abs(ans["injection"]["rate_hz"] - free_hz) < 0.05 * st0["bitrate"] / per_frame, (ans, free_hz)
+    _injections_done(s)
+    st1 = s.bus_stats()
+    injected = st1["faults"]["injected"] - inj0
+    dropped = _gateway_client(st1, port)["drops"] - drops0           # frames the bus could not queue for it
+    assert injected > 0
+    assert wait_for(lambda: _gateway_bus(s)["unknown_ids"] - unknown0 >= injected - dropped)
     _run_cycles(s, 50)
-    unknown = (s.operator.last_state().get("bus") or {}).get("unknown_ids", 0) - before
-    assert unknown >= 0.99 * (injected - 300), (unknown, injected)   # (300: the garbage test's, known ids)
-    for ev in s.operator.health_since(t0, "safe_state"):
-        assert " TPDO" in ev["fault"], ev
+    assert _gateway_bus(s)["unknown_ids"] - unknown0 == injected - dropped, (injected, dropped)
+    for ev in s.operator.health_since(t0, "safe_state"):             # an input missing: a TPDO or a heartbeat
+        assert " TPDO" in ev["fault"] or "heartbeat silent" in ev["fault"], ev
     assert s.alive("gateway")
 
 
 def test_counts_and_nothing_lost(system):
-    """The gateway's counters against the bus's (wrong DLC, garbage, flood), telemetry received
-    against the gateway's cycle count, the passive listener against the bus server."""
+    """The gateway's counters against the bus's for frames this test injects (garbage on a
+    known id, a flood of unknown ids), telemetry received against the gateway's cycle count,
+    the passive listener against the bus server."""
     s = system
     op, w = s.operator, s.watch
+    _compensating(s)
+    port = _gateway_port(s)
+    st0 = s.bus_stats()
+    gw0, inj0, drops0 = _gateway_bus(s), st0["faults"]["injected"], _gateway_client(st0, port)["drops"]
+    assert s.bus_fault({"op": "garbage", "cob_id": PRESS1, "count": 100, "rate_hz": 500, "dlc": 3, "seed": 9})["ok"]
+    assert s.bus_fault({"op": "flood", "rate_hz": 1000, "duration_s": 0.5, "seed": 4})["ok"]
+    _injections_done(s)
+    flood = s.bus_stats()["faults"]["injected"] - inj0 - 100
+    assert flood > 0
+    _run_cycles(s, 50)
     st = s.bus_stats()
     me = next(c for c in st["clients"] if c["peer"].endswith(f":{w.local_port}"))
     assert me["drops"] == 0
     assert wait_for(lambda: w.frames >= me["frames_out"], 5.0)      # everything queued for it arrived
     assert w.malformed == 0
-    injected = st["faults"]["injected"]                               # garbage 300 + the flood
-    assert s.stop_process("gateway") == 0
-    summary = s.gateway_summary()
-    bus = summary["bus"]
-    assert bus["bad_frames"] >= 300 + 100                             # garbage (dlc 3) + wrong-DLC encoder1
-    assert bus["unknown_ids"] >= injected - 300
-    with op.lock:
-        states = [d for d in op.states if d.get("loop")]
-    runs, cur = [], []
-    for d in states:                                                  # split at a gateway restart
-        if cur and d["loop"]["cycles"] < cur[-1]["loop"]["cycles"]:
-            runs.append(cur)
-            cur = []
-        cur.append(d)
-    runs.append(cur)
-    last = runs[-1]
-    decim = min(b["loop"]["cycles"] - a["loop"]["cycles"] for a, b in zip(last, last[1:]))   # 5: 500 / 100 Hz
-    published = (last[-1]["loop"]["cycles"] - last[0]["loop"]["cycles"]) // decim + 1
-    assert len(last) == published, (len(last), published)           # no telemetry sample lost
-    s.start_process("gateway")
+    try:
+        assert s.stop_process("gateway") == 0
+        dropped = _gateway_client(s.bus_stats(), port)["drops"] - drops0
+        bus = s.gateway_summary()["bus"]
+        assert bus["bad_frames"] - gw0["bad_frames"] == 100                # the garbage (dlc 3 on a dlc 8 TPDO)
+        assert bus["unknown_ids"] - gw0["unknown_ids"] == flood - dropped, (flood, dropped)
+        with op.lock:
+            states = [d for d in op.states if d.get("loop")]
+        runs, cur = [], []
+        for d in states:                                                  # split at a gateway restart
+            if cur and d["loop"]["cycles"] < cur[-1]["loop"]["cycles"]:
+                runs.append(cur)
+                cur = []
+            cur.append(d)
+        runs.append(cur)
+        last = runs[-1]
+        decim = min(b["loop"]["cycles"] - a["loop"]["cycles"] for a, b in zip(last, last[1:]))   # 5: 500 / 100 Hz
+        published = (last[-1]["loop"]["cycles"] - last[0]["loop"]["cycles"]) // decim + 1
+        assert len(last) == published, (len(last), published)           # no telemetry sample lost
+    finally:
+        if not s.alive("gateway"):
+            s.start_process("gateway")
 
 
 def test_the_frame_recording_holds_every_frame_the_gateway_received(system):
+    """The gateway's .blf against what the bus queued for it, for a gateway run of this test's
+    own (one bus connection, one recording). Frames queued after its last read are in flight
+    when it stops: at most the bus's frames of the time its stop took."""
     s = system
-    port = s.gateway_bus_ports[0]
-    st = s.bus_stats()
-    gw = next(c for c in st["closed_clients"] if c["peer"].endswith(f":{port}"))
-    own = {0x000, 0x080, 0x701, 0x215, 0x216, 0x217, *range(0x600, 0x680)}
-    received = sum(1 for m in can.BLFReader(str(s.recordings[0])) if m.arbitration_id not in own)
-    assert received >= gw["frames_out"] - 100, (received, gw["frames_out"])   # the last cycles in flight
+    _ready(s)
+    s.restart("gateway")
+    _compensating(s)
+    _run_cycles(s, 100)
+    rate_s = s.bus_stats()["channels"]["vcan0"]["frames_s"]
+    t = time.monotonic()
+    try:
+        assert s.stop_process("gateway") == 0
+        stop_s = time.monotonic() - t
+        port, path = s.gateway_bus_ports[-1], s.recordings[-1]       # its client port, updated at the stop
+        gw = _gateway_client(s.bus_stats(), port)
+        own = {0x000, 0x080, 0x701, 0x215, 0x216, 0x217, *range(0x600, 0x680)}
+        received = sum(1 for m in can.BLFReader(str(path)) if m.arbitration_id not in own)
+        in_flight = rate_s * stop_s + 20                                  # + one cycle's frames
+        assert gw["frames_out"] - in_flight <= received <= gw["frames_out"], (received, gw["frames_out"], in_flight)
+    finally:
+        if not s.alive("gateway"):
+            s.start_process("gateway")
 
 
 def test_a_valve_reset_mid_run_enters_the_safe_state(system):
     s = system
     t0 = _compensating(s)
+    resets0 = s.rig_fault({"op": "status"})["nodes"]["valve1"]["resets"]
     assert s.rig_fault({"op": "reset", "device": "valve1"})["nmt"] == "PRE-OPERATIONAL"
     ev = _safe_event(s, t0)
     assert ev["fault"] == "devices.valve1: reset (boot-up message) mid-run", ev
     v1 = s.rig_fault({"op": "status"})["nodes"]["valve1"]
-    assert v1["state"] == "DISABLED" and v1["resets"] == 1            # its outputs off, as after power-on
+    assert v1["state"] == "DISABLED" and v1["resets"] == resets0 + 1            # its outputs off, as after power-on
     assert w_boot(s, t0)
     assert wait_for(lambda: abs(s.operator.tracker[-1]["spool"][0]) < 0.01, 5.0)   # valve 1 neutral in the rig
     assert s.operator.command("mode", mode="hold")["accepted"] is False
@@ -319,8 +439,14 @@ def w_boot(s: System, t0: float) -> bool:
 
 
 def test_the_bus_killed_and_restarted(system):
+    """The loop survives the bus; the rig reconnects by itself, the gateway reopens the bus;
+    the safe state stays latched until ``reset``. Then compensation resumes: the valves'
+    FAULT_HOLD (setpoint timeout while the bus was down) is reset by the gateway's
+    fault-reset edge on the operator's reset."""
     s = system
     t0 = _compensating(s)
+    reconnects0 = s.rig_fault({"op": "status"})["reconnects"]
+    connections0 = s.watch.connections
     t_kill = s.kill("bus")
     ev = _safe_event(s, t0)
     assert ev["fault"].startswith("bus vcan0: connection lost"), ev
@@ -328,42 +454,36 @@ def test_the_bus_killed_and_restarted(system):
     n = _cycles(s)
     assert wait_for(lambda: _cycles(s) > n + 100, 5.0)               # the loop and its Zenoh side go on
     s.start_process("bus")                                            # same port
-    assert wait_for(lambda: s.rig_fault({"op": "status"})["reconnects"] >= 1, 10.0)   # the rig by itself
+    assert wait_for(lambda: s.rig_fault({"op": "status"})["reconnects"] > reconnects0, 10.0)   # the rig by itself
     assert wait_for(lambda: s.operator.health_since(t_kill, "bus_back"), 15.0)
-    assert s.watch.connections >= 2
+    assert wait_for(lambda: s.watch.connections > connections0, 5.0)
     st = s.rig_fault({"op": "status"})
     assert st["link_up"] and all(n["nmt"] == "OPERATIONAL" for n in st["nodes"].values())
     assert s.operator.last_state().get("safe") is True                # latched until reset
-
-
-def test_compensation_resumes_after_the_bus_is_back(system):
-    """The valves' FAULT_HOLD (setpoint timeout while the bus was down) is reset by the gateway's
-    fault-reset edge on the operator's reset."""
-    assert system.compensate(15.0), system.operator.last_state().get("faults")
+    assert s.compensate(15.0), s.operator.last_state().get("faults")
 
 
 def test_gateway_sigkill_valves_go_neutral_by_their_own_watchdogs(system):
     """valve1/2: setpoint watchdog (EMCY 0x8250, shorter than the consumer heartbeat time);
-    valve3 (no setpoint watchdog here): the master heartbeat consumer (EMCY 0x8130)."""
+    valve3 (no setpoint watchdog here): the master heartbeat consumer (EMCY 0x8130). Then
+    the restarted gateway's start-up resets the valves' FAULT_HOLD and compensation resumes."""
     s = system
     _compensating(s)                       # valves ACTIVE: their setpoint watchdog armed
     t_kill = s.kill("gateway")
-    assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_HEARTBEAT), 10.0)
-    assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_SETPOINT), 10.0)
-    st = s.rig_fault({"op": "status"})["nodes"]
-    assert [st[v]["state"] for v in ("valve1", "valve2", "valve3")] == ["FAULT_HOLD"] * 3
-    assert st["valve3"]["hb_lost"] is True and st["valve3"]["emcy_sent"][-1] == EMCY_HEARTBEAT
-    assert st["valve1"]["emcy_sent"][-1] == EMCY_SETPOINT
-    assert {f.cob_id for f in s.watch.emcy_since(t_kill, EMCY_HEARTBEAT)} == {0x97}
-    t = time.time()
-    assert wait_for(lambda: [d for d in s.operator.tracker_between(t, math.inf)
-                             if all(abs(u) < 0.01 for u in d["spool"])], 5.0)       # spools neutral in the rig
-    s.start_process("gateway")
-
-
-def test_compensation_resumes_after_a_gateway_restart(system):
-    """The restarted gateway's start-up resets the valves' FAULT_HOLD."""
-    assert system.compensate(15.0), system.operator.last_state().get("faults")
+    try:
+        assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_HEARTBEAT), 10.0)
+        assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_SETPOINT), 10.0)
+        st = s.rig_fault({"op": "status"})["nodes"]
+        assert [st[v]["state"] for v in ("valve1", "valve2", "valve3")] == ["FAULT_HOLD"] * 3
+        assert st["valve3"]["hb_lost"] is True and st["valve3"]["emcy_sent"][-1] == EMCY_HEARTBEAT
+        assert st["valve1"]["emcy_sent"][-1] == EMCY_SETPOINT
+        assert {f.cob_id for f in s.watch.emcy_since(t_kill, EMCY_HEARTBEAT)} == {0x97}
+        t = time.time()
+        assert wait_for(lambda: [d for d in s.operator.tracker_between(t, math.inf)
+                                 if all(abs(u) < 0.01 for u in d["spool"])], 5.0)       # spools neutral in the rig
+    finally:
+        s.start_process("gateway")
+    assert s.compensate(15.0), s.operator.last_state().get("faults")
 
 
 def test_a_valve_emcy_enters_the_safe_state(system):

@@ -446,10 +446,12 @@ def test_a_command_flood_is_answered_one_reply_per_query(cmd_zenoh) -> None:
 
 
 # --------------------------------------------------------------------------- the whole system, one per module
-# Tests below run in file order on one system (router, bus, rig, platform, gateway as processes).
+# Tests below share one system (router, bus, rig, platform, gateway as processes), but none relies
+# on another's leftovers (they pass in any order: pytest --reverse): each starts with ready() or
+# ensure_compensating() and compares counters as before/after differences of what it injected.
 from simulated_bus.mru_faults import fault_key  # noqa: E402
 from simulated_bus.proc import python_cmd, run_process  # noqa: E402
-from simulated_bus.system import System, wait_for  # noqa: E402
+from simulated_bus.system import PROCESS_ORDER, System, wait_for  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -482,7 +484,18 @@ def other_fault(s: System, t_s: float) -> bool:
     return any(not str(h.get("fault", "")).startswith("mru") for h in s.operator.health_since(t_s, "safe_state"))
 
 
+def ready(s: System) -> None:
+    """Every process running (a test that failed half-way may have left one stopped), no MRU
+    fault set, and a state sample of the gateway running now received (not an earlier one's)."""
+    for name in PROCESS_ORDER:
+        if not s.alive(name):
+            s.start_process(name)
+    mru_fault(s, mode="none")
+    assert s.wait_state(lambda st: True, time.time()), "no state from the gateway"
+
+
 def ensure_compensating(s: System) -> None:
+    ready(s)
     st = s.operator.last_state()
     if st.get("mode") != "compensate" or st.get("safe"):
         assert s.compensate()
@@ -494,6 +507,7 @@ def states_since(s: System, t_s: float) -> list[dict]:
 
 
 def test_sys_fault_channel_validates_requests(system: System) -> None:
+    ready(system)
     r = system.operator.query(fault_key(system.keys.prefix), {"mode": "melt"})
     assert r["accepted"] is False and "mru_fault.mode" in r["reason"]
     r = system.operator.query(fault_key(system.keys.prefix), {"mode": "jump", "offset": "1; rm -rf /"})
@@ -511,6 +525,7 @@ def counters(st: dict) -> Counter:
 
 def test_sys_isolated_bad_samples_leave_compensation_running(system: System) -> None:
     s = system
+    ready(s)
     assert s.compensate()
     t0 = time.time()
     before = counters(s.operator.last_state())
@@ -550,6 +565,7 @@ def test_sys_a_stalled_feed_in_compensate_is_the_safe_state_latched_until_reset(
 
 def test_sys_a_stopped_feed_refuses_compensate_and_hold_carries_on(system: System) -> None:
     s = system
+    ensure_compensating(s)                                  # not latched: hold is accepted
     assert s.operator.command("mode", mode="hold")["accepted"]
     assert wait_for(lambda: s.operator.last_state().get("mode") == "hold")
     t0 = time.time()
@@ -589,6 +605,7 @@ def test_sys_a_second_platform_process_on_the_key_does_not_disturb_compensation(
 def test_sys_zenoh_router_restart_pauses_telemetry_not_the_loop(system: System) -> None:
     s = system
     op = s.operator
+    ensure_compensating(s)                                  # not latched: hold is accepted
     assert op.command("mode", mode="hold")["accepted"]
     assert wait_for(lambda: op.last_state().get("mode") == "hold")
     before = op.last_state()
@@ -646,6 +663,7 @@ def test_sys_a_command_flood_is_answered_and_the_loop_keeps_its_state(system: Sy
                          ids=[m[0] for m in MALFORMED[:5] + MALFORMED[6:]])
 def test_sys_malformed_commands_to_the_gateway_are_refused(system: System, what, name, payload, encoding,
                                                            reason) -> None:
+    ready(system)
     op = system.operator
     c0 = op.last_state()["cmd"]
     r = raw_query(op.session, op.keys.cmd(name), payload, encoding)
@@ -656,24 +674,46 @@ def test_sys_malformed_commands_to_the_gateway_are_refused(system: System, what,
 
 def test_sys_a_restarted_mru_sequence_is_taken_afresh_after_resync_s(system: System) -> None:
     s = system
+    ensure_compensating(s)                                  # not latched: hold is accepted
     assert s.operator.command("mode", mode="hold")["accepted"]
     t0 = time.time()
     resyncs = s.operator.last_state()["mru_filter"]["resyncs"]
+    seq0 = s.operator.last_state()["mru_filter"]["rejected"].get("sequence", 0)
     mru_fault(s, mode="seq_reset")                          # the MRU "reboots": seq counts from 1 again
     assert wait_for(lambda: s.operator.health_since(t0, "mru_resync"), 10.0)
     assert s.operator.health_since(t0, "mru_resync")[0]["detail"].startswith("nothing accepted for")
     assert wait_for(lambda: s.operator.last_state()["mru_filter"]["resyncs"] == resyncs + 1, 10.0)
     assert wait_for(lambda: (s.operator.last_state().get("mru_age_s") or 1.0) < 0.1, 10.0)
-    assert s.operator.last_state()["mru_filter"]["rejected"].get("sequence", 0) > 50    # the lockout, 1 s of it
+    assert s.operator.last_state()["mru_filter"]["rejected"].get("sequence", 0) > seq0   # the lockout's samples
 
 
 def test_sys_the_gateway_counted_every_rejection_by_reason(system: System) -> None:
+    """The gateway's exit summary against what this test injected: MRU samples rejected by
+    reason and undecodable ones, malformed commands, each as a difference from its counters
+    before; then the gateway is started again for the next test."""
     s = system
-    assert s.stop_process("gateway") == 0
-    summary = s.gateway_summary()
-    assert summary is not None
-    rej = summary["mru_rejected"]
-    assert rej.get("nonfinite", 0) >= 3 and rej.get("jump", 0) >= 1 and rej.get("sequence", 0) >= 10, rej
-    assert rej.get("source", 0) > 50 and summary["mru_undecodable"] >= 9, summary
-    assert summary["mru_accepted"] > 100 and summary["cycles"] > 0, (summary["mru_accepted"], rej)
-    assert summary["cmd"]["malformed"] >= 7 and summary["cmd"]["received"] >= 300, summary["cmd"]
+    op = s.operator
+    ensure_compensating(s)
+    before = op.last_state()
+    for req in ({"mode": "inf", "count": 3}, {"mode": "jump", "offset": 0.05}, {"mode": "not_json", "count": 2}):
+        mru_fault(s, **req)
+        wait_fault_done(s)
+    for name, payload in (("mode", b"{not json"), ("mode", b'["hold"]')):
+        assert raw_query(op.session, op.keys.cmd(name), payload, "application/json")["accepted"] is False
+    expected = Counter({"nonfinite": 3, "jump": 1, "undecodable": 2})    # inf as valid JSON; garbage bytes
+    assert wait_for(lambda: counters(op.last_state()) - counters(before) == expected, 10.0), \
+        counters(op.last_state()) - counters(before)
+    assert wait_for(lambda: op.last_state()["cmd"]["malformed"] - before["cmd"]["malformed"] == 2, 10.0)
+    try:
+        assert s.stop_process("gateway") == 0
+        summary = s.gateway_summary()
+        assert summary is not None
+        got = Counter(summary["mru_rejected"])
+        got["undecodable"] = summary["mru_undecodable"]
+        assert got - counters(before) == expected, got - counters(before)
+        assert summary["mru_accepted"] > before["mru_filter"]["accepted"], summary["mru_accepted"]
+        assert summary["cmd"]["malformed"] - before["cmd"]["malformed"] == 2, summary["cmd"]
+        assert summary["cmd"]["received"] > before["cmd"]["received"] and summary["cycles"] > before["loop"]["cycles"]
+    finally:
+        if not s.alive("gateway"):
+            s.start_process("gateway")

@@ -25,8 +25,9 @@ from hil.loop import ControlLoop
 from hil.mru import MruFilter
 from hil.params import load_config
 from simulated_bus.proc import python_cmd, run_process
+from simulated_bus.system import wait_for
 from simulated_bus.vbus import run_server_process
-from tests.test_devices_processes import RIG_READY, rig_file, wait_for
+from tests.helpers import RIG_READY, rig_file
 
 
 def _started(rig) -> DeviceSet:

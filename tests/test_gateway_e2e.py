@@ -1,15 +1,17 @@
 """The whole system, each part its own process: Zenoh router, virtual CAN bus,
 simulated rig (with the tracker), Stewart platform simulator, gateway (`hil run`),
-and this test as the operator and subscriber. Tests run in file order on one
-system: commands, compensation, stop latching, a silent device, a clean shutdown.
-Every process is stopped by its pid at the end, also on failure.
+and this test as the operator and subscriber: commands, compensation, stop latching,
+a silent device, a clean shutdown. The system is shared by the module, but no test
+relies on another's leftovers (they pass in any order: ``pytest --reverse``): each
+starts with :func:`_idle`, which restarts what an earlier test stopped, resets the
+latches and waits for a fresh "idle, not stopped, not safe" state. Every process is
+stopped by its pid at the end, also on failure.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -27,35 +29,60 @@ def system(tmp_path_factory):
     # above the VM's stalls (up to ~35 ms, more while the rest of the suite has just run)
     s = System(tmp_path_factory.mktemp("e2e"), RIG, tolerant=True, record_frames=False, watch_bus=False)
     with s:
-        yield s.operator, s.procs
+        yield s
     for name, p in s.procs.items():        # nothing left behind
         assert not p.alive(), f"{name} still running"
         with pytest.raises(ProcessLookupError):
             os.kill(p.pid, 0)
 
 
-def test_commands_are_answered(system):
-    op, _ = system
-    assert wait_for(lambda: op.last_state().get("mode") == "idle")
+def _idle(s: System) -> float:
+    """Every process running (a rig restarted means a gateway restarted: its start-up brings
+    the new devices up), stop and faults reset, mode idle; returns time.time() once a state
+    published after that says "idle, not stopped, not safe"."""
+    if not s.alive("rig"):
+        if s.alive("gateway"):
+            s.stop_process("gateway")
+        s.start_process("rig")
+    if not s.alive("gateway"):
+        s.start_process("gateway")
+    op = s.operator
     assert wait_for(lambda: op.alive and op.alive[-1] is True)
+    t = time.time()
+    assert wait_for(lambda: op.command("reset")["accepted"] and op.command("mode", mode="idle")["accepted"], 10.0)
+    assert s.wait_state(lambda st: st.get("mode") == "idle" and not st.get("stopped") and not st.get("safe"), t), \
+        op.last_state().get("faults")
+    return time.time()
+
+
+def test_commands_are_answered(system):
+    s = system
+    op = s.operator
+    t = _idle(s)
     r = op.command("mode", mode="sideways")
     assert r["accepted"] is False and "not one of" in r["reason"]
     assert op.command("launch")["accepted"] is False
+    assert s.wait_state(lambda st: st.get("mode") == "idle", time.time())     # refused: nothing changed
     assert op.command("mode", mode="hold") == {"accepted": True}
-    assert wait_for(lambda: op.last_state().get("mode") == "hold")
+    assert s.wait_state(lambda st: st.get("mode") == "hold", t)
 
 
 def test_compensation_within_a_loose_bound(system):
-    op, _ = system
+    s = system
+    op = s.operator
+    _idle(s)
     assert wait_for(lambda: op.command("mode", mode="compensate")["accepted"], 10.0)
-    assert wait_for(lambda: op.last_state().get("mode") == "compensate")
+    t = time.time()
+    assert s.wait_state(lambda st: st.get("mode") == "compensate", t)
     target = op.last_state()["target_earth_m"]
     time.sleep(10.0)                                 # 3 s ramp, then compensating
     st = op.last_state()
     assert st["mode"] == "compensate" and not st["safe"], st.get("faults")
+    window_s = 5.0
     with op.lock:
-        recent = [d for d in op.tracker if d["t_s"] > time.time() - 5.0]
-    assert len(recent) > 100
+        recent = [d for d in op.tracker if d["t_s"] > time.time() - window_s]
+    # the tracker's samples cover the window (their number depends on the machine: 50 Hz at best)
+    assert len(recent) >= 10 and recent[-1]["t_s"] - recent[0]["t_s"] > 0.8 * window_s, len(recent)
     err = [math.hypot(d["tool_earth_m"][0] - target[0], d["tool_earth_m"][1] - target[1]) for d in recent]
     heave = [abs(d["heave_m"]) for d in recent]
     assert max(heave) > 0.005                        # the platform moves
@@ -68,31 +95,43 @@ def test_compensation_within_a_loose_bound(system):
 
 
 def test_stop_latches_until_reset(system):
-    op, _ = system
+    s = system
+    op = s.operator
+    _idle(s)
+    assert op.command("mode", mode="hold")["accepted"]
+    t = time.time()
+    assert s.wait_state(lambda st: st.get("mode") == "hold", t)
     assert op.command("stop") == {"accepted": True}
-    assert wait_for(lambda: op.last_state().get("stopped") is True and op.last_state().get("mode") == "idle")
+    assert s.wait_state(lambda st: st.get("stopped") is True and st.get("mode") == "idle", t)
     r = op.command("mode", mode="hold")
     assert r == {"accepted": False, "reason": "stop is latched: send reset first"}
-    assert wait_for(lambda: all(abs(v) < 0.01 for v in op.tracker[-1]["spool"]))     # valves neutral in the rig
+    t_stop = time.time()
+    assert wait_for(lambda: [d for d in op.tracker_between(t_stop, math.inf)
+                             if all(abs(v) < 0.01 for v in d["spool"])])          # valves neutral in the rig
     assert op.command("reset")["accepted"]
-    assert wait_for(lambda: op.last_state().get("stopped") is False)
+    assert s.wait_state(lambda st: st.get("stopped") is False, time.time())
     assert op.command("mode", mode="hold")["accepted"]
-    assert wait_for(lambda: op.last_state().get("mode") == "hold")
+    assert s.wait_state(lambda st: st.get("mode") == "hold", time.time())
 
 
 def test_a_silent_rig_puts_the_gateway_in_the_safe_state(system):
-    op, procs = system
-    procs["rig"].stop(sig=signal.SIGKILL)            # every device falls silent at once
-    assert wait_for(lambda: any(h.get("event") == "safe_state" for h in op.health), 10.0)
-    ev = next(h for h in op.health if h.get("event") == "safe_state")
+    s = system
+    op = s.operator
+    _idle(s)
+    t_kill = s.kill("rig")                            # SIGKILL: every device falls silent at once
+    assert wait_for(lambda: op.health_since(t_kill, "safe_state"), 10.0)
+    ev = op.health_since(t_kill, "safe_state")[0]
     assert "silent" in ev["fault"] or "heartbeat" in ev["fault"]
-    assert wait_for(lambda: op.last_state().get("safe") is True)
+    assert s.wait_state(lambda st: st.get("safe") is True, t_kill)
     assert op.command("mode", mode="hold")["accepted"] is False
 
 
 def test_gateway_stops_cleanly_on_sigterm(system):
-    op, procs = system
-    gw = procs["gateway"]
-    assert gw.stop(timeout=10.0) == 0                # SIGTERM: safe state, recordings flushed, exit 0
+    s = system
+    op = s.operator
+    _idle(s)
+    n_alive = len(op.alive)
+    gw = s.procs["gateway"]
+    assert s.stop_process("gateway", timeout_s=10.0) == 0     # SIGTERM: safe state, recordings flushed, exit 0
     assert any(line.startswith("{") for line in gw.lines)
-    assert wait_for(lambda: op.alive and op.alive[-1] is False, 10.0)
+    assert wait_for(lambda: len(op.alive) > n_alive and op.alive[-1] is False, 10.0)

@@ -10,36 +10,9 @@ import time
 
 import pytest
 
-from hil.loop import COMPENSATE, HOLD, IDLE, ControlLoop
-from hil.mru import MruFilter
+from hil.loop import COMPENSATE, HOLD, IDLE
 from hil.params import load_config
-from hil.sim import SimHardware
-
-
-class Harness:
-    def __init__(self, overrides=None):
-        self.cfg = load_config(overrides=overrides or {"sim": {"seed": 4}})
-        self.hw = SimHardware(self.cfg)
-        self.mru = MruFilter(self.cfg.mru)
-        self.health = []
-        self.loop = ControlLoop(self.cfg, self.hw, self.mru, publish_health=self.health.append, clock=self.hw.clock)
-        self.seq = 0
-        self.feed = True
-
-    def offer_mru(self, **changes):
-        (h, hd, ph, phd), _ = self.hw.motion(self.hw.t_s)
-        self.seq += 1
-        d = {"t_s": self.hw.t_s, "seq": self.seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
-             "pitch_rate_rad_s": phd}
-        d.update(changes)
-        return self.mru.offer(d, time.monotonic())
-
-    def run(self, seconds: float):
-        n = round(seconds * self.cfg.controller.rate_hz)
-        for k in range(n):
-            if self.feed and k % 5 == 0:      # MRU at 100 Hz, loop at 500 Hz
-                self.offer_mru()
-            self.loop.cycle()
+from tests.helpers import Harness
 
 
 def test_idle_keeps_the_valves_neutral_and_hold_keeps_the_tool_still():
@@ -290,3 +263,38 @@ def test_a_reset_restarts_the_late_share_memory():
     h.hw.silent = {"pot3 TPDO1"}                 # one sporadic miss after the reset: no fault
     h.loop.cycle()
     assert not h.loop.safe, h.loop.faults
+
+
+# --------------------------------------------------------------------------- the cycle's budget, per stage
+def test_stage_times_are_the_differences_of_the_cycle_boundaries():
+    from hil.loop import STAGES, LoopStats
+
+    st = LoopStats(size=8)
+    for k in range(10):                           # wraps the ring: only the last 8 cycles count
+        bounds = [0.0]
+        for j in range(len(STAGES)):
+            bounds.append(bounds[-1] + (j + 1) * 1e-6 * (1 + k))
+        st.record_stages(bounds)
+        st.record(0.0, 0.0, 0.0)
+    got = st.stages_us()
+    assert list(got) == list(STAGES)
+    for j, name in enumerate(STAGES):             # cycles k = 2..9: stage j took (j + 1)(1 + k) us
+        assert got[name]["p50"] == pytest.approx((j + 1) * (1 + 5.5), rel=1e-6)
+        assert got[name]["p99"] == pytest.approx((j + 1) * 10, rel=0.02)
+    last2 = st.stages_us(last=2)                  # the two most recent: k = 8, 9
+    assert last2["law"]["p50"] == pytest.approx(5 * 9.5, rel=1e-6)
+
+
+def test_a_running_loop_reports_every_stage_in_its_summary_and_telemetry():
+    from hil.loop import STAGES
+
+    h = Harness()
+    samples = []
+    h.loop.publish = samples.append
+    h.offer_mru()
+    summary = h.loop.run(duration_s=0.3)
+    assert summary["cycles"] > 10
+    assert set(summary["stages_us"]) == set(STAGES)
+    assert all(v["p99"] >= v["p50"] >= 0.0 for v in summary["stages_us"].values())
+    assert summary["stages_us"]["telemetry"]["p99"] > 0.0       # some cycles published a sample
+    assert samples and set(samples[-1]["loop"]["stages_us"]) == set(STAGES)

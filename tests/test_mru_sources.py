@@ -8,7 +8,7 @@ import dataclasses
 import pytest
 
 from hil.mru import MruFilter, MruLimits
-from tests.test_loop import Harness
+from tests.helpers import Harness
 
 
 def sample(seq: int, t_s: float, heave_m: float = 0.0, source: str | None = "mru-a") -> dict:

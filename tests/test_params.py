@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from hil.params import ConfigError, default_config, load_config
+from hil.params import ConfigError, check_live, default_config, load_config
 
 
 def test_defaults_load_and_carry_the_paper_values():
@@ -69,3 +69,36 @@ def test_cli_missing_config_file_exit_2(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "hil", "sim", "--config", str(tmp_path / "nope.toml")],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "cannot read" in proc.stderr
+
+
+@pytest.mark.parametrize("q0, field", [
+    ([1.11, 1.30, 0.04], "sim.q0[0]"),      # 10 mrad above q_min = 1.1, margin 0.02
+    ([2.69, 1.30, 0.04], "sim.q0[0]"),      # 10 mrad below q_max = 2.7
+    ([1.45, 0.99, 0.04], "sim.q0[1]"),
+    ([1.45, 2.19, 0.04], "sim.q0[1]"),
+    ([1.45, 1.30, 0.004], "sim.q0[2]"),     # 4 mm above q_min = 0, margin 5 mm
+    ([1.45, 1.30, 0.196], "sim.q0[2]"),
+])
+def test_live_check_refuses_a_start_inside_the_limit_margins(q0, field):
+    cfg = load_config(overrides={"sim": {"q0": q0}})     # inside the joint limits: load_config accepts it
+    with pytest.raises(ConfigError) as exc:
+        check_live(cfg, 500.0)
+    msg = str(exc.value)
+    assert msg.startswith(field + ":") and "loop.limit_margin" in msg and "\n" not in msg
+
+
+def test_live_check_accepts_the_defaults_and_a_start_just_inside_the_margins():
+    check_live(default_config(), 500.0)
+    cfg = load_config(overrides={"sim": {"q0": [1.131, 2.179, 0.0061]}, "loop": {"limit_margin": [0.03, 0.02, 0.006]}})
+    check_live(cfg, 500.0)                                # 1 mrad, 1 mrad, 0.1 mm inside
+    narrow = load_config(overrides={"sim": {"q0": [1.11, 1.30, 0.04]}, "loop": {"limit_margin": [0.005, 0.02, 0.005]}})
+    check_live(narrow, 500.0)                             # 1.11 with a 5 mrad margin is fine
+
+
+def test_cli_run_refuses_a_start_inside_the_margins_exit_2(tmp_path):
+    p = tmp_path / "q0.toml"
+    p.write_text("[sim]\nq0 = [1.11, 1.30, 0.04]\n")
+    proc = subprocess.run([sys.executable, "-m", "hil", "run", "--config", str(p), "--duration", "1"],
+                          capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "sim.q0[0]" in lines[0], proc.stderr[-600:]

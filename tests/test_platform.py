@@ -73,7 +73,7 @@ def test_motion_is_the_scaled_wave_and_its_derivative_after_the_ramp(motion):
     s = motion.sample(T_AFTER)
     assert np.allclose(s.heave_m, SEA.heave_scale * z[0], rtol=0.0, atol=1e-14)
     assert np.allclose(s.pitch_rad, SEA.pitch_scale_rad_s_m * z[1], rtol=0.0, atol=1e-14)
-    # the down-scaled sea state of docs/paper.md ("What the paper does not give"): heave of about +-0.1 m, a few degrees of pitch
+    # the down-scaled sea state of docs/paper.md: heave of about +-0.1 m, a few degrees of pitch
     long = motion.sample(np.arange(RAMP, RAMP + 1800.0, 0.5))
     assert 0.03 < 4 * np.std(long.heave_m) < 0.5
     assert 0.005 < np.max(np.abs(long.pitch_rad)) < 0.2

@@ -94,15 +94,30 @@ def test_json_payloads_decode_or_raise_value_error(payload, encoding):
 
 
 _DS = DeviceSet(RIG)   # never opened: the receive callbacks are exercised directly
+_NMT_STATES = (0x00, 0x04, 0x05, 0x7F)   # CiA 301 heartbeat: boot-up, stopped, operational, pre-operational
 
 
-@given(st.sampled_from(sorted(_DS._slots) + [0x70B, 0x715, 0x08B, 0x095]), st.binary(max_size=10))
-def test_device_set_receive_path_counts_bad_frames(cob, data):
-    before = _DS.stats.bad_frames
+def _frame_length(cob: int) -> int:
+    """The DLC a well-formed frame on ``cob`` has: heartbeat 1, EMCY 8, a TPDO its mapping's."""
+    return 1 if cob >= 0x700 else 8 if cob < 0x100 else _DS._slots[cob].codec.dlc
+
+
+@given(st.sampled_from(sorted(_DS._slots) + [0x70B, 0x715, 0x08B, 0x095]), st.data())
+def test_device_set_receive_path_counts_bad_frames(cob, draw):
+    n = _frame_length(cob)
+    data = draw.draw(st.one_of(st.binary(max_size=10), st.binary(min_size=n, max_size=n)), label="data")
+    bad = len(data) != n or (cob >= 0x700 and data[0] & 0x7F not in _NMT_STATES)   # the expected verdict
+    s = _DS.stats
+    s.last_bad = ""
+    before = (s.bad_frames, s.emcy, s.implausible)
     if cob >= 0x700:
         _DS._on_heartbeat(cob, bytearray(data), 0.0)
     elif cob < 0x100:
         _DS._on_emcy(cob, bytearray(data), 0.0)
     else:
         _DS._on_tpdo(cob, bytearray(data), 0.0)
-    assert _DS.stats.bad_frames in (before, before + 1)
+    assert s.bad_frames == before[0] + bad, (hex(cob), data.hex())
+    if bad:
+        assert s.last_bad and (s.emcy, s.implausible) == before[1:]      # the reason kept, nothing else counted
+    elif cob < 0x100:
+        assert s.emcy == before[1] + 1                     # a well-formed EMCY is counted as one

@@ -1,0 +1,179 @@
+"""The gateway end to end on kernel SocketCAN vcan0 (QEMU guest, 20 Hz), with can-utils
+on the other end: ``candump -L`` records and this test decodes the log, ``cangen``
+floods unknown ids, ``cansend`` resets a node, ``ip link set vcan0 down`` takes the
+interface away under the gateway.
+
+One system (router, simulated rig on vcan0, platform, gateway; the processes a user
+starts) for the module, because each process takes tens of seconds to start in the
+guest; every test starts from ``reset`` + ``compensate`` and leaves nothing that the
+next one needs.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import pytest
+from vcan_support import (
+    CHANNEL,
+    GUEST_CONTROL,
+    RATE_HZ,
+    candump,
+    guest_system,
+    ip_link,
+    per_sync_counts,
+    read_candump_log,
+    rig_edit,
+    start_system,
+    tool,
+)
+
+from devices.config import load_rig_config
+from devices.valve import STATE_HOLD, ValveDriver
+from simulated_bus.system import System, wait_for
+
+pytestmark = pytest.mark.vcan
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    s = guest_system(tmp_path_factory.mktemp("vcan-system"), rig_name="vcan", control=GUEST_CONTROL, record_frames=False,
+               watch_bus=False, start=(), rig_edit=rig_edit(RATE_HZ))
+    try:
+        start_system(s)
+        yield s
+    finally:
+        s.close()
+
+
+def _compensating(s: System) -> None:
+    assert s.compensate(120.0), f"not compensating: {s.operator.last_state()} | {s.operator.health[-3:]}"
+
+
+def _bus_counters(s: System) -> dict:
+    return dict(s.operator.last_state().get("bus") or {})
+
+
+def _safe_events(s: System, t0: float, event: str = "safe_state") -> list[dict]:
+    return s.operator.health_since(t0, event)
+
+
+def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
+    s = system
+    rig = load_rig_config(s.rig_path)
+    tpdos = {p.cob_id for d in rig.devices for p in d.tpdos}
+    rpdos = {p.cob_id for d in rig.devices for p in d.rpdos}
+    valves = {v.dev.rpdos[0].cob_id: v for v in (ValveDriver(d) for d in rig.devices if d.profile == "cia408")}
+    master_hb = 0x700 + rig.gateway.node_id
+    log = tmp_path / "gateway.log"
+    with candump(log):
+        _compensating(s)
+        t_on = time.time()
+        time.sleep(4.0)
+        before = _bus_counters(s)
+        t_flood = time.time()
+        with tool("cangen", CHANNEL, "-I", "7FF", "-L", "8", "-D", "r", "-g", "0.2"):
+            time.sleep(4.0)
+        t_flood_end = time.time()
+        time.sleep(1.0)
+        after = _bus_counters(s)
+        st = s.operator.last_state()
+        assert st.get("mode") == "compensate" and not st.get("safe"), f"the flood stopped compensation: {st}"
+        assert s.operator.command("stop").get("accepted")
+        t_stop = time.time()
+        assert s.wait_state(lambda d: d.get("stopped") and d.get("mode") == "idle", t_stop, 20.0)
+        refused = s.operator.command("mode", mode="compensate")            # latched until reset
+        assert not refused.get("accepted") and "latched" in refused.get("reason", ""), refused
+        time.sleep(3.0)
+    frames = read_candump_log(log)
+    assert frames, "candump recorded nothing"
+
+    # SYNC at the configured rate, before and during the flood (the loop keeps its rate)
+    period_s = 1.0 / RATE_HZ
+    for a, b in ((t_on, t_flood), (t_flood, t_flood_end)):
+        syncs = [f.t_s for f in frames if f.cob_id == rig.gateway.sync_cob_id and a <= f.t_s <= b]
+        assert len(syncs) > 10, f"{len(syncs)} SYNCs in {b - a:.1f} s"
+        med = statistics.median(y - x for x, y in zip(syncs, syncs[1:]))
+        assert med == pytest.approx(period_s, rel=0.2), f"median SYNC period {1e3 * med:.1f} ms"
+
+    # every TPDO (7 devices answer) and every RPDO of the rig file once per SYNC
+    counts = per_sync_counts(frames, rig.gateway.sync_cob_id, tpdos | rpdos, t_on, t_stop)
+    assert len(counts) > 50
+    for cob in sorted(tpdos | rpdos):
+        once = sum(c[cob] == 1 for c in counts) / len(counts)
+        assert once >= 0.9, f"0x{cob:03X} once per SYNC in only {100 * once:.0f} % of {len(counts)} cycles"
+    # the master's heartbeat, never silent for as long as the valves tolerate
+    hb = [f.t_s for f in frames if f.cob_id == master_hb and t_on <= f.t_s <= t_stop]
+    assert len(hb) > 10
+    limit_s = min(d.consumer_heartbeat_ms for d in rig.devices if d.profile == "cia408") / 1000.0
+    assert max(y - x for x, y in zip(hb, hb[1:])) < limit_s
+    # compensating: setpoints moved; after the stop: HOLD and spool 0, every valve, every cycle
+    neutral = {cob: v.encode_command(STATE_HOLD, 0.0) for cob, v in valves.items()}
+    assert any(f.data != neutral[f.cob_id] for f in frames if f.cob_id in neutral and t_on <= f.t_s <= t_stop)
+    late = [f for f in frames if f.cob_id in neutral and f.t_s > t_stop + 1.0]
+    assert len(late) >= 3 * len(neutral)
+    assert all(f.data == neutral[f.cob_id] for f in late), [f for f in late if f.data != neutral[f.cob_id]][:3]
+
+    # the flood: cangen's frames are on the bus (candump saw them) but never reach the
+    # gateway's socket: the kernel filter (devices.deviceset.gateway_filters) drops them
+    flood = sum(f.cob_id == 0x7FF for f in frames)
+    assert flood > 1000, f"cangen sent only {flood} frames"
+    assert after["unknown_ids"] == before["unknown_ids"]
+    assert after["frames"] - before["frames"] < flood
+
+
+def test_nmt_reset_by_cansend_safe_state_then_reset_and_compensate(system):
+    s = system
+    _compensating(s)
+    pot = load_rig_config(s.rig_path).device("pot3")
+    t = time.time()
+    subprocess_run("cansend", CHANNEL, f"000#81{pot.node_id:02X}")
+    assert wait_for(lambda: _safe_events(s, t), 20.0), s.operator.health[-3:]
+    faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
+    assert "pot3" in faults or f"node {pot.node_id}" in faults, faults
+    assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), 20.0)
+    _compensating(s)       # the operator's reset re-initialises pot3, compensate again
+
+
+def test_a_silent_device_safe_state_and_the_valves_neutral(system):
+    s = system
+    _compensating(s)
+    t = time.time()
+    assert s.rig_fault({"op": "silent", "device": "encoder1", "what": "all"}).get("ok", True) is not False
+    try:
+        assert wait_for(lambda: _safe_events(s, t), 20.0), s.operator.health[-3:]
+        faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
+        assert "encoder1" in faults, faults
+        assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), 20.0)
+        status = s.rig_fault({"op": "status"})
+        valves = {k: v for k, v in status["nodes"].items() if k.startswith("valve")}
+        assert len(valves) == 3 and all(v["state"] in ("HOLD", "FAULT_HOLD") for v in valves.values()), valves
+    finally:
+        s.rig_fault({"op": "resume", "device": "encoder1"})
+    _compensating(s)
+
+
+def test_interface_down_under_the_gateway_safe_state_bus_back_after_up(system):
+    s = system
+    _compensating(s)
+    t = time.time()
+    ip_link("down")
+    try:
+        assert wait_for(lambda: s.operator.health_since(t, "bus_lost"), 20.0), s.operator.health[-3:]
+        lost = s.operator.health_since(t, "bus_lost")[0]["fault"]
+        assert "Network is down" in lost and lost.split(":")[0] in ("send", "receive"), lost
+        assert wait_for(lambda: _safe_events(s, t), 10.0)
+        time.sleep(2.0)
+        st = s.operator.last_state()
+        assert st.get("safe") and st.get("mode") == "idle"
+    finally:
+        ip_link("up")
+    assert wait_for(lambda: s.operator.health_since(t, "bus_back"), 60.0), s.operator.health[-3:]
+    _compensating(s)
+
+
+def subprocess_run(*argv: str) -> None:
+    import subprocess
+
+    subprocess.run(list(argv), check=True, timeout=30)
