@@ -17,7 +17,7 @@ from simulated_bus.vbus import VirtualBusServer
 
 @pytest.fixture
 def server():
-    srv = VirtualBusServer(hold_s=0.0).start()
+    srv = VirtualBusServer(hold_s=0.0, wire_time=False).start()   # the client, not the wire
     yield srv
     srv.stop()
 
@@ -74,7 +74,7 @@ def test_recv_times_out_with_none(server):
 
 
 def test_server_gone_is_an_error_not_silence():
-    srv = VirtualBusServer(hold_s=0.0).start()
+    srv = VirtualBusServer(hold_s=0.0, wire_time=False).start()   # the client, not the wire
     a = SocketcandBus("vcan0", port=srv.port)
     try:
         srv.stop()
