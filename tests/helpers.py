@@ -22,6 +22,7 @@ from hil.loop import ControlLoop
 from hil.mru import MruFilter
 from hil.params import load_config
 from hil.sim import SimHardware
+from simulated_bus.system import wait_for
 
 __all__ = ["RIG_READY", "Harness", "cycle", "new_channel", "rig_file", "virtual_rig"]
 
@@ -105,3 +106,22 @@ class Harness:
             if self.feed and k % 5 == 0:      # MRU at 100 Hz, loop at 500 Hz
                 self.offer_mru()
             self.loop.cycle()
+
+
+def ready_idle(s) -> float:
+    """Every process running (a rig restarted means a gateway restarted: its start-up brings
+    the new devices up), stop and faults reset, mode idle; returns time.time() once a state
+    published after that says "idle, not stopped, not safe"."""
+    if not s.alive("rig"):
+        if s.alive("gateway"):
+            s.stop_process("gateway")
+        s.start_process("rig")
+    if not s.alive("gateway"):
+        s.start_process("gateway")
+    op = s.operator
+    assert wait_for(lambda: op.alive and op.alive[-1] is True)
+    t = time.time()
+    assert wait_for(lambda: op.command("reset")["accepted"] and op.command("mode", mode="idle")["accepted"], 10.0)
+    assert s.wait_state(lambda st: st.get("mode") == "idle" and not st.get("stopped") and not st.get("safe"), t), \
+        op.last_state().get("faults")
+    return time.time()

@@ -22,6 +22,7 @@ from hil import zenoh_link as zl
 from hil.dashboard.hub import GONE_BUDGET_S
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import System, wait_for
+from tests.helpers import ready_idle
 
 CHROMIUM = "/usr/bin/chromium"
 if not os.access(CHROMIUM, os.X_OK):
@@ -101,6 +102,7 @@ def _state_at(op, t_s: float) -> dict | None:
 def test_page_shows_live_telemetry_that_matches_zenoh(system, page, tmp_path):
     s, _, _ = system
     op = s.operator
+    ready_idle(s)
     assert s.compensate(), op.last_state().get("faults")
     until(page, "() => document.getElementById('mode').dataset.mode === 'compensate'")
     seen = []
@@ -147,6 +149,7 @@ def test_page_shows_live_telemetry_that_matches_zenoh(system, page, tmp_path):
 def test_stop_latches_on_the_gateway_and_the_page_shows_it(system, page):
     s, _, _ = system
     op = s.operator
+    ready_idle(s)
     t0 = time.time()
     press(page, "#b-stop")
     until(page, "() => document.getElementById('reply').dataset.accepted === 'true'")
@@ -157,8 +160,17 @@ def test_stop_latches_on_the_gateway_and_the_page_shows_it(system, page):
     assert "STOP LATCHED" in page.inner_text("#stopped")
 
 
+def _stopped(s) -> None:
+    """Every process running, then the stop latched (this test's own precondition)."""
+    ready_idle(s)
+    t0 = time.time()
+    assert s.operator.command("stop")["accepted"]
+    assert s.wait_state(lambda d: d.get("stopped") is True, t0)
+
+
 def test_compensate_while_stopped_shows_the_reason(system, page):
     s, _, _ = system
+    _stopped(s)
     # said before it is pressed ...
     until(page, "() => document.getElementById('h-compensate').textContent.includes('stop is latched')")
     assert "would-refuse" in (page.get_attribute("#b-compensate", "class") or "")
@@ -171,6 +183,8 @@ def test_compensate_while_stopped_shows_the_reason(system, page):
 
 def test_reset_clears_the_stop(system, page):
     s, _, _ = system
+    _stopped(s)
+    until(page, "() => document.getElementById('stopped').dataset.stopped === 'true'")
     t0 = time.time()
     press(page, "#b-reset")
     until(page, "() => document.getElementById('reply').dataset.command === 'reset' && "
@@ -183,6 +197,8 @@ def test_reset_clears_the_stop(system, page):
 
 def test_a_killed_gateway_is_shown_gone_within_the_budget(system, page):
     s, _, _ = system
+    ready_idle(s)
+    until(page, "() => document.getElementById('alive').dataset.alive === 'alive'")
     assert _attr(page, "#alive", "data-alive") == "alive"
     t_kill = s.kill("gateway")
     until(page, "() => document.getElementById('alive').dataset.alive === 'gone'")

@@ -3,7 +3,7 @@ simulated rig (with the tracker), Stewart platform simulator, gateway (`hil run`
 and this test as the operator and subscriber: commands, compensation, stop latching,
 a silent device, a clean shutdown. The system is shared by the module, but no test
 relies on another's leftovers (they pass in any order: ``pytest --reverse``): each
-starts with :func:`_idle`, which restarts what an earlier test stopped, resets the
+starts with :func:`tests.helpers.ready_idle`, which restarts what an earlier test stopped, resets the
 latches and waits for a fresh "idle, not stopped, not safe" state. Every process is
 stopped by its pid at the end, also on failure.
 """
@@ -19,6 +19,7 @@ import time
 import pytest
 
 from simulated_bus.system import System, wait_for
+from tests.helpers import ready_idle
 
 RIG = "e2e"
 
@@ -36,29 +37,10 @@ def system(tmp_path_factory):
             os.kill(p.pid, 0)
 
 
-def _idle(s: System) -> float:
-    """Every process running (a rig restarted means a gateway restarted: its start-up brings
-    the new devices up), stop and faults reset, mode idle; returns time.time() once a state
-    published after that says "idle, not stopped, not safe"."""
-    if not s.alive("rig"):
-        if s.alive("gateway"):
-            s.stop_process("gateway")
-        s.start_process("rig")
-    if not s.alive("gateway"):
-        s.start_process("gateway")
-    op = s.operator
-    assert wait_for(lambda: op.alive and op.alive[-1] is True)
-    t = time.time()
-    assert wait_for(lambda: op.command("reset")["accepted"] and op.command("mode", mode="idle")["accepted"], 10.0)
-    assert s.wait_state(lambda st: st.get("mode") == "idle" and not st.get("stopped") and not st.get("safe"), t), \
-        op.last_state().get("faults")
-    return time.time()
-
-
 def test_commands_are_answered(system):
     s = system
     op = s.operator
-    t = _idle(s)
+    t = ready_idle(s)
     r = op.command("mode", mode="sideways")
     assert r["accepted"] is False and "not one of" in r["reason"]
     assert op.command("launch")["accepted"] is False
@@ -70,7 +52,7 @@ def test_commands_are_answered(system):
 def test_compensation_within_a_loose_bound(system):
     s = system
     op = s.operator
-    _idle(s)
+    ready_idle(s)
     assert wait_for(lambda: op.command("mode", mode="compensate")["accepted"], 10.0)
     t = time.time()
     assert s.wait_state(lambda st: st.get("mode") == "compensate", t)
@@ -97,7 +79,7 @@ def test_compensation_within_a_loose_bound(system):
 def test_stop_latches_until_reset(system):
     s = system
     op = s.operator
-    _idle(s)
+    ready_idle(s)
     assert op.command("mode", mode="hold")["accepted"]
     t = time.time()
     assert s.wait_state(lambda st: st.get("mode") == "hold", t)
@@ -117,7 +99,7 @@ def test_stop_latches_until_reset(system):
 def test_a_silent_rig_puts_the_gateway_in_the_safe_state(system):
     s = system
     op = s.operator
-    _idle(s)
+    ready_idle(s)
     t_kill = s.kill("rig")                            # SIGKILL: every device falls silent at once
     assert wait_for(lambda: op.health_since(t_kill, "safe_state"), 10.0)
     ev = op.health_since(t_kill, "safe_state")[0]
@@ -129,7 +111,7 @@ def test_a_silent_rig_puts_the_gateway_in_the_safe_state(system):
 def test_gateway_stops_cleanly_on_sigterm(system):
     s = system
     op = s.operator
-    _idle(s)
+    ready_idle(s)
     n_alive = len(op.alive)
     gw = s.procs["gateway"]
     assert s.stop_process("gateway", timeout_s=10.0) == 0     # SIGTERM: safe state, recordings flushed, exit 0

@@ -348,7 +348,8 @@ def test_a_second_gateway_refuses_and_the_first_is_undisturbed(system, tmp_path)
     assert len(during) > 100
     bad = [d for d in during if d["mode"] != "compensate" or d["safe"] or d["faults"]]
     assert not bad, (bad[0]["mode"], bad[0]["faults"])
-    assert all(d["bus"]["foreign_frames"] == 0 for d in during)
+    f0 = before[-1]["bus"]["foreign_frames"] if before else during[0]["bus"]["foreign_frames"]
+    assert all(d["bus"]["foreign_frames"] == f0 for d in during)        # none added (an earlier test's stay)
     assert not s.operator.health_since(t0, "safe_state") and not s.operator.health_since(t0, "foreign_frames")
 
     def rms(ds: list[dict]) -> float:
