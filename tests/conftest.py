@@ -70,3 +70,18 @@ def rig_and_gateway():
         runner.stop()
         for b in buses:
             b.shutdown()
+
+
+@pytest.fixture(scope="module")
+def router():
+    """A Zenoh router on a free loopback port (no multicast) for one test module; yields the port."""
+    import zenoh
+
+    from hil import zenoh_link as zl
+
+    port = zl.free_tcp_port()
+    s = zenoh.open(zl.make_config("router", port=port))
+    try:
+        yield port
+    finally:
+        s.close()

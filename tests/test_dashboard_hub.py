@@ -14,7 +14,6 @@ import threading
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -112,16 +111,6 @@ def test_check_host():
 
 
 # ------------------------------------------------------------------ the HTTP server on loopback
-@pytest.fixture(scope="module")
-def router() -> Iterator[int]:
-    port = zl.free_tcp_port()
-    s = zenoh.open(zl.make_config("router", port=port))
-    try:
-        yield port
-    finally:
-        s.close()
-
-
 @pytest.fixture
 def served(router):
     """A dashboard on a free port, a fake gateway (publisher, command queryable, token)."""

@@ -29,16 +29,6 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 _ids = itertools.count()
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[int]:
-    port = zl.free_tcp_port()
-    s = zenoh.open(zl.make_config("router", port=port))
-    try:
-        yield port
-    finally:
-        s.close()
-
-
 @pytest.fixture
 def sessions(router: int) -> Iterator[list]:
     opened: list = []

@@ -31,16 +31,6 @@ pytest.importorskip("mcap")
 _ids = itertools.count()
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[int]:
-    port = zl.free_tcp_port()
-    s = zenoh.open(zl.make_config("router", port=port))
-    try:
-        yield port
-    finally:
-        s.close()
-
-
 @pytest.fixture
 def session(router: int) -> Iterator[zenoh.Session]:
     s = zenoh.open(zl.make_config("client", port=router))

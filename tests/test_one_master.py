@@ -359,7 +359,7 @@ def test_a_second_gateway_refuses_and_the_first_is_undisturbed(system, tmp_path)
     assert rms(during) < max(3.0 * rms(before), 5.0), (rms(before), rms(during))
 
 
-def _foreign_fault(s: System, t0: float, text: str, cob: str) -> None:
+def _assert_foreign_fault(s: System, t0: float, text: str, cob: str) -> None:
     op = s.operator
     assert wait_for(lambda: op.health_since(t0, "safe_state"), 10.0), op.health_since(t0)
     assert op.health_since(t0, "safe_state")[0]["fault"] == text
@@ -385,7 +385,7 @@ def test_sync_from_a_foreign_python_can_client_is_a_named_fault(system):
             time.sleep(0.002)
     finally:
         bus.shutdown()
-    _foreign_fault(s, t0, "another master on the bus: SYNC 0x080 from someone else", "0x080")
+    _assert_foreign_fault(s, t0, "another master on the bus: SYNC 0x080 from someone else", "0x080")
 
 
 def test_valve_rpdos_from_a_foreign_client_are_a_named_fault(system):
@@ -400,7 +400,7 @@ def test_valve_rpdos_from_a_foreign_client_are_a_named_fault(system):
         bus.send_many([(RPDO1, data)] * 5)
     finally:
         bus.shutdown()
-    _foreign_fault(s, t0, "another master on the bus: valve1 RPDO 0x215 written by someone else", "0x215")
+    _assert_foreign_fault(s, t0, "another master on the bus: valve1 RPDO 0x215 written by someone else", "0x215")
 
 
 def test_the_start_up_summary_lists_the_nodes_and_an_unknown_one(system):
