@@ -322,7 +322,7 @@ def main() -> int:
             _worker_send(int(w[0]), int(w[1]), float(w[2]), w[3] == "1")
         return 0
 
-    from simulated_bus.vbus import run_server_process
+    from simulated_bus.vbus_client import run_server_process
 
     print(f"virtual bus bench: 1 sender + 2 receivers (python-can socketcand, separate processes"
           f"{', tcp_tune' if a.tcp_tune else ''}), 8-byte frames, {a.frames:,} frames x {a.repeats}; "

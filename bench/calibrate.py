@@ -24,8 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil.calibrate import DEFAULT_PARAMS, SIGNALS, CalibrationError, make_recording, parse_params, run_calibrate
-from hil.params import load_config
+from hil.model.params import load_config
+from hil.tools.calibrate import DEFAULT_PARAMS, SIGNALS, CalibrationError, make_recording, parse_params, run_calibrate
 
 PARAM_TOL = 0.05      # issue 6: each identifiable parameter within 5 %
 PRESSURE_TOL = 2.0    # ... and the pressure RMS residual within 2x the sensor noise

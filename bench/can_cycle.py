@@ -45,12 +45,12 @@ import numpy as np
 from devices.config import default_rig_config, load_rig_config
 from devices.deviceset import DeviceSet
 from devices.valve import STATE_HOLD
-from hil.demo import demo_rig_text
-from hil.params import default_config
-from hil.rt import SIM_PRIORITY, sched_fifo
+from hil.link.rt import SIM_PRIORITY, sched_fifo
+from hil.model.params import default_config
+from simulated_bus.demo_config import demo_rig_text
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.rig_runner import RigRunner
-from simulated_bus.vbus import run_server_process
+from simulated_bus.vbus_client import run_server_process
 
 
 def run_cycles(ds: DeviceSet, n: int, rate_hz: float) -> tuple[np.ndarray, int]:
@@ -94,7 +94,7 @@ def cross_process(cycles: int, repeats: int, rate: float, rt: bool) -> float:
     """With ``rt`` as deployed: the bus and the rig at SCHED_FIFO SIM_PRIORITY (hil demo),
     this cycle at loop.rt_priority (hil run); without, everything at normal priority."""
     runs = []
-    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
+    text = resources.files("devices").joinpath("data", "rig.toml").read_text(encoding="utf-8")
     prio = ["--rt-priority", str(SIM_PRIORITY)] if rt else []
     loop_prio = default_config().loop.rt_priority if rt else 0
     with run_server_process(channels=("vcan0",), extra_args=prio) as srv, tempfile.TemporaryDirectory() as tmp:

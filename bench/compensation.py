@@ -1,6 +1,6 @@
 """Compensation over seeds, with and without the null-space term (issue 2 targets).
 
-Runs `hil sim`'s closed loop (hil.sim.run_sim) for the default sea state, for
+Runs `hil sim`'s closed loop (hil.tools.sim.run_sim) for the default sea state, for
 --duration seconds and seeds 0..N-1, once with the null-space term on and once
 off, in --jobs worker processes. Prints per run and the medians:
   - error RMS / heave RMS   (target <= 3 %), and whether any joint hit a limit
@@ -17,8 +17,8 @@ import argparse
 import statistics
 from concurrent.futures import ProcessPoolExecutor
 
-from hil.params import load_config
-from hil.sim import run_sim
+from hil.model.params import load_config
+from hil.tools.sim import run_sim
 
 
 def one(args: tuple[int, bool, float]) -> dict:

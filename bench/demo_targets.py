@@ -24,9 +24,9 @@ import time
 
 import numpy as np
 
-from hil.demo import run_demo
-from hil.params import load_config
-from hil.rt import sched_fifo
+from hil.link.rt import sched_fifo
+from hil.model.params import load_config
+from hil.tools.demo import run_demo
 
 TARGETS = [  # key, label, scale, unit, limit (<=)
     ("loop_lateness_p99_us", "loop lateness p99", 1.0, "us", 300.0),

@@ -28,8 +28,8 @@ listener against the server's count for it.
 cycles, valve watchdogs 100/200 ms) instead of hil demo's stall-tolerant values.
 
 ``--model [--policies P ...]``: no processes; the degraded-mode policies of the loop
-(hil.loop.DEGRADED_POLICIES) compared on the rig model in virtual time
-(hil.sim.SimHardware, deterministic): for each policy, fault and seed the
+(hil.gateway.loop.DEGRADED_POLICIES) compared on the rig model in virtual time
+(hil.tools.sim.SimHardware, deterministic): for each policy, fault and seed the
 excursion from the fault to the safe state (or over ``observe_s``), the base error
 before it, and the largest cycle-to-cycle command change after the input returns
 against the largest in normal cycles (docs/faults.md, "Degraded mode").
@@ -327,10 +327,10 @@ def model_run(policy: str, fault: str, seed: int, t_fault_s: float = 9.0, observ
     input returned (gap faults)."""
     import random
 
-    from hil.loop import ControlLoop
-    from hil.mru import MruFilter
-    from hil.params import load_config
-    from hil.sim import SimHardware
+    from hil.gateway.loop import ControlLoop
+    from hil.gateway.mru import MruFilter
+    from hil.model.params import load_config
+    from hil.tools.sim import SimHardware
     from simulated_bus.system import TOLERANT_CONTROL
 
     over = {} if product else {k: dict(v) for k, v in TOLERANT_CONTROL.items()}
@@ -427,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.repeats < 1:
         ap.error("--repeats must be >= 1")
     if a.model:
-        from hil.loop import DEGRADED_POLICIES
+        from hil.gateway.loop import DEGRADED_POLICIES
 
         bad = [p for p in (a.policies or []) if p not in DEGRADED_POLICIES]
         if bad:

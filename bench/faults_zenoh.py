@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from hil import zenoh_link as zl
+from hil.link import zenoh_link as zl
 from simulated_bus.mru_faults import fault_key
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import VALVE_TPDO_IDS, Scenario, System, event_time, observe_fault, wait_for

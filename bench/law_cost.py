@@ -1,6 +1,6 @@
 """Cost of one law step: measured q, q_dot, pressures and an MRU sample in, three spool
 commands out (ToolPointLaw.step, closed-form floats), against the numpy oracle
-(hil.oracle.OracleLaw, 2x3 matrices) measured in the same run.
+(hil.control.oracle.OracleLaw, 2x3 matrices) measured in the same run.
 
 Targets (issue 2): <= 5 us per step, and >= 5x faster than the oracle.
 
@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from hil.law import ToolPointLaw
-from hil.oracle import OracleLaw
-from hil.params import default_config
+from hil.control.law import ToolPointLaw
+from hil.control.oracle import OracleLaw
+from hil.model.params import default_config
 
 
 def inputs(n: int, seed: int = 0):

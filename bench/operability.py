@@ -1,6 +1,6 @@
 """`hil operability`: the sea-state grid on Dask against the scalar `hil sim`, in the same run (issue 15).
 
-1. Scalar: `hil sim` (hil.sim.run_sim) of the shipped configuration, --scalar-duration simulated
+1. Scalar: `hil sim` (hil.tools.sim.run_sim) of the shipped configuration, --scalar-duration simulated
    seconds, --repeats times: real-time factor on one core (median, min, max).
 2. The grid: `hil operability` with its defaults, 11 Hs (0.5:3.0:0.25) x 9 T (5:13:1) x 3 seeds x
    600 s = 178,200 s simulated, on a LocalCluster of --workers processes (127.0.0.1). Prints the
@@ -48,8 +48,8 @@ def _cpu(p) -> float:
 
 
 def scalar_speed(duration_s: float, repeats: int) -> dict:
-    from hil.params import load_config
-    from hil.sim import run_sim
+    from hil.model.params import load_config
+    from hil.tools.sim import run_sim
 
     cfg = load_config(overrides={"sim": {"duration_s": duration_s}})
     run_sim(load_config(overrides={"sim": {"duration_s": 0.5}}))  # imports and caches
@@ -68,8 +68,8 @@ def scalar_speed(duration_s: float, repeats: int) -> dict:
 def grid(argv: list[str], workers: int, out: Path) -> dict:
     import psutil
 
-    from hil.executor import DaskExecutor
-    from hil.operability import add_operability_arguments, main_operability
+    from hil.tools.executor import DaskExecutor
+    from hil.tools.operability import add_operability_arguments, main_operability
 
     ap = argparse.ArgumentParser()
     add_operability_arguments(ap)

@@ -5,7 +5,7 @@
 1. Null-space gradient: over poses drawn uniformly inside the joint limits of the shipped
    crane, the share at which the projected self-motion *raises* the joint-limit cost (15)
    with (14) as printed (ascending), with plain descent -k dh/dq, and with descent in the
-   metric of W, -k W^-1 dh/dq (what hil.law does).
+   metric of W, -k W^-1 dh/dq (what hil.control.law does).
 2. (33), first component: the largest difference between (30) built with the printed sign
    and the central finite difference of (29), and the same with the corrected sign.
 """
@@ -17,8 +17,8 @@ import math
 
 import numpy as np
 
-from hil import oracle
-from hil.params import default_config
+from hil.control import oracle
+from hil.model.params import default_config
 
 
 def nullspace_shares(n: int, seed: int) -> dict[str, float]:
@@ -74,7 +74,7 @@ def main() -> None:
     print(f"null space, {a.poses} poses inside the limits (seed {a.seed}): the cost (15) rises at")
     print(f"  (14) as printed (ascent)        {s['printed_ascent']:7.2%}")
     print(f"  plain descent -k dh/dq          {s['plain_descent']:7.2%}")
-    print(f"  descent in W's metric (hil.law) {s['w_metric_descent']:7.2%}")
+    print(f"  descent in W's metric (hil.control.law) {s['w_metric_descent']:7.2%}")
     p, f = eq33_errors()
     print(f"(33) first component: max |(30) - d/dt (29)| printed {p * 1e3:.3f} mm/s, corrected {f * 1e3:.2e} mm/s")
 

@@ -22,8 +22,8 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from hil.kinematics import forward_kinematics
-from hil.params import default_config
+from hil.model.kinematics import forward_kinematics
+from hil.model.params import default_config
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 import statistics
 
-from hil.params import load_config
-from hil.sim import run_sim
+from hil.model.params import load_config
+from hil.tools.sim import run_sim
 
 
 def main() -> None:

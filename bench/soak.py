@@ -1,6 +1,6 @@
 """Soak of the demo: resident memory of every process and the gateway's overruns over time.
 
-Runs the whole demo (hil.demo.run_demo: router, bus, rig, platform, gateway at the
+Runs the whole demo (hil.tools.demo.run_demo: router, bus, rig, platform, gateway at the
 rig's 500 Hz, each its own process) for --duration s (default 600) and every
 --interval s (default 10) samples
   - VmRSS (/proc/PID/status) of every process the demo started, found as children
@@ -161,8 +161,7 @@ class LoopWatch:
     def __init__(self, port: int, rig_name: str) -> None:
         import zenoh
 
-        from hil import zenoh_link as zl
-
+        from hil.link import zenoh_link as zl
         self.lock = threading.Lock()
         self.last: dict | None = None
         self.samples = 0
@@ -190,7 +189,7 @@ class LoopWatch:
 def soak(duration_s: float, interval_s: float = 10.0, out_dir: str | None = None,
          say=lambda *a: None) -> dict:
     """Run the demo for ``duration_s`` and sample it every ``interval_s``; the raw samples."""
-    from hil.demo import RIG_NAME, run_demo
+    from hil.tools.demo import RIG_NAME, run_demo
 
     me = os.getpid()
     result: dict = {}

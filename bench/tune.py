@@ -3,8 +3,8 @@
 1. Evaluation speed. The same batch, one pattern-search iteration of the default
    search ((2n + 2) = 22 candidates x 9 runs: 6 tuning runs and 3 gain-margin runs),
    shortened to --compare-duration simulated seconds per run, evaluated:
-     process x W   one hil.sim.run_sim per task in a ProcessPoolExecutor of W workers
-     vector  x W   hil.tune.batch_run (numpy over the runs) split into W worker batches
+     process x W   one hil.tools.sim.run_sim per task in a ProcessPoolExecutor of W workers
+     vector  x W   hil.tools.tune.batch_run (numpy over the runs) split into W worker batches
    plus a small batch (1 candidate x 9 runs) where vectorising gains least.
    Prints wall time and simulated seconds per wall second; the faster one is
    hil tune's default backend.
@@ -26,8 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil import tune
-from hil.params import build_config, merge_overrides, raw_defaults
+from hil.model.params import build_config, merge_overrides, raw_defaults
+from hil.tools import tune
 
 
 def _batch(n_cand: int, duration_s: float) -> list:

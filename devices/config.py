@@ -1,6 +1,6 @@
 """Rig configuration: the CAN bus, the CANopen devices and their PDO layouts.
 
-TOML in (``hil/data/rig.toml`` is the shipped default for the simulated rig),
+TOML in (``devices/data/rig.toml`` is the shipped default for the simulated rig),
 validated frozen dataclasses out. Errors name the field, e.g.
 ``devices.valve2.node_id: 130 is outside 1..127``; the CLI exits 2 on them.
 Node ids, COB-ids, scalings and PDO mappings live here, never in code.
@@ -15,7 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from hil.params import ConfigError, unknown_key_message
+from hil.model.errors import ConfigError, short_repr, unknown_key_message
 
 __all__ = [
     "PROFILES",
@@ -165,7 +165,7 @@ def _req(t: dict, key: str, where: str) -> Any:
 def _int(t: dict, key: str, where: str, lo: int, hi: int, default: int | None = None) -> int:
     v = t.get(key, default) if default is not None else _req(t, key, where)
     if isinstance(v, bool) or not isinstance(v, int):
-        raise ConfigError(f"{where}.{key}: {_short(v)} must be an integer")
+        raise ConfigError(f"{where}.{key}: {short_repr(v)} must be an integer")
     if not lo <= v <= hi:
         raise ConfigError(f"{where}.{key}: {v} is outside {lo}..{hi}")
     return v
@@ -174,7 +174,7 @@ def _int(t: dict, key: str, where: str, lo: int, hi: int, default: int | None = 
 def _num(t: dict, key: str, where: str, positive: bool = False, default: float | None = None) -> float:
     v = t.get(key, default) if default is not None else _req(t, key, where)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{where}.{key}: {_short(v)} must be a finite number")
+        raise ConfigError(f"{where}.{key}: {short_repr(v)} must be a finite number")
     if positive and not v > 0:
         raise ConfigError(f"{where}.{key}: {v!r} must be > 0")
     return float(v)
@@ -188,19 +188,15 @@ def _check_keys(t: dict, allowed: set[str], where: str) -> None:
 
 def _table(v: Any, where: str) -> dict:
     if not isinstance(v, dict):
-        raise ConfigError(f"{where}: must be a table (got {_short(v)})")
+        raise ConfigError(f"{where}: must be a table (got {short_repr(v)})")
     return v
 
-
-def _short(value: Any) -> str:
-    text = " ".join(repr(value).split())
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _str(t: dict, key: str, where: str) -> str:
     v = _req(t, key, where)
     if not isinstance(v, str) or not v:
-        raise ConfigError(f"{where}.{key}: {_short(v)} must be a non-empty string")
+        raise ConfigError(f"{where}.{key}: {short_repr(v)} must be a non-empty string")
     return v
 
 
@@ -208,7 +204,7 @@ def _array(t: dict, key: str, where: str, required: bool = False) -> list:
     v = _req(t, key, where) if required else t.get(key, [])
     if not isinstance(v, list):
         hint = f" ([[{where}.{key}]] sections)" if isinstance(v, dict) else ""
-        raise ConfigError(f"{where}.{key}: {_short(v)} must be an array of tables{hint}")
+        raise ConfigError(f"{where}.{key}: {short_repr(v)} must be an array of tables{hint}")
     return v
 
 
@@ -216,11 +212,11 @@ def _options(options: Any) -> dict[str, Any]:
     """bus.options go to can.Bus(...) as they are; the ones this project's interfaces know are checked."""
     options = _table(options, "bus.options")
     if "host" in options and (not isinstance(options["host"], str) or not options["host"]):
-        raise ConfigError(f"bus.options.host: {_short(options['host'])} must be a non-empty string")
+        raise ConfigError(f"bus.options.host: {short_repr(options['host'])} must be a non-empty string")
     if "port" in options:
         _int(options, "port", "bus.options", 1, 65535)
     if "tcp_tune" in options and not isinstance(options["tcp_tune"], bool):
-        raise ConfigError(f"bus.options.tcp_tune: {_short(options['tcp_tune'])} must be true or false")
+        raise ConfigError(f"bus.options.tcp_tune: {short_repr(options['tcp_tune'])} must be true or false")
     return dict(options)
 
 
@@ -230,7 +226,7 @@ def _signal(s: Any, where: str) -> Signal:
     _check_keys(s, {"object", "type", "name", "scale", "offset", "min", "max"}, where)
     obj = _req(s, "object", where)
     if not isinstance(obj, str):
-        raise ConfigError(f"{where}.object: {_short(obj)} must be 'INDEX:SUBINDEX' (a string), e.g. '0x6004:0'")
+        raise ConfigError(f"{where}.object: {short_repr(obj)} must be 'INDEX:SUBINDEX' (a string), e.g. '0x6004:0'")
     try:
         idx_s, sub_s = str(obj).split(":")
         index, sub = int(idx_s, 0), int(sub_s, 0)
@@ -410,8 +406,8 @@ def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
 def load_rig_config(path: str | Path | None = None) -> RigConfig:
     """The rig configuration from ``path``, or the shipped default (simulated rig)."""
     if path is None:
-        text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-        where = "hil/data/rig.toml"
+        text = resources.files("devices").joinpath("data", "rig.toml").read_text(encoding="utf-8")
+        where = "devices/data/rig.toml"
     else:
         where = str(path)
         try:

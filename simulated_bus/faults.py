@@ -313,7 +313,7 @@ def send_bus_fault(host: str, port: int, command: Mapping[str, Any], timeout_s: 
     text = json.dumps(dict(command), separators=(",", ":"))
     if "<" in text or ">" in text:
         raise FaultError("command: the JSON must not contain '<' or '>'")
-    from simulated_bus.vbus import control_request  # vbus imports this module
+    from simulated_bus.vbus_client import control_request
 
     buf = control_request(host, port, b"< fault " + text.encode() + b" >", timeout_s)
     if not buf.startswith(b"{"):
@@ -324,7 +324,7 @@ def send_bus_fault(host: str, port: int, command: Mapping[str, Any], timeout_s: 
 
 # --------------------------------------------------------------------------- the rig side
 def rig_fault_key(keys) -> str:
-    """``hil/<rig>/sim/fault`` for a :class:`hil.zenoh_link.Keys`."""
+    """``hil/<rig>/sim/fault`` for a :class:`hil.link.zenoh_link.Keys`."""
     return f"{keys.prefix}/sim/fault"
 
 
@@ -399,8 +399,7 @@ class RigFaultServer:
     docstring). Every query gets one JSON reply; bad ones a refusal naming the field."""
 
     def __init__(self, session, keys, runner) -> None:
-        from hil import zenoh_link as zl
-
+        from hil.link import zenoh_link as zl
         self._zl = zl
         self.runner = runner
         self.key = rig_fault_key(keys)

@@ -39,7 +39,7 @@ query or ``{}`` asks for the status. Every reply is one JSON object, ``{"accepte
 "fault": {...}, "stats": {...}}`` or ``{"accepted": false, "reason": ...}``. A
 request is validated (:func:`parse_fault`): unknown keys, wrong types or values out
 of range are refused naming the field; nothing is evaluated. The simulator's session
-is loopback-only like every other (hil.zenoh_link.make_config); under the shipped
+is loopback-only like every other (hil.link.zenoh_link.make_config); under the shipped
 access-control router configuration no login may use the key, so fault injection is
 a simulator-only facility.
 """
@@ -269,8 +269,7 @@ def send_fault(session, rig_prefix: str, request: dict | None = None, timeout_s:
     """Set a fault on the platform simulator of rig ``hil/<rig>`` (``rig_prefix``), or with
     ``request=None`` ask for its status; returns the reply object. Raises TimeoutError
     if no simulator answers within ``timeout_s`` s."""
-    from hil import zenoh_link as zl
-
+    from hil.link import zenoh_link as zl
     payload = zl.encode_json(request) if request is not None else None
     key = fault_key(rig_prefix)
     kwargs = {"payload": payload, "encoding": zl.JSON_ENCODING} if payload is not None else {}

@@ -23,7 +23,7 @@ sum m, sum m s, sum m s^2 (and the same over the telescoping bodies): the code
 works with those, no loop over bodies. Bodies: link 1
 (mass, COM, inertia), link 2, the telescope sliding in link 2, a point payload at
 the tool point. tau_cyl_i = (dl_i/dq_i) F_i with F = pA A_A - pB A_B - b v -
-F_c tanh(v / v_eps) + end-stop force (cylinder coordinates; see hil.actuator for
+F_c tanh(v / v_eps) + end-stop force (cylinder coordinates; see hil.control.actuator for
 the lever geometry shared with the law).
 
 Hydraulics: dpA/dt = beta / V_A (Q_A - A_A v), dpB/dt = beta / V_B (Q_B + A_B v),
@@ -61,8 +61,8 @@ from math import cos, sin, tanh
 import numpy as np
 from scipy.linalg import expm
 
-from hil.actuator import cylinder_geometry, cylinder_length, lever_arm
-from hil.params import Manipulator
+from hil.model.geometry import cylinder_geometry, cylinder_length, lever_arm
+from hil.model.params import Manipulator
 from simulated_bus.hydraulics import valve_flows
 
 __all__ = ["GRAVITY_M_S2", "STATE_SIZE", "BaseMotion", "RigModel"]
@@ -83,7 +83,7 @@ class _Derived:
 
 
 class RigModel:
-    """The rig's physics for given :class:`hil.params.Manipulator` parameters."""
+    """The rig's physics for given :class:`hil.model.params.Manipulator` parameters."""
 
     def __init__(self, manip: Manipulator, dt_s: float = 5e-4) -> None:
         self.params = manip

@@ -45,7 +45,7 @@ import numpy as np
 
 from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
-from hil.params import Config
+from hil.model.params import Config
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import REST, RigModel

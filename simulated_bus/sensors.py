@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from hil.params import Manipulator
+from hil.model.params import Manipulator
 
 __all__ = ["INT16_FULL_SCALE", "SensorModel"]
 

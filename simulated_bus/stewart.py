@@ -24,8 +24,8 @@ import time
 import numpy as np
 import zenoh
 
-from hil import zenoh_link as zl
-from hil.params import SeaState
+from hil.link import zenoh_link as zl
+from hil.model.params import SeaState
 from simulated_bus.mru_faults import Emit, MruFaultInjector, fault_key, parse_fault
 from simulated_bus.platform import PlatformMotion
 

@@ -17,7 +17,7 @@ Processes (the same commands a user types; ``python -m hil ...``):
     gateway   hil run      --json [--record gateway-N.blf]  (the product)
 
 Ports are free ones picked per run (``zenoh_port``, ``bus_port``); the rig
-configuration is hil/data/rig.toml with the bus port (and, ``tolerant=True``, the
+configuration is devices/data/rig.toml with the bus port (and, ``tolerant=True``, the
 valves' watchdogs of ``hil demo``: 400 ms setpoint timeout, 600 ms consumer
 heartbeat) and the gateway/rig parameters are the product defaults, or with
 ``tolerant=True`` hil/data/demo.toml's (MRU stale after 0.3 s, a device silent
@@ -49,10 +49,10 @@ from typing import Any
 
 import zenoh
 
-from hil import zenoh_link as zl
-from hil.demo import demo_overrides, demo_rig_text, to_toml
-from hil.rt import SIM_PRIORITY
+from hil.link import zenoh_link as zl
+from hil.link.rt import SIM_PRIORITY
 from simulated_bus.buswatch import BusWatch
+from simulated_bus.demo_config import demo_overrides, demo_rig_text, to_toml
 from simulated_bus.proc import ChildProcess, python_cmd, run_process
 
 __all__ = ["PROCESS_ORDER", "TOLERANT_CONTROL", "Operator", "Scenario", "System", "event_time", "local_ports",
@@ -417,7 +417,7 @@ class System:
         return self.operator.query(rig_fault_key(self.keys), command, timeout_s)
 
     def bus_stats(self, timeout_s: float = 5.0) -> dict[str, Any]:
-        from simulated_bus.vbus import query_stats
+        from simulated_bus.vbus_client import query_stats
 
         return query_stats("127.0.0.1", self.bus_port, timeout_s)
 

@@ -77,13 +77,14 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from devices.busload import (
     frame_bits,  # worst-case bits of a frame: one definition for gateway and bus
 )
 from simulated_bus.faults import BusFaults
+from simulated_bus.vbus_client import DEFAULT_BITRATE, DEFAULT_HOST, DEFAULT_PORT, GREETING, query_stats
 from simulated_bus.wire import Wire, arbitration_key
 
 __all__ = [
@@ -92,20 +93,14 @@ __all__ = [
     "DEFAULT_PORT",
     "DEFAULT_QUEUE_FRAMES",
     "SOCKETCAND_LOGGER",
-    "ServerProcess",
     "VirtualBusServer",
     "add_arguments",
     "frame_bits",
     "main",
-    "query_stats",
     "quiet_socketcand_logger",
     "run",
-    "run_server_process",
 ]
 
-DEFAULT_HOST = "127.0.0.1"
-DEFAULT_PORT = 29536
-DEFAULT_BITRATE = 1_000_000
 DEFAULT_QUEUE_FRAMES = 32768
 DEFAULT_HOLD_S = 0.05
 MAX_LINE = 512           # longest accepted line, bytes (a full 8-byte send is ~40)
@@ -156,7 +151,7 @@ _DLC.update({b"0%d" % n: n for n in range(9)})
 
 _QUICKACK = getattr(socket, "TCP_QUICKACK", None)   # Linux
 
-_HI = b"< hi >"
+_HI = GREETING
 _OK = b"< ok >"
 _ECHO = b"< echo >"
 
@@ -890,77 +885,6 @@ class VirtualBusServer:
                 self._close(c)
 
 
-# --------------------------------------------------------------------- clients
-def control_request(host: str, port: int, request: bytes, timeout: float = 5.0) -> bytes:
-    """One control command to a running server (``< stats >``, ``< fault {...} >``) in
-    place of ``< open CH >``: waits for the greeting, sends ``request``, returns the
-    one-line answer (the server closes after it), bounded by ``timeout``."""
-    with socket.create_connection((host, port), timeout=timeout) as s:
-        s.settimeout(timeout)
-        buf = b""
-        deadline = time.monotonic() + timeout
-        while _HI not in buf:
-            chunk = s.recv(256)
-            if not chunk or time.monotonic() > deadline:
-                raise ConnectionError(f"no socketcand greeting from {host}:{port}")
-            buf += chunk
-        s.sendall(request)
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            buf += chunk
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"{request[:20]!r} to {host}:{port} timed out")
-    return buf
-
-
-def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: float = 5.0) -> dict[str, Any]:
-    """Ask a running server for :meth:`VirtualBusServer.stats` over TCP (``< stats >``)."""
-    return json.loads(control_request(host, port, b"< stats >", timeout))
-
-
-class ServerProcess:
-    """A ``python -m simulated_bus.vbus`` child (see :func:`run_server_process`)."""
-
-    def __init__(self, child, host: str, port: int) -> None:
-        self.child = child
-        self.proc = child.proc
-        self.host = host
-        self.port = port
-        self.lines = child.lines     # its stdout and stderr, line by line, as they come
-
-    @property
-    def pid(self) -> int:
-        return self.child.pid
-
-    def stats(self, timeout: float = 5.0) -> dict[str, Any]:
-        return query_stats(self.host, self.port, timeout)
-
-    def stop(self, timeout: float = 5.0) -> int | None:
-        """SIGTERM, wait up to ``timeout``, then SIGKILL. Returns the exit code."""
-        return self.child.stop(timeout)
-
-
-@contextlib.contextmanager
-def run_server_process(port: int = 0, channels: Iterable[str] = ("vcan0",), host: str = DEFAULT_HOST,
-                       bitrate: int = DEFAULT_BITRATE, extra_args: Sequence[str] = (),
-                       start_timeout: float = 10.0, stop_timeout: float = 5.0) -> Iterator[ServerProcess]:
-    """Run the bus as a subprocess for tests and benches; yields a :class:`ServerProcess`.
-
-    Returns once the server listens (it prints ``listening on HOST:PORT`` after
-    ``listen()``; with ``port=0`` that line gives the port). On exit the process is
-    stopped by its pid: SIGTERM, then SIGKILL after ``stop_timeout``.
-    """
-    from simulated_bus.proc import python_cmd, run_process
-
-    cmd = python_cmd("-m", "simulated_bus.vbus", "--host", host, "--port", str(port),
-                     "--channels", ",".join(channels), "--bitrate", str(bitrate), *extra_args)
-    with run_process(cmd, r"listening on (\S+):(\d+)", start_timeout, stop_timeout) as child:
-        yield ServerProcess(child, child.match.group(1), int(child.match.group(2)))
-
-
 # --------------------------------------------------------------------- command line
 def _format_stats(st: dict[str, Any]) -> str:
     rows = []
@@ -994,7 +918,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
                     help=f"per-client send queue, frames (default {DEFAULT_QUEUE_FRAMES})")
     ap.add_argument("--query", action="store_true",
                     help="print the statistics of the server running at --host/--port as JSON and exit")
-    from hil.rt import add_rt_argument
+    from hil.link.rt import add_rt_argument
 
     add_rt_argument(ap)
     return ap
@@ -1023,7 +947,7 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
             return 1
         return 0
     if a.rt_priority:
-        from hil.rt import apply_rt_priority
+        from hil.link.rt import apply_rt_priority
 
         apply_rt_priority(a.rt_priority, prog)      # before the server's thread: it inherits it
     try:

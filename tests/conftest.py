@@ -52,7 +52,7 @@ def pytest_collection_modifyitems(session, config, items):
 def rig_and_gateway():
     """(rig config, runner, device set, channel): the simulated rig started, the device set opened."""
     from devices.deviceset import DeviceSet
-    from hil.params import default_config
+    from hil.model.params import default_config
     from simulated_bus.rig_runner import RigRunner
     from tests.helpers import new_channel, virtual_rig
 
@@ -77,8 +77,7 @@ def router():
     """A Zenoh router on a free loopback port (no multicast) for one test module; yields the port."""
     import zenoh
 
-    from hil import zenoh_link as zl
-
+    from hil.link import zenoh_link as zl
     port = zl.free_tcp_port()
     s = zenoh.open(zl.make_config("router", port=port))
     try:

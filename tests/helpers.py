@@ -18,10 +18,10 @@ from pathlib import Path
 from devices.config import default_rig_config
 from devices.deviceset import DeviceSet
 from devices.valve import STATE_HOLD
-from hil.loop import ControlLoop
-from hil.mru import MruFilter
-from hil.params import load_config
-from hil.sim import SimHardware
+from hil.gateway.loop import ControlLoop
+from hil.gateway.mru import MruFilter
+from hil.model.params import load_config
+from hil.tools.sim import SimHardware
 from simulated_bus.system import wait_for
 
 __all__ = ["RIG_READY", "Harness", "cycle", "new_channel", "rig_file", "virtual_rig"]
@@ -63,9 +63,9 @@ RIG_READY = r"hil rig: \d+ simulated devices"
 
 
 def rig_file(tmp_path: Path, port: int | None = None, interface: str | None = None) -> Path:
-    """hil/data/rig.toml in ``tmp_path`` with the bus port, the valve watchdogs at 400 ms, the
+    """devices/data/rig.toml in ``tmp_path`` with the bus port, the valve watchdogs at 400 ms, the
     SDO timeout at :data:`SDO_TIMEOUT_S`."""
-    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
+    text = resources.files("devices").joinpath("data", "rig.toml").read_text(encoding="utf-8")
     if port is not None:
         text = text.replace("port = 29536", f"port = {port}")
     # function, not timing: valve watchdogs well above the VM's stalls (the heartbeat test stops the beat)

@@ -5,15 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from hil import oracle
-from hil.actuator import (
+from hil.control import oracle
+from hil.control.actuator import (
     clip_spool,
     cylinder_length,
     lever_arm,
     pi_step,
     valve_feedforward,
 )
-from hil.params import default_config
+from hil.model.params import default_config
 from simulated_bus.hydraulics import valve_flows
 
 CFG = default_config()

@@ -1,4 +1,4 @@
-"""``hil calibrate`` (hil/calibrate.py): the batched rig model against RigModel, recordings,
+"""``hil calibrate`` (hil/tools/calibrate.py): the batched rig model against RigModel, recordings,
 the fit on a short synthetic recording, refusals of unidentifiable recordings, the
 calibrated TOML and the residual report. Fixed seeds throughout; no timing assertions.
 """
@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from hil import calibrate as cal
-from hil.params import ConfigError, load_config
-from hil.report import read_csv, write_csv
-from hil.sim import COLUMNS, run_sim
+from hil.model.params import ConfigError, load_config
+from hil.tools import calibrate as cal
+from hil.tools.report import read_csv, write_csv
+from hil.tools.sim import COLUMNS, run_sim
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
 from simulated_bus.sensors import SensorModel

@@ -3,8 +3,8 @@
 The bad variants are generated from the shipped files (hil/data/control.toml,
 manipulator.toml, rig.toml): for every key of every table it is dropped, misspelt
 and given values of the wrong type, and every number is made NaN, infinite,
-negative, zero and huge. Most go through the Python loaders (hil.params.load_config,
-devices.config.parse_rig_config, the CLI's pre-flight hil.cli._preflight) and must
+negative, zero and huge. Most go through the Python loaders (hil.model.params.load_config,
+devices.config.parse_rig_config, the CLI's pre-flight hil.tools.cli._preflight) and must
 raise ConfigError naming the field; a representative subset goes through the real
 command line (``python3 -m hil ...`` in subprocesses, a few at a time) and must exit
 with code 2 and print exactly one line on stderr naming the field, no traceback.
@@ -29,8 +29,8 @@ from typing import Any
 import pytest
 
 from devices.config import parse_rig_config
-from hil import cli
-from hil.params import ConfigError, check_live, default_config, load_config, read_toml
+from hil.model.params import ConfigError, check_live, default_config, load_config, read_toml
+from hil.tools import cli
 
 DATA = resources.files("hil").joinpath("data")
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from hil import zenoh_link as zl
-from hil.dashboard.hub import GONE_BUDGET_S
+from hil.link import zenoh_link as zl
+from hil.tools.dashboard.hub import GONE_BUDGET_S
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import System, wait_for
 from tests.helpers import ready_idle

@@ -15,8 +15,8 @@ import urllib.request
 
 import pytest
 
-from hil.recording import load_recording
-from hil.telemetry_schemas import SCHEMAS
+from hil.link.telemetry_schemas import SCHEMAS
+from hil.tools.recording import load_recording
 
 pytest.importorskip("mcap")
 

@@ -18,9 +18,9 @@ import urllib.request
 import pytest
 import zenoh
 
-from hil import zenoh_link as zl
-from hil.dashboard import DashboardServer, check_host
-from hil.dashboard.hub import COMMANDS_KEPT, FRAMES_KEPT, HEALTH_KEPT, DashboardHub, Limits, predict_refusals
+from hil.link import zenoh_link as zl
+from hil.tools.dashboard import DashboardServer, check_host
+from hil.tools.dashboard.hub import COMMANDS_KEPT, FRAMES_KEPT, HEALTH_KEPT, DashboardHub, Limits, predict_refusals
 from simulated_bus.system import wait_for
 
 _ids = itertools.count()
@@ -94,7 +94,7 @@ def test_refusal_predictions_mirror_the_gateway():
     ok = st(1.0)
     assert predict_refusals(ok, True, 0.05) == {k: None for k in ("idle", "hold", "compensate", "stop", "reset")}
     p = predict_refusals({**ok, "stopped": True, "mode": "idle"}, True, 0.05)
-    assert p["compensate"] == p["hold"] == p["idle"] == "stop is latched: send reset first"    # hil/loop.py's text
+    assert p["compensate"] == p["hold"] == p["idle"] == "stop is latched: send reset first"    # hil/gateway/loop.py's text
     assert p["stop"] is None and p["reset"] is None
     p = predict_refusals({**ok, "safe": True, "faults": ["encoder1 silent"]}, True, 0.05)
     assert p["hold"] == "in the safe state: send reset first (encoder1 silent)" and p["idle"] is None

@@ -1,5 +1,5 @@
 """Issue 17: the degraded mode between healthy and safe, on the mock hardware
-(hil.sim.SimHardware) in virtual time, cycles stepped by hand (deterministic).
+(hil.tools.sim.SimHardware) in virtual time, cycles stepped by hand (deterministic).
 
 An input frame that does not arrive keeps its last value on the bus (as the device
 set does) and is named in ``Measurement.stale``. The loop's policy (``predict_ref``,
@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.loop import COMPENSATE, DEGRADED_POLICIES, ControlLoop
-from hil.params import load_config
+from hil.gateway.loop import COMPENSATE, DEGRADED_POLICIES, ControlLoop
+from hil.model.params import load_config
 from simulated_bus.system import TOLERANT_CONTROL
 from tests.helpers import Harness
 
@@ -218,8 +218,8 @@ def test_an_unknown_policy_is_refused_naming_it():
 def test_the_gateway_names_the_signals_of_its_missing_frames_as_stale():
     from devices.config import default_rig_config
     from devices.deviceset import DeviceSet
-    from hil.gateway import DeviceSetHardware
-    from hil.loop import INPUTS
+    from hil.gateway.loop import INPUTS
+    from hil.gateway.process import DeviceSetHardware
 
     ds = DeviceSet(default_rig_config())            # not opened: no frame has arrived
     m = DeviceSetHardware(ds).read()

@@ -13,10 +13,11 @@ import tomllib
 import pytest
 
 from devices.config import load_rig_config, parse_rig_config
-from hil import cli
-from hil.demo import DEMO_RIG_REPLACEMENTS, DemoEndpoints, demo_overrides, demo_rig_text, write_by_hand
-from hil.params import load_config
-from hil.progress import ProgressBar
+from hil.model.params import load_config
+from hil.tools import cli
+from hil.tools.demo import DemoEndpoints, write_by_hand
+from hil.tools.progress import ProgressBar
+from simulated_bus.demo_config import DEMO_RIG_REPLACEMENTS, demo_overrides, demo_rig_text
 
 
 class _Clock:

@@ -102,7 +102,7 @@ def test_the_walk_sees_the_imports_the_product_has() -> None:
     ("import canopen\n", {"numpy"}, {"canopen"}),
     ("def f():\n    from canopen.pdo import Map\n", {"numpy"}, {"canopen"}),    # a lazy import counts
     ("import can.io\n", {"canopen"}, {"can"}),                                 # python-can, by its import name
-    ("import can.io\nimport json\nfrom . import x\nimport hil.law\n", {"python-can"}, set()),
+    ("import can.io\nimport json\nfrom . import x\nimport hil.control.law\n", {"python-can"}, set()),
     ("import pytest\n", {"numpy"}, {"pytest"}),
 ])
 def test_the_check_names_an_undeclared_module(source: str, allowed: set[str], expected: set[str]) -> None:

@@ -2,7 +2,7 @@
 
 The default file must load into the layout of the design (7 devices, CiA 301
 pre-defined COB-ids); every rejected variant must name its field with the dotted
-path. Variants are built from the shipped hil/data/rig.toml parsed with tomllib,
+path. Variants are built from the shipped devices/data/rig.toml parsed with tomllib,
 one field changed, then validated with devices.config.parse_rig_config. The
 expected values below are written out by hand, not computed by the code under test.
 """
@@ -25,7 +25,7 @@ from devices.config import (
     parse_rig_config,
 )
 
-RIG_TOML = resources.files("hil").joinpath("data", "rig.toml")
+RIG_TOML = resources.files("devices").joinpath("data", "rig.toml")
 
 
 def _raw() -> dict:

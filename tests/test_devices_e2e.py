@@ -16,7 +16,7 @@ import pytest
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
-from hil.params import default_config
+from hil.model.params import default_config
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.system import wait_for
 from tests.helpers import cycle, new_channel, virtual_rig

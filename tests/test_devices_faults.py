@@ -15,8 +15,8 @@ import pytest
 from devices.config import ConfigError, default_rig_config, parse_rig_config
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
-from hil.gateway import DeviceSetHardware
-from hil.params import default_config
+from hil.gateway.process import DeviceSetHardware
+from hil.model.params import default_config
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.system import wait_for
 from tests.helpers import cycle, new_channel, virtual_rig
@@ -45,7 +45,7 @@ def test_a_value_outside_its_signal_range_drops_the_frame_and_is_counted():
 def test_signal_min_must_be_below_max():
     from importlib import resources
 
-    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
+    text = resources.files("devices").joinpath("data", "rig.toml").read_text(encoding="utf-8")
     bad = text.replace("min = -5.0e5, max = 2.45e7", "min = 2.45e7, max = -5.0e5", 1)
     assert bad != text
     with pytest.raises(ConfigError, match=r"signals\[0\]\.min: .* must be below"):

@@ -17,7 +17,7 @@ from devices.deviceset import DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for
-from simulated_bus.vbus import run_server_process
+from simulated_bus.vbus_client import run_server_process
 from tests.helpers import RIG_READY, rig_file
 
 

@@ -35,7 +35,7 @@ from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, ValveDriver
 from simulated_bus.nodes import SimulatedSensor, SimulatedValve, SyncResponder
 
-RIG_TOML = resources.files("hil").joinpath("data", "rig.toml")
+RIG_TOML = resources.files("devices").joinpath("data", "rig.toml")
 MASTER_ID = 1
 
 

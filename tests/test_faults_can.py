@@ -189,7 +189,7 @@ def _no_safe_since(s: System, t0: float) -> bool:
 
 
 def _gateway_bus(s: System) -> dict:
-    """The gateway's receive counters as its telemetry last published them (hil.gateway)."""
+    """The gateway's receive counters as its telemetry last published them (hil.gateway.process)."""
     return s.operator.last_state().get("bus") or {}
 
 

@@ -4,12 +4,12 @@ Three layers, each proving the designed reaction of docs/faults-zenoh.md:
 
 1. in-process, no Zenoh: the platform simulator's fault injector
    (simulated_bus.mru_faults) feeds what the gateway's subscriber does with a sample
-   (hil.zenoh_link.decode_json, then hil.mru.MruFilter): which samples are refused and
+   (hil.link.zenoh_link.decode_json, then hil.gateway.mru.MruFilter): which samples are refused and
    by which reason, and whether the feed recovers;
-2. the control loop in virtual time (hil.sim.SimHardware, cycles stepped by hand) fed
+2. the control loop in virtual time (hil.tools.sim.SimHardware, cycles stepped by hand) fed
    through the injector: a stale or rejected feed in compensate puts the loop in the
    safe state, latched until reset;
-3. the command queryable in-process on a loopback router (hil.zenoh_link.CommandServer
+3. the command queryable in-process on a loopback router (hil.link.zenoh_link.CommandServer
    in front of a real ControlLoop.command): malformed commands refused with a reason and
    never reaching the loop, a flood answered one reply per query.
 
@@ -31,11 +31,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from hil import zenoh_link as zl
-from hil.loop import COMPENSATE, HOLD, IDLE, ControlLoop
-from hil.mru import MruFilter, MruLimits
-from hil.params import default_config, load_config
-from hil.sim import SimHardware
+from hil.gateway.loop import COMPENSATE, HOLD, IDLE, ControlLoop
+from hil.gateway.mru import MruFilter, MruLimits
+from hil.link import zenoh_link as zl
+from hil.model.params import default_config, load_config
+from hil.tools.sim import SimHardware
 from simulated_bus.mru_faults import FAULT_MODES, Emit, MruFaultInjector, parse_fault
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.stewart import mru_sample

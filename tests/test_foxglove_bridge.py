@@ -1,4 +1,4 @@
-"""The Foxglove WebSocket bridge (hil/foxglove_bridge.py), checked with a plain
+"""The Foxglove WebSocket bridge (hil/tools/foxglove_bridge.py), checked with a plain
 ``websockets`` client speaking the protocol (subprotocol foxglove.sdk.v1), as
 Foxglove and PlotJuggler do: serverInfo, advertise (one JSON channel per telemetry
 key with its JSON schema), subscribe, binary message data whose payload is the
@@ -18,8 +18,8 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from hil import zenoh_link as zl
-from hil.telemetry_schemas import CHANNEL_KINDS, SCHEMAS
+from hil.link import zenoh_link as zl
+from hil.link.telemetry_schemas import CHANNEL_KINDS, SCHEMAS
 from simulated_bus.system import wait_for
 
 pytest.importorskip("foxglove")
@@ -96,7 +96,7 @@ async def _client(url: str, keys: zl.Keys, publish, n_each: int) -> tuple[dict, 
 
 
 def test_every_channel_is_advertised_and_delivers_the_telemetry(sessions):
-    from hil.foxglove_bridge import FoxgloveBridge
+    from hil.tools.foxglove_bridge import FoxgloveBridge
 
     keys = zl.Keys(f"fox{next(_ids)}")
     bridge = FoxgloveBridge(sessions(), keys, port=0)

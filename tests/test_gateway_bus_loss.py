@@ -1,5 +1,5 @@
 """The gateway's reaction to losing its CAN bus, and its recovery, with the control
-loop in this process (hil.loop + hil.gateway.DeviceSetHardware, normal priority)
+loop in this process (hil.gateway.loop + hil.gateway.process.DeviceSetHardware, normal priority)
 and the virtual bus and simulated rig as processes.
 
 The bus process is SIGKILLed mid-run: the loop must keep cycling, enter its safe
@@ -20,13 +20,13 @@ from pathlib import Path
 
 from devices.config import load_rig_config
 from devices.deviceset import DeviceSet
-from hil.gateway import DeviceSetHardware, live_config
-from hil.loop import ControlLoop
-from hil.mru import MruFilter
-from hil.params import load_config
+from hil.gateway.loop import ControlLoop
+from hil.gateway.mru import MruFilter
+from hil.gateway.process import DeviceSetHardware, live_config
+from hil.model.params import load_config
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for
-from simulated_bus.vbus import run_server_process
+from simulated_bus.vbus_client import run_server_process
 from tests.helpers import RIG_READY, rig_file
 
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from hil import oracle
-from hil.kinematics import forward_kinematics, jacobian
-from hil.params import default_config
+from hil.control import oracle
+from hil.model.kinematics import forward_kinematics, jacobian
+from hil.model.params import default_config
 
 M = default_config().manipulator
 L1, L2 = M.link1_m, M.link2_m

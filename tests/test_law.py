@@ -5,9 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hil import oracle
-from hil.law import COMPENSATE, HOLD, ToolPointLaw
-from hil.params import default_config
+from hil.control import oracle
+from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
+from hil.model.params import default_config
 
 CFG = default_config()
 M, C = CFG.manipulator, CFG.controller

@@ -1,4 +1,4 @@
-"""The control loop (hil.loop) on mock hardware in virtual time: modes and commands,
+"""The control loop (hil.gateway.loop) on mock hardware in virtual time: modes and commands,
 compensation, the safe state and its triggers. Cycles are stepped by hand, so
 nothing here depends on the machine's timing.
 """
@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from hil.loop import COMPENSATE, HOLD, IDLE
-from hil.params import load_config
+from hil.gateway.loop import COMPENSATE, HOLD, IDLE
+from hil.model.params import load_config
 from tests.helpers import Harness
 
 
@@ -220,7 +220,7 @@ def test_a_reset_leaves_the_safe_state_only_once_the_fault_is_gone():
 
 
 def test_a_reset_is_refused_after_the_wait_if_the_fault_stays():
-    from hil.loop import RESET_WAIT_S
+    from hil.gateway.loop import RESET_WAIT_S
 
     h = Harness()
     _hold(h)
@@ -267,7 +267,7 @@ def test_a_reset_restarts_the_late_share_memory():
 
 # --------------------------------------------------------------------------- the cycle's budget, per stage
 def test_stage_times_are_the_differences_of_the_cycle_boundaries():
-    from hil.loop import STAGES, LoopStats
+    from hil.gateway.loop import STAGES, LoopStats
 
     st = LoopStats(size=8)
     for k in range(10):                           # wraps the ring: only the last 8 cycles count
@@ -286,7 +286,7 @@ def test_stage_times_are_the_differences_of_the_cycle_boundaries():
 
 
 def test_a_running_loop_reports_every_stage_in_its_summary_and_telemetry():
-    from hil.loop import STAGES
+    from hil.gateway.loop import STAGES
 
     h = Harness()
     samples = []

@@ -1,7 +1,7 @@
-"""MCAP recordings (hil/mcap_io.py, hil/recording.py): the Recorder writes JSON lines
+"""MCAP recordings (hil/tools/mcap_io.py, hil/tools/recording.py): the Recorder writes JSON lines
 and MCAP from one queue; both read back (load_recording tells them apart) to the same
 samples; the MCAP file has one channel per key with the JSON schemas of
-hil/telemetry_schemas.py; `hil report` gives the same summary from either file; a
+hil/link/telemetry_schemas.py; `hil report` gives the same summary from either file; a
 damaged MCAP file is a one-line config error (exit 2).
 
 Zenoh on loopback: a router session and client sessions, synthetic telemetry.
@@ -20,10 +20,10 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from hil import zenoh_link as zl
-from hil.mcap_io import McapSink, is_mcap, load_mcap
-from hil.recording import Recorder, load_recording, summarize
-from hil.telemetry_schemas import SCHEMAS
+from hil.link import zenoh_link as zl
+from hil.link.telemetry_schemas import SCHEMAS
+from hil.tools.mcap_io import McapSink, is_mcap, load_mcap
+from hil.tools.recording import Recorder, load_recording, summarize
 from simulated_bus.system import wait_for
 
 pytest.importorskip("mcap")

@@ -1,5 +1,5 @@
-"""hil.mru: locking on to one source, re-synchronising after a silence, the events
-it reports; and the command schema of hil.loop (unknown fields refused)."""
+"""hil.gateway.mru: locking on to one source, re-synchronising after a silence, the events
+it reports; and the command schema of hil.gateway.loop (unknown fields refused)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 
-from hil.mru import MruFilter, MruLimits
+from hil.gateway.mru import MruFilter, MruLimits
 from tests.helpers import Harness
 
 

@@ -2,7 +2,7 @@
 
 Every input the loop reads (each joint, each chamber and the supply pressure, each
 MRU field) is made non-finite (NaN, +inf, -inf) for one cycle in idle, hold and
-compensate, on the mock hardware (hil.sim.SimHardware) in virtual time, cycles
+compensate, on the mock hardware (hil.tools.sim.SimHardware) in virtual time, cycles
 stepped by hand (deterministic: fixed seeds, no wall-clock timing). Each faulted run
 is compared with the same run without the bad value: within a second of the last
 bad value the error is back within the unfaulted run's (normal) error, every state
@@ -17,9 +17,9 @@ import math
 
 import pytest
 
-from hil.estimator import VelocityEstimator
-from hil.loop import COMPENSATE, HOLD, IDLE
-from hil.params import load_config
+from hil.control.estimator import VelocityEstimator
+from hil.gateway.loop import COMPENSATE, HOLD, IDLE
+from hil.model.params import load_config
 from tests.helpers import Harness
 
 RAMP_S = 0.5                       # a short compensate ramp, so that a run fits in a few seconds

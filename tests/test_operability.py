@@ -16,11 +16,11 @@ from pathlib import Path
 
 import pytest
 
-from hil import operability as op
-from hil import tune
-from hil.cli import main
-from hil.executor import DaskExecutor, split_batches
-from hil.params import load_config
+from hil.model.params import load_config
+from hil.tools import operability as op
+from hil.tools import tune
+from hil.tools.cli import main
+from hil.tools.executor import DaskExecutor, split_batches
 from simulated_bus.proc import python_cmd, run_process
 
 # a small grid: 2 Hs x 2 T x 2 seeds x 6 s = 8 runs (the platform ramps in over its first 5 s)

@@ -10,9 +10,9 @@ import sys
 
 import pytest
 
-from hil.monitor import MonitorView, render, sparkline
-from hil.params import default_config
-from hil.recording import TIMESERIES_COLUMNS, load_recording, summarize, to_timeseries
+from hil.model.params import default_config
+from hil.tools.monitor import MonitorView, render, sparkline
+from hil.tools.recording import TIMESERIES_COLUMNS, load_recording, summarize, to_timeseries
 
 M = default_config().manipulator
 TARGET = [0.5, 1.0]

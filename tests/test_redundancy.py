@@ -3,16 +3,16 @@
 import numpy as np
 import pytest
 
-from hil import oracle
-from hil.kinematics import jacobian
-from hil.params import default_config
-from hil.redundancy import (
+from hil.control import oracle
+from hil.control.redundancy import (
     joint_limit_cost,
     joint_limit_gradient,
     resolve_rates,
     velocity_weights_inverse,
     weighted_pinv,
 )
+from hil.model.kinematics import jacobian
+from hil.model.params import default_config
 
 CFG = default_config()
 M, C = CFG.manipulator, CFG.controller

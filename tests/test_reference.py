@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from hil import oracle
-from hil.params import default_config
-from hil.reference import compensation_reference, tool_point_earth
+from hil.control import oracle
+from hil.control.reference import compensation_reference, tool_point_earth
+from hil.model.params import default_config
 
 E = default_config().manipulator.base_offset_m
 TARGET = (1.1, 0.6)  # earth-frame tool point (m)

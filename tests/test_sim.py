@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from hil.params import load_config
-from hil.report import read_csv
-from hil.sim import COLUMNS, run_sim, summarize
+from hil.model.params import load_config
+from hil.tools.report import read_csv
+from hil.tools.sim import COLUMNS, run_sim, summarize
 
 
 @pytest.fixture(scope="module")

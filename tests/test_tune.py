@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from hil import tune
-from hil.params import ConfigError, build_config, load_config, merge_overrides, raw_defaults
-from hil.sim import run_sim
+from hil.model.params import ConfigError, build_config, load_config, merge_overrides, raw_defaults
+from hil.tools import tune
+from hil.tools.sim import run_sim
 
 
 def _cfg(seed=3, duration=3.0, **ctrl):
@@ -67,7 +67,7 @@ def test_unstable_and_failed_candidates_are_penalised_not_raised(monkeypatch):
     # the model raising inside a run is a failed run, not a crash
     def boom(cfg, progress=None):
         raise FloatingPointError("diverged")
-    monkeypatch.setattr("hil.sim.run_sim", boom)
+    monkeypatch.setattr("hil.tools.sim.run_sim", boom)
     with tune.Evaluator("process", workers=1) as ev:
         assert ev.run([_cfg(duration=0.1)]) == [None]
     # and the search shrugs off non-finite costs
@@ -106,7 +106,7 @@ def test_process_pool_backend_matches_vector():
 
 def test_hil_tune_writes_a_fragment_the_gateway_reads(tmp_path, capsys):
     from devices.config import default_rig_config
-    from hil.gateway import live_config
+    from hil.gateway.process import live_config
 
     ap = argparse.ArgumentParser()
     tune.add_tune_arguments(ap)

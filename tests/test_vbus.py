@@ -24,12 +24,8 @@ import can
 import pytest
 
 from simulated_bus import vbus
-from simulated_bus.vbus import (
-    VirtualBusServer,
-    frame_bits,
-    query_stats,
-    run_server_process,
-)
+from simulated_bus.vbus import VirtualBusServer, frame_bits
+from simulated_bus.vbus_client import query_stats, run_server_process
 
 HELPER = Path(__file__).with_name("vbus_client.py")
 ROOT = Path(__file__).resolve().parents[1]

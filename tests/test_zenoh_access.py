@@ -39,7 +39,7 @@ import pytest
 import zenoh
 
 import hil
-from hil.zenoh_link import (
+from hil.link.zenoh_link import (
     CommandServer,
     Keys,
     Publisher,

@@ -1,4 +1,4 @@
-"""The Zenoh layer (hil/zenoh_link.py) on loopback: one router session and clients.
+"""The Zenoh layer (hil/link/zenoh_link.py) on loopback: one router session and clients.
 
 Every session is closed by a fixture finalizer, also when a test fails. No assertion
 depends on timing: every wait is bounded and the bound only turns a hang into a
@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterator
 import pytest
 import zenoh
 
-from hil.zenoh_link import (
+from hil.link.zenoh_link import (
     MAX_PAYLOAD_BYTES,
     CommandServer,
     Keys,
@@ -451,7 +451,7 @@ def test_liveliness_follows_gateway_session(clients, keys, closer) -> None:
 
 CHILD = """
 import sys, time, zenoh
-from hil.zenoh_link import Keys, declare_alive, make_config
+from hil.link.zenoh_link import Keys, declare_alive, make_config
 session = zenoh.open(make_config("client", port=int(sys.argv[1])))
 token = declare_alive(session, Keys(sys.argv[2]))
 print("READY", flush=True)

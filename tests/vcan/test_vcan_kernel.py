@@ -21,7 +21,7 @@ from vcan_support import CHANNEL
 
 from devices.config import default_rig_config
 from devices.deviceset import DeviceSet, gateway_filters
-from hil.demo import demo_rig_text
+from simulated_bus.demo_config import demo_rig_text
 
 pytestmark = pytest.mark.vcan
 

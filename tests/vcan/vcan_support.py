@@ -50,7 +50,7 @@ GUEST_SDO_TIMEOUT_S = 10.0
 def _guest(text: str) -> str:
     import re
 
-    from hil.demo import DEMO_DEVICE_HEARTBEAT
+    from simulated_bus.demo_config import DEMO_DEVICE_HEARTBEAT
 
     text = re.sub(*DEMO_DEVICE_HEARTBEAT, text)          # device heartbeats 200 ms, as hil demo's
     # the valves' watchdogs: a guest cycle or heartbeat was seen > 600 ms late (EMCY 0x8130)
@@ -63,7 +63,7 @@ def _guest(text: str) -> str:
 
 def guest_rig_text(rate_hz: float = RATE_HZ) -> str:
     """hil demo's rig file on kernel ``vcan0`` at ``rate_hz``, with the guest's SDO timeout."""
-    from hil.demo import demo_rig_text
+    from simulated_bus.demo_config import demo_rig_text
 
     return _guest(demo_rig_text(29536, True, "socketcan", CHANNEL, rate_hz))
 

@@ -1,5 +1,5 @@
-"""``hil run``: the control process. Joins the loop (hil.loop) with the CANopen device
-set (devices) and the Zenoh side (hil.zenoh_link): the one module that knows both
+"""``hil run``: the control process. Joins the loop (hil.gateway.loop) with the CANopen device
+set (devices) and the Zenoh side (hil.link.zenoh_link): the one module that knows both
 the signal names of the rig configuration and the loop's measurements.
 
     bus -> DeviceSet (start-up, identity checked) -> DeviceSetHardware -> ControlLoop
@@ -29,10 +29,10 @@ from pathlib import Path
 from devices.config import RigConfig
 from devices.deviceset import AnotherMasterError, DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus
-from hil.loop import ControlLoop, Measurement
-from hil.mru import MruFilter
-from hil.params import Config
-from hil.rt import IO_BELOW_LOOP, sched_fifo
+from hil.gateway.loop import ControlLoop, Measurement
+from hil.gateway.mru import MruFilter
+from hil.link.rt import IO_BELOW_LOOP, sched_fifo
+from hil.model.params import Config
 
 __all__ = ["DeviceSetHardware", "GatewayProcess", "live_config", "refuse_if_gateway_alive"]
 
@@ -181,7 +181,7 @@ def refuse_if_gateway_alive(session, keys, timeout_s: float = 5.0) -> None:
 def live_config(cfg: Config, rig: RigConfig) -> Config:
     """The loop runs at the rig's SYNC rate: gateway.rate_hz replaces controller.rate_hz
     (ConfigError if the [loop] settings do not fit that rate, naming the field)."""
-    from hil.params import check_live
+    from hil.model.params import check_live
 
     check_live(cfg, rig.gateway.rate_hz, "gateway.rate_hz")
     return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rig.gateway.rate_hz))
@@ -206,8 +206,7 @@ class GatewayProcess:
         self._closers: list = []
 
     def start(self) -> None:
-        from hil import zenoh_link as zl
-
+        from hil.link import zenoh_link as zl
         self.recorder = FrameRecorder(self.record_path) if self.record_path else None
         if self.recorder is not None:
             self._closers.append(self.recorder.stop)
@@ -334,7 +333,7 @@ def realtime_tuning(switch_interval_s: float = 0.0005, rt_priority: int = 0) -> 
     if the real-time priority could not be had (None otherwise).
 
     - with ``rt_priority`` > 0 the calling thread (the cycle's; call this after every
-      other thread is started: those run at ``rt_priority - 5``, see hil.rt) runs
+      other thread is started: those run at ``rt_priority - 5``, see hil.link.rt) runs
       SCHED_FIFO at that priority, as ros2_control's controller manager does: it
       preempts every normal process the moment its deadline comes, instead of
       queueing behind the simulated rig or a compiler on a busy core. The kernel's

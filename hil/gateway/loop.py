@@ -15,11 +15,11 @@ preallocated ring buffers (no allocation in the cycle); telemetry is handed to a
 non-blocking publisher every ``1 / telemetry_hz``.
 
 The hardware is anything with the :class:`Hardware` methods: the CANopen device
-set (``hil.gateway``), or a mock. The law never sees it.
+set (``hil.gateway.process``), or a mock. The law never sees it.
 
 Inputs (:data:`INPUTS`, by signal name) are conditioned before anything stateful
 sees them. A non-finite value (NaN, +-inf) is skipped: the last good value of that
-input is held, the velocity estimate skips it (hil.estimator), and it is counted
+input is held, the velocity estimate skips it (hil.control.estimator), and it is counted
 (``nonfinite_inputs`` in telemetry); the same input non-finite for
 ``loop.missing_cycles_fault`` cycles in a row is the fault "<input>: not finite for
 ... ms" and the safe state. Until an input has had one good value the valves stay
@@ -54,11 +54,11 @@ from typing import Protocol
 
 import numpy as np
 
-from hil.estimator import VelocityEstimator
-from hil.law import COMPENSATE, HOLD, ToolPointLaw
-from hil.mru import MruFilter
-from hil.params import Config
-from hil.reference import tool_point_earth
+from hil.control.estimator import VelocityEstimator
+from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
+from hil.control.reference import tool_point_earth
+from hil.gateway.mru import MruFilter
+from hil.model.params import Config
 
 __all__ = ["COMPENSATE", "DEGRADED_POLICIES", "HOLD", "IDLE", "INPUTS", "MODES", "ControlLoop", "Hardware",
            "LoopStats", "Measurement"]

@@ -7,15 +7,15 @@
 
 from __future__ import annotations
 
-from hil.dashboard.hub import GONE_BUDGET_S, DashboardHub, Limits, predict_refusals
-from hil.dashboard.server import DashboardServer, check_host
+from hil.tools.dashboard.hub import GONE_BUDGET_S, DashboardHub, Limits, predict_refusals
+from hil.tools.dashboard.server import DashboardServer, check_host
 
 __all__ = ["GONE_BUDGET_S", "DashboardHub", "DashboardServer", "Limits", "check_host", "limits_from_config",
            "predict_refusals", "run_dashboard"]
 
 
 def limits_from_config(cfg, rig=None) -> Limits:
-    """:class:`Limits` from a loaded :class:`hil.params.Config` and optionally a
+    """:class:`Limits` from a loaded :class:`hil.model.params.Config` and optionally a
     :class:`devices.config.RigConfig` (for the bus-load estimate)."""
     bits = rate = 0
     if rig is not None:
@@ -36,8 +36,7 @@ def run_dashboard(session, rig_name: str, *, host: str = "127.0.0.1", port: int 
     import sys
     import threading
 
-    from hil import zenoh_link as zl
-
+    from hil.link import zenoh_link as zl
     out = out or sys.stderr
     keys = zl.Keys(rig_name)
     stop = threading.Event()
@@ -50,7 +49,7 @@ def run_dashboard(session, rig_name: str, *, host: str = "127.0.0.1", port: int 
     try:
         print(f"hil dashboard: {dash.url} (hil/{rig_name}/...); Ctrl-C stops", file=out, flush=True)
         if foxglove_port is not None:
-            from hil.foxglove_bridge import FoxgloveBridge
+            from hil.tools.foxglove_bridge import FoxgloveBridge
 
             bridge = FoxgloveBridge(session, keys, port=foxglove_port)
             print(f"hil dashboard: foxglove {bridge.url} (Foxglove / PlotJuggler: Foxglove WebSocket)",

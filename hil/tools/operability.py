@@ -25,9 +25,9 @@ What it computes
     saturation is an event, so the worst seed counts. ``limited_by`` names what failed.
 
 How it runs
-    Every run is one element of a :func:`hil.tune.batch_run` batch (the vectorised closed
+    Every run is one element of a :func:`hil.tools.tune.batch_run` batch (the vectorised closed
     loop, tested against ``run_sim`` to 1e-4); the batches are Dask tasks on
-    :class:`hil.executor.DaskExecutor` (a LocalCluster on 127.0.0.1 by default, or
+    :class:`hil.tools.executor.DaskExecutor` (a LocalCluster on 127.0.0.1 by default, or
     ``--scheduler tcp://HOST:PORT``), one per worker thread unless ``--batch`` caps their
     size. A run's figures do not depend on its batch, so the result is the same on 1 or N
     workers.
@@ -53,7 +53,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.params import ConfigError, build_config, merge_overrides
+from hil.model.params import ConfigError, build_config, merge_overrides
 
 __all__ = [
     "CSV_COLUMNS",
@@ -140,7 +140,7 @@ def grid_configs(raw: dict[str, Any], hs_m: Sequence[float], period_s: Sequence[
 
 def run_grid(cfgs: Sequence[Any], executor, progress: Callable[[float, int], None] | None = None,
              max_batch: int | None = None, on_event: Callable[[dict], None] | None = None) -> list[dict | None]:
-    """Every configuration's summary, in order, on ``executor`` (:class:`hil.executor.DaskExecutor`)."""
+    """Every configuration's summary, in order, on ``executor`` (:class:`hil.tools.executor.DaskExecutor`)."""
     return executor.run(cfgs, progress, max_batch=max_batch, on_event=on_event)
 
 
@@ -427,14 +427,14 @@ def main_operability(a: argparse.Namespace, executor=None,
     """``hil operability``: grid, runs on Dask, cell table, CSV/JSON/PNG. Exit 0 (a diverged run is a
     non-operable cell, not an error), 2 a configuration error (ConfigError).
 
-    ``executor``: an open :class:`hil.executor.DaskExecutor` to use (default: one is started here,
+    ``executor``: an open :class:`hil.tools.executor.DaskExecutor` to use (default: one is started here,
     from ``--scheduler`` / ``--workers``, and closed at the end).
     """
     import sys
 
-    from hil.executor import DaskExecutor
-    from hil.progress import ProgressBar
-    from hil.tune import _load_raw
+    from hil.tools.executor import DaskExecutor
+    from hil.tools.progress import ProgressBar
+    from hil.tools.tune import _load_raw
 
     wall0 = time.perf_counter()
     raw = _load_raw(a.config)

@@ -1,7 +1,7 @@
 """Offline closed-loop simulation: the tool-point law against the rig model under the
 platform motion, as fast as the machine allows (``hil sim``).
 
-This is the one module that joins the law (:mod:`hil.law`) with the simulated rig
+This is the one module that joins the law (:mod:`hil.control.law`) with the simulated rig
 (:mod:`simulated_bus`). Per control cycle (1 / controller.rate_hz):
     sensors (quantised, noisy) -> velocity estimate -> law -> spool commands,
 then the rig integrates n_sub fixed steps with the commands held (zero-order hold).
@@ -19,11 +19,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.estimator import VelocityEstimator
-from hil.kinematics import forward_kinematics
-from hil.law import ToolPointLaw
-from hil.params import Config
-from hil.reference import tool_point_earth
+from hil.control.estimator import VelocityEstimator
+from hil.control.law import ToolPointLaw
+from hil.control.reference import tool_point_earth
+from hil.model.kinematics import forward_kinematics
+from hil.model.params import Config
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
 from simulated_bus.sensors import SensorModel
@@ -153,7 +153,7 @@ def summarize(rows: np.ndarray, q_min, q_max) -> dict:
 
 
 class SimHardware:
-    """Mock hardware for :class:`hil.loop.ControlLoop`: the rig model in virtual time.
+    """Mock hardware for :class:`hil.gateway.loop.ControlLoop`: the rig model in virtual time.
 
     Each ``write`` holds the spool commands for one control period and integrates
     the rig over it; ``read`` returns the sensors' quantised, noisy readings.
@@ -212,7 +212,7 @@ class SimHardware:
         return not self.silent
 
     def read(self):
-        from hil.loop import Measurement
+        from hil.gateway.loop import Measurement
 
         q, p = self.sensors.measure(self.x)
         spool = (self.x[12], self.x[13], self.x[14])

@@ -3,7 +3,7 @@
 
 One MCAP channel per Zenoh key (topic = the key, e.g. ``hil/demo/state``), message
 encoding ``json``, schema encoding ``jsonschema`` with the schemas of
-:mod:`hil.telemetry_schemas` (the same channels and schemas the Foxglove bridge
+:mod:`hil.link.telemetry_schemas` (the same channels and schemas the Foxglove bridge
 serves), so Foxglove Studio and PlotJuggler open the file and plot any field.
 Each message is the sample's JSON object as received; ``log_time`` is the
 receive time (ns since the UNIX epoch, as ``rx_s`` in the JSON lines), and
@@ -18,7 +18,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from hil.telemetry_schemas import CHANNEL_KINDS, SCHEMA_NAMES, SCHEMAS
+from hil.link.telemetry_schemas import CHANNEL_KINDS, SCHEMA_NAMES, SCHEMAS
 
 __all__ = ["McapSink", "is_mcap", "load_mcap"]
 
@@ -38,7 +38,7 @@ class McapSink:
 
     Channels are registered on their first sample (schema by the key's last chunk:
     state, mru, health, tracker; any other key gets a channel without a schema).
-    Not thread-safe: one writer thread (hil.recording.Recorder's) calls it.
+    Not thread-safe: one writer thread (hil.tools.recording.Recorder's) calls it.
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -103,7 +103,7 @@ def is_mcap(path: str | Path) -> bool:
 
 
 def load_mcap(path: str | Path) -> dict[str, list[tuple[float, dict]]]:
-    """The recording in an MCAP file as :func:`hil.recording.load_recording` gives it:
+    """The recording in an MCAP file as :func:`hil.tools.recording.load_recording` gives it:
     ``{key suffix: [(rx_s, data), ...]}`` in file order. Messages whose channel is not
     JSON, or whose data is not a JSON object, are skipped (counted in the log).
     Raises ValueError naming the file if it is not a readable MCAP file."""

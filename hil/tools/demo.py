@@ -30,24 +30,23 @@ import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
-from hil import zenoh_link as zl
-from hil.params import ConfigError, load_config
-from hil.progress import ProgressBar
-from hil.recording import (
+from hil.link import zenoh_link as zl
+from hil.link.rt import SIM_PRIORITY
+from hil.model.params import ConfigError, load_config
+from hil.tools.progress import ProgressBar
+from hil.tools.recording import (
     TIMESERIES_COLUMNS,
     Recorder,
     load_recording,
     summarize,
     to_timeseries,
 )
-from hil.rt import SIM_PRIORITY
+from simulated_bus.demo_config import demo_overrides, demo_rig_file, to_toml
 from simulated_bus.proc import python_cmd, run_process
 
-__all__ = ["DEMO_RIG_REPLACEMENTS", "DemoEndpoints", "demo_overrides", "demo_rig_text", "format_demo_summary",
-           "run_demo", "to_toml", "write_by_hand"]
+__all__ = ["DemoEndpoints", "format_demo_summary", "run_demo", "write_by_hand"]
 
 RIG_NAME = "demo"
 
@@ -56,70 +55,11 @@ def _free_port() -> int:
     return zl.free_tcp_port()
 
 
-#: the valves' watchdogs raised to match demo.toml's tolerance of VM stalls, and the SDO answer
-#: timeout of the start-up (a loaded 2-core machine holds the simulated nodes up for longer than
-#: the product's 0.5 s): rig.toml text replacements
-DEMO_RIG_REPLACEMENTS = {"setpoint_timeout_ms = 100": "setpoint_timeout_ms = 400",
-                         "consumer_heartbeat_ms = 200": "consumer_heartbeat_ms = 600",
-                         "sdo_timeout_s = 0.5": "sdo_timeout_s = 2.0"}
-
-#: ``hil demo`` and its by-hand recipe also slow the devices' heartbeats from 100 to 200 ms: the
-#: gateway calls a device silent after 3 periods, and 300 ms was seen to pass on a 2-core VM at a
-#: load of 30 (one minute by hand: "devices.pot3: heartbeat silent for more than 300 ms")
-DEMO_DEVICE_HEARTBEAT = (r"(?m)^heartbeat_ms = 100\b", "heartbeat_ms = 200")
-
-
-def demo_overrides() -> dict:
-    """hil/data/demo.toml as override tables (the demo's tolerance of a shared VM)."""
-    import tomllib
-
-    return tomllib.loads(resources.files("hil").joinpath("data", "demo.toml").read_text(encoding="utf-8"))
-
-
-def demo_rig_text(bus_port: int, tolerant: bool = True, interface: str = "socketcand", channel: str = "vcan0",
-                  rate_hz: float | None = None) -> str:
-    """The shipped rig.toml on the virtual bus at ``bus_port``; with ``tolerant`` the valve
-    watchdogs of :data:`DEMO_RIG_REPLACEMENTS`. Another python-can ``interface`` (e.g.
-    ``socketcan`` on kernel ``vcan0``) replaces the bus section's interface and channel and
-    drops its socketcand options (``bus_port`` is then unused); ``rate_hz`` replaces
-    ``gateway.rate_hz`` (the SYNC rate, Hz)."""
-    text = resources.files("hil").joinpath("data", "rig.toml").read_text(encoding="utf-8")
-    text = text.replace("port = 29536", f"port = {bus_port}")
-    if tolerant:
-        for a, b in DEMO_RIG_REPLACEMENTS.items():
-            text = text.replace(a, b)
-    if interface != "socketcand" or channel != "vcan0":
-        text = _replace_once(text, r'(?m)^interface = "socketcand"', f'interface = "{interface}"')
-        text = _replace_once(text, r'(?m)^channel = "vcan0"', f'channel = "{channel}"')
-    if interface != "socketcand":          # the [bus.options] table holds socketcand's host, port, tcp_tune
-        text = _replace_once(text, r"(?ms)^\[bus\.options\][^\[]*", "")
-    if rate_hz is not None:
-        text = _replace_once(text, r"(?m)^rate_hz = [0-9.]+", f"rate_hz = {float(rate_hz)!r}")
-    return text
-
-
-def _demo_rig(bus_port: int, interface: str, channel: str, rate_hz: float | None) -> str:
-    """The rig file of ``hil demo`` and of its by-hand recipe: tolerant, device heartbeats at 200 ms."""
-    text = demo_rig_text(bus_port, True, interface, channel, rate_hz)
-    import re
-
-    return re.sub(*DEMO_DEVICE_HEARTBEAT, text)
-
-
-def _replace_once(text: str, pattern: str, repl: str) -> str:
-    import re
-
-    out, n = re.subn(pattern, repl, text, count=1)
-    if n != 1:      # the shipped rig.toml changed shape: say so rather than run another bus
-        raise ValueError(f"hil/data/rig.toml: no line matches {pattern!r}")
-    return out
-
-
 def _demo_config(out: Path, user_config: str | None, rate_hz: float | None = None,
                  name: str = "demo-config.toml") -> Path:
     """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``.
     At a ``rate_hz`` below the telemetry rate, telemetry comes at the loop rate."""
-    from hil.params import merge_overrides, raw_defaults, read_toml
+    from hil.model.params import merge_overrides, raw_defaults, read_toml
 
     base = demo_overrides()
     if user_config:
@@ -193,7 +133,7 @@ class DemoEndpoints:
 def write_by_hand(out_dir: str | Path, bus_port: int = 29536, zenoh_port: int = 7447, config: str | None = None,
                   interface: str = "socketcand", channel: str = "vcan0", rate_hz: float | None = None) -> str:
     """The README's by-hand recipe with the demo's tolerances: writes ``out_dir``/rig.toml
-    (the valves' watchdogs of :data:`DEMO_RIG_REPLACEMENTS`) and ``out_dir``/config.toml
+    (the valves' watchdogs of :data:`simulated_bus.demo_config.DEMO_RIG_REPLACEMENTS`) and ``out_dir``/config.toml
     (hil/data/demo.toml, and ``config`` over it) and returns the commands, one a line."""
     _check_rate(rate_hz)
     out = Path(out_dir)
@@ -201,7 +141,7 @@ def write_by_hand(out_dir: str | Path, bus_port: int = 29536, zenoh_port: int = 
     cfg = _demo_config(out, config, rate_hz, name="config.toml")
     load_config(cfg)
     rig = out / "rig.toml"
-    rig.write_text(_demo_rig(bus_port, interface, channel, rate_hz), encoding="utf-8")
+    rig.write_text(demo_rig_file(bus_port, interface, channel, rate_hz), encoding="utf-8")
     z = "" if zenoh_port == 7447 else f" --zenoh-port {zenoh_port}"     # keys hil/rig1/... (the default)
     rt = f" --rt-priority {SIM_PRIORITY}"
     lines = [f"hil router{z}{rt} &"]
@@ -221,20 +161,6 @@ def _deep_merge(a: dict, b: dict) -> dict:
     return out
 
 
-def to_toml(d: dict, prefix: str = "") -> str:
-    """Enough TOML for override tables of scalars and lists of numbers."""
-    lines, tables = [], []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            tables.append((k, v))
-        else:
-            lines.append(f"{k} = {json.dumps(v)}")
-    out = ""
-    if lines:
-        out += (f"[{prefix}]\n" if prefix else "") + "\n".join(lines) + "\n"
-    for k, v in tables:
-        out += to_toml(v, f"{prefix}.{k}" if prefix else k)
-    return out
 
 
 def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progress: bool = True,
@@ -245,8 +171,8 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     """Run the demo (module docstring); ``announce(endpoints)`` is called once the router
     and the bus are up, before the rig and the gateway start. Returns the summary.
     Telemetry goes to ``telemetry.jsonl`` and, with the same samples, ``telemetry.mcap``
-    (hil.mcap_io). With ``dashboard_port`` (0: a free one) the operator's page
-    (hil.dashboard) is served on 127.0.0.1 for the run; ``on_dashboard(url)`` hears where."""
+    (hil.tools.mcap_io). With ``dashboard_port`` (0: a free one) the operator's page
+    (hil.tools.dashboard) is served on 127.0.0.1 for the run; ``on_dashboard(url)`` hears where."""
     _check_rate(rate_hz)
     socketcand = interface == "socketcand"
     zport = _port_or_free(zenoh_port, "--zenoh-port")
@@ -259,8 +185,8 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     zargs = ["--zenoh-port", str(zport), "--rig-name", RIG_NAME]
     cfg_args = ["--config", str(config_path)]
     rig_toml = out / "rig.toml"
-    rig_toml.write_text(_demo_rig(bport or 29536, interface, channel, rate_hz), encoding="utf-8")
-    rt = ["--rt-priority", str(SIM_PRIORITY)]      # the simulated devices, as separate hardware (hil.rt)
+    rig_toml.write_text(demo_rig_file(bport or 29536, interface, channel, rate_hz), encoding="utf-8")
+    rt = ["--rt-priority", str(SIM_PRIORITY)]      # the simulated devices, as separate hardware (hil.link.rt)
     epoch = time.time() + 3.0
     recording = out / "telemetry.jsonl"
     gw_lines: list[str] = []
@@ -288,7 +214,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
         recorder = Recorder(session, zl.Keys(RIG_NAME), recording, mcap_path=recording.with_suffix(".mcap"))
         stack.callback(recorder.close)
         if dashboard_port is not None:
-            from hil.dashboard import DashboardServer, limits_from_config
+            from hil.tools.dashboard import DashboardServer, limits_from_config
 
             dash = DashboardServer(session, zl.Keys(RIG_NAME), port=dashboard_port,
                                    limits=limits_from_config(cfg)).start()
@@ -311,7 +237,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
                 bar(min(1.0, el / duration_s))
                 if socketcand and not bus_stats and el > 0.8 * duration_s:
                     with contextlib.suppress(OSError, ValueError):
-                        from simulated_bus.vbus import query_stats
+                        from simulated_bus.vbus_client import query_stats
 
                         bus_stats = query_stats("127.0.0.1", bport)
                 time.sleep(0.1)
@@ -342,7 +268,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     summary["out_dir"] = str(out)
     data = to_timeseries(rec)
     if len(data):
-        from hil.report import write_csv, write_plots
+        from hil.tools.report import write_csv, write_plots
 
         write_csv(out / "timeseries.csv", data, TIMESERIES_COLUMNS)
         summary["plots"] = [str(p) for p in write_plots(out, data, TIMESERIES_COLUMNS, m.q_min, m.q_max)]

@@ -7,7 +7,7 @@ its own so nothing else this process logs reaches it.
 
 Channels: one per Zenoh key, topic = the key (``hil/<rig>/state``, ``mru``,
 ``health``, ``tracker``), message encoding ``json`` with the JSON schemas of
-:mod:`hil.telemetry_schemas` (the same channels and schemas as the MCAP
+:mod:`hil.link.telemetry_schemas` (the same channels and schemas as the MCAP
 recordings). Each message is the sample's JSON object as it came over Zenoh; its
 log time is the sample's ``t_s`` (ns since the UNIX epoch), else the receive time.
 
@@ -22,8 +22,8 @@ import threading
 import time
 from typing import Any
 
-from hil import zenoh_link as zl
-from hil.telemetry_schemas import CHANNEL_KINDS, SCHEMAS, topic
+from hil.link import zenoh_link as zl
+from hil.link.telemetry_schemas import CHANNEL_KINDS, SCHEMAS, topic
 
 __all__ = ["DEFAULT_FOXGLOVE_PORT", "FoxgloveBridge", "foxglove_available"]
 

@@ -17,7 +17,7 @@ configuration and is held.
 Method
 ------
 * The recording is the CSV that ``hil sim --out DIR`` writes (``timeseries.csv``,
-  columns of :data:`hil.sim.COLUMNS`), or any CSV with those column names, one row
+  columns of :data:`hil.tools.sim.COLUMNS`), or any CSV with those column names, one row
   per control cycle. Used: the measured q and chamber pressures (fitted), the spool
   commands u (inputs, held over each cycle as the gateway holds them), heave,
   pitch and their rates (the base motion). The base's accelerations are not
@@ -65,13 +65,13 @@ Method
   (the prediction is made at values that may be 30 % off), and after the fit one
   whose 1-sigma, at the fitted values and the actual residual level, exceeds
   ``max_rel_sigma`` (default 2 % of its value). Either way
-  :class:`CalibrationError` (a :class:`hil.params.ConfigError`) names each such
+  :class:`CalibrationError` (a :class:`hil.model.params.ConfigError`) names each such
   parameter, its TOML key and the reason (with the parameter it trades off
   against, if any), and no parameter file is written.
 
 Outputs (in ``out_dir``): ``manipulator_calibrated.toml`` (every table and key of
 ``hil/data/manipulator.toml``, the fitted ones replaced, with their 1-sigma and
-start values as comments: ``hil sim --config`` and :func:`hil.params.load_config`
+start values as comments: ``hil sim --config`` and :func:`hil.model.params.load_config`
 read it), ``fig9_pressures_fit.png`` and ``fig10_joints_fit.png`` (recording
 against the model at the start and fitted values), ``calibration.json``; the
 residual RMS per signal, in SI units, is printed.
@@ -99,7 +99,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.params import Config, ConfigError, Manipulator, build_config, merge_overrides, raw_defaults, read_toml
+from hil.model.params import Config, ConfigError, Manipulator, build_config, merge_overrides, raw_defaults, read_toml
 
 __all__ = [
     "DEFAULT_PARAMS",
@@ -245,7 +245,7 @@ class BatchRig:
     """
 
     def __init__(self, manip: Manipulator, dt_s: float, batch_ndim: int = 1) -> None:
-        from hil.actuator import cylinder_length
+        from hil.model.geometry import cylinder_length
 
         m = manip
         self.m = m
@@ -424,7 +424,7 @@ class Recording:
 
 def load_recording(path: str | Path) -> Recording:
     """Read a recording: ``timeseries.csv`` of ``hil sim --out DIR`` (or that directory)."""
-    from hil.report import read_csv
+    from hil.tools.report import read_csv
 
     p = Path(path)
     if p.is_dir():
@@ -525,14 +525,14 @@ def sensor_sigma(m: Manipulator) -> np.ndarray:
 
 
 def make_recording(cfg: Config, duration_s: float, seed: int, out_csv: str | Path) -> Path:
-    """Run the simulated rig under the closed loop (:func:`hil.sim.run_sim`, parameters of
+    """Run the simulated rig under the closed loop (:func:`hil.tools.sim.run_sim`, parameters of
     ``cfg``, sea state and sensor noise seeded by ``seed``) and write its time series as
     a recording: the CSV of ``hil sim --out``, with the measured columns (q1-q3 and the
     six chamber pressures) replaced by sensor readings (:class:`SensorModel`:
     encoder counts, potentiometer and pressure ADC steps, seeded Gaussian noise).
     Returns the CSV's path."""
-    from hil.report import write_csv
-    from hil.sim import COLUMNS, run_sim
+    from hil.tools.report import write_csv
+    from hil.tools.sim import COLUMNS, run_sim
     from simulated_bus.sensors import SensorModel
 
     run = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, duration_s=float(duration_s), seed=int(seed)))
@@ -1097,7 +1097,7 @@ def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,
     takes, or a dict of the same shape; its ``[sensors]`` give the residual scaling.
     ``out_dir`` (None: write nothing) receives ``manipulator_calibrated.toml``, the two
     plots and ``calibration.json``. Raises :class:`CalibrationError` for a recording that
-    cannot identify a parameter (naming it), :class:`hil.params.ConfigError` for bad
+    cannot identify a parameter (naming it), :class:`hil.model.params.ConfigError` for bad
     arguments. Prints the report when ``verbose``.
     """
     from scipy.optimize import least_squares
@@ -1206,7 +1206,7 @@ def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,
         out.mkdir(parents=True, exist_ok=True)
         toml_path = out / "manipulator_calibrated.toml"
         header = [
-            "Calibrated rig parameters: written by `hil calibrate` (hil/calibrate.py).",
+            "Calibrated rig parameters: written by `hil calibrate` (hil/tools/calibrate.py).",
             f"Recording: {rec.path} ({S * L} rows, {S} segments of {L * rec.dt_s:g} s, multiple shooting).",
             "Same shape as hil/data/manipulator.toml: `hil sim --config THIS_FILE` and load_config() read it.",
             "Fitted keys carry their 1-sigma (from the Jacobian, scaled by the residual variance) and start value.",
@@ -1276,7 +1276,7 @@ def main_calibrate(a: argparse.Namespace) -> int:
     return 0
 
 
-if __name__ == "__main__":  # python -m hil.calibrate RECORDING ...
+if __name__ == "__main__":  # python -m hil.tools.calibrate RECORDING ...
     ap = argparse.ArgumentParser(prog="hil calibrate", description=DESCRIPTION)
     add_arguments(ap)
     try:

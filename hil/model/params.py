@@ -13,7 +13,6 @@ This module is pure data: it knows neither the law nor the rig model.
 from __future__ import annotations
 
 import copy
-import difflib
 import math
 import tomllib
 from dataclasses import dataclass
@@ -21,7 +20,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from hil.mru import MruLimits
+from hil.model.errors import ConfigError, short_repr, unknown_key_message
 
 __all__ = [
     "Config",
@@ -40,14 +39,22 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
-    """A configuration value is missing, misspelt, mistyped or out of range.
-
-    The message starts with the dotted path of the field at fault.
-    """
-
-
 # --------------------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True, slots=True)
+class MruLimits:
+    """Plausibility bounds (SI)."""
+
+    heave_max_m: float = 0.5
+    heave_rate_max_m_s: float = 1.0
+    pitch_max_rad: float = 0.3
+    pitch_rate_max_rad_s: float = 1.0
+    jump_heave_m: float = 0.02        # |h - (h_last + h_dot_last dt)| above this is a jump
+    jump_pitch_rad: float = 0.02
+    stale_s: float = 0.05
+    max_predict_s: float = 0.1        # never extrapolate further than this
+    resync_s: float = 1.0             # nothing accepted for this long: accept afresh (seq, time, source)
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,31 +220,6 @@ def _defaults() -> dict[str, Any]:
     return merged
 
 
-def unknown_key_message(where: str, key: str, known: list[str] | set[str], elsewhere: list[str] | None = None) -> str:
-    """``where: unknown key (known here: ...); did you mean 'x'?`` for a key not in ``known``.
-
-    The suggestion is a case-insensitive match, a key that starts with ``key`` (``rate``
-    -> ``rate_hz``) or the closest spelling (difflib); ``elsewhere`` lists dotted paths
-    where a key of exactly this name lives in another table."""
-    names = sorted(known)
-    hints: list[str] = []
-    if isinstance(key, str):
-        low = key.lower()
-        hints = [n for n in names if n.lower() == low]
-        if not hints:
-            ratios = {n: difflib.SequenceMatcher(None, low, n.lower()).ratio() for n in names}
-            best = max(ratios.values(), default=0.0)
-            if best >= 0.6:
-                hints = [n for n in names if ratios[n] >= best - 1e-9]
-        if not hints and len(key) >= 2:
-            hints = [n for n in names if n.lower().startswith(low)]
-    hints = hints[:3]
-    text = f"{where}: unknown key (known here: {', '.join(names)})"
-    if hints:
-        return text + f"; did you mean {' or '.join(repr(h) for h in hints)}?"
-    if elsewhere:
-        return text + f"; did you mean {' or '.join(repr(e) for e in elsewhere)}?"
-    return text
 
 
 def _paths_of(tree: dict[str, Any], key: str, path: str = "") -> list[str]:
@@ -261,39 +243,34 @@ def _merge(base: dict[str, Any], over: dict[str, Any], path: str = "", root: dic
         old = base[key]
         if isinstance(old, dict):
             if not isinstance(value, dict):
-                raise ConfigError(f"{where}: must be a table (got {_short(value)})")
+                raise ConfigError(f"{where}: must be a table (got {short_repr(value)})")
             _merge(old, value, where + ".", root)
             continue
         base[key] = _coerce(where, old, value)
 
-
-def _short(value: Any) -> str:
-    """repr of a value, cut to one short line for an error message."""
-    text = " ".join(repr(value).split())
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _coerce(where: str, old: Any, value: Any) -> Any:
     """Check ``value`` has the type (and list length) of the default ``old``."""
     if isinstance(old, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: {_short(value)} must be true or false")
+            raise ConfigError(f"{where}: {short_repr(value)} must be true or false")
         return value
     if isinstance(old, int) and not isinstance(old, bool):
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: {_short(value)} must be an integer")
+            raise ConfigError(f"{where}: {short_repr(value)} must be an integer")
         return value
     if isinstance(old, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: {_short(value)} must be a number")
+            raise ConfigError(f"{where}: {short_repr(value)} must be a number")
         return float(value)
     if isinstance(old, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: {_short(value)} must be a string")
+            raise ConfigError(f"{where}: {short_repr(value)} must be a string")
         return value
     if isinstance(old, list):
         if not isinstance(value, list) or len(value) != len(old):
-            raise ConfigError(f"{where}: {_short(value)} must be a list of {len(old)} numbers")
+            raise ConfigError(f"{where}: {short_repr(value)} must be a list of {len(old)} numbers")
         return [_coerce(f"{where}[{i}]", o, v) for i, (o, v) in enumerate(zip(old, value))]
     raise ConfigError(f"{where}: unsupported value {value!r}")  # pragma: no cover
 
@@ -551,7 +528,7 @@ def check_live(cfg: Config, rate_hz: float, rate_field: str = "controller.rate_h
                           f"{1e3 * period_s:.3g} ms period after loop.collect_frac = {lp.collect_frac:g} "
                           f"(at {rate_field} = {rate_hz:g})")
     man, marg, q0 = cfg.manipulator, lp.limit_margin, cfg.sim.q0
-    for i in range(3):             # the loop's own limit check (hil.loop), on the start position
+    for i in range(3):             # the loop's own limit check (hil.gateway.loop), on the start position
         if not man.q_min[i] + marg[i] <= q0[i] <= man.q_max[i] - marg[i]:
             raise ConfigError(f"sim.q0[{i}]: {q0[i]:g} lies within loop.limit_margin[{i}] = {marg[i]:g} of the "
                               f"joint limits geometry.q_min[{i}]..q_max[{i}] = {man.q_min[i]:g}..{man.q_max[i]:g}: "

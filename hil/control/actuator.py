@@ -1,4 +1,4 @@
-"""Actuator maps of section 2.2: cylinder geometry C(q) (17)-(18), valve feed-forward
+"""Actuator maps of section 2.2: valve feed-forward
 D(p) (19)-(23) in its two-chamber form, and the per-joint PI of Fig. 5.
 
 Pure functions of SI floats. Spool positions are fractions of full stroke in
@@ -7,46 +7,14 @@ Pure functions of SI floats. Spool positions are fractions of full stroke in
 
 from __future__ import annotations
 
-from math import cos, isfinite, sin, sqrt
+from math import isfinite, sqrt
 
 __all__ = [
     "clip_spool",
-    "cylinder_geometry",
-    "cylinder_length",
-    "lever_arm",
     "pi_step",
     "valve_feedforward",
 ]
 
-
-def cylinder_length(q_rad: float, radius_m: float, pivot_m: float, psi0_rad: float) -> float:
-    """Length (m) between the cylinder's pivots for joint angle q (Fig. 3).
-
-    l = sqrt(R^2 + d^2 - 2 R d cos(psi)), psi = q + psi0: law of cosines in the
-    triangle joint - rod eye (at radius R) - barrel pivot (at distance d).
-    """
-    psi = q_rad + psi0_rad
-    return sqrt(radius_m * radius_m + pivot_m * pivot_m - 2.0 * radius_m * pivot_m * cos(psi))
-
-
-def lever_arm(q_rad: float, radius_m: float, pivot_m: float, psi0_rad: float) -> float:
-    """dl/dq = R cos(gamma) (m/rad): the diagonal entry of C(q), eq. (18).
-
-    gamma is the angle between the cylinder axis and the normal to the lever
-    radius; cos(gamma) = d sin(psi) / l. With R1 = 0.28 m and R2 = 0.10 m the
-    paper's lever radii.
-    """
-    psi = q_rad + psi0_rad
-    l = sqrt(radius_m * radius_m + pivot_m * pivot_m - 2.0 * radius_m * pivot_m * cos(psi))
-    return radius_m * pivot_m * sin(psi) / l
-
-
-def cylinder_geometry(q_rad: float, radius_m: float, pivot_m: float, psi0_rad: float
-                      ) -> tuple[float, float]:
-    """(cylinder_length, lever_arm) in one evaluation (m, m/rad)."""
-    psi = q_rad + psi0_rad
-    l = sqrt(radius_m * radius_m + pivot_m * pivot_m - 2.0 * radius_m * pivot_m * cos(psi))
-    return l, radius_m * pivot_m * sin(psi) / l
 
 
 def valve_feedforward(v_m_s: float, pa_pa: float, pb_pa: float, ps_pa: float, pt_pa: float,

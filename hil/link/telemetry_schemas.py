@@ -1,10 +1,10 @@
 """JSON schemas of the telemetry channels, shared by the Foxglove WebSocket bridge
-(hil.foxglove_bridge) and MCAP recordings (hil.mcap_io), so that a live view and a
+(hil.tools.foxglove_bridge) and MCAP recordings (hil.tools.mcap_io), so that a live view and a
 recording of the same run carry the same channels with the same schemas.
 
 Channels (topic = the Zenoh key):
 
-    hil/<rig>/state    the gateway's telemetry (hil.loop.ControlLoop.telemetry), 100 Hz
+    hil/<rig>/state    the gateway's telemetry (hil.gateway.loop.ControlLoop.telemetry), 100 Hz
     hil/<rig>/mru      MRU samples (heave, pitch and their rates), 50-200 Hz
     hil/<rig>/health   health events and faults (sparse)
     hil/<rig>/tracker  the simulated rig's true tool point (the paper's laser tracker), 50 Hz

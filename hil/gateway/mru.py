@@ -38,24 +38,14 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from hil.model.params import MruLimits
+
+_DEFAULT_LIMITS = MruLimits()
+
 __all__ = ["FIELDS", "MruFilter", "MruLimits", "MruSample"]
 
 FIELDS = ("t_s", "seq", "heave_m", "heave_rate_m_s", "pitch_rad", "pitch_rate_rad_s")
 
-
-@dataclass(frozen=True, slots=True)
-class MruLimits:
-    """Plausibility bounds (SI)."""
-
-    heave_max_m: float = 0.5
-    heave_rate_max_m_s: float = 1.0
-    pitch_max_rad: float = 0.3
-    pitch_rate_max_rad_s: float = 1.0
-    jump_heave_m: float = 0.02        # |h - (h_last + h_dot_last dt)| above this is a jump
-    jump_pitch_rad: float = 0.02
-    stale_s: float = 0.05
-    max_predict_s: float = 0.1        # never extrapolate further than this
-    resync_s: float = 1.0             # nothing accepted for this long: accept afresh (seq, time, source)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,7 +66,7 @@ class MruFilter:
     accepted sample is swapped in as one immutable object, so no lock is needed.
     """
 
-    def __init__(self, limits: MruLimits = MruLimits(),
+    def __init__(self, limits: MruLimits = _DEFAULT_LIMITS,
                  on_event: Callable[[dict], None] | None = None) -> None:
         self.limits = limits
         self.last: MruSample | None = None

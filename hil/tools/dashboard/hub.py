@@ -99,7 +99,7 @@ class Limits:
 def predict_refusals(state: dict | None, alive: bool | None, mru_stale_s: float) -> dict[str, str | None]:
     """For each button (idle, hold, compensate, stop, reset): None if the gateway would
     accept the command now, else the reason it would give (mirrors
-    hil.loop.ControlLoop.command; advisory: the page still sends, and shows the reply)."""
+    hil.gateway.loop.ControlLoop.command; advisory: the page still sends, and shows the reply)."""
     out: dict[str, str | None] = {k: None for k in ("idle", "hold", "compensate", "stop", "reset")}
     if alive is False:
         return {k: "the gateway is not running (liveliness token gone)" for k in out}

@@ -21,15 +21,16 @@ measurements; :meth:`ToolPointLaw.step` returns three spool fractions in [-1, 1]
 
 from __future__ import annotations
 
-from hil.actuator import lever_arm, pi_step, valve_feedforward
-from hil.kinematics import forward_kinematics, kinematics
-from hil.params import Controller, Manipulator
-from hil.redundancy import (
+from hil.control.actuator import pi_step, valve_feedforward
+from hil.control.redundancy import (
     joint_limit_gradient_coefficients,
     velocity_weights_inverse,
     weighted_rates,
 )
-from hil.reference import compensation_reference, tool_point_earth
+from hil.control.reference import compensation_reference, tool_point_earth
+from hil.model.geometry import lever_arm
+from hil.model.kinematics import forward_kinematics, kinematics
+from hil.model.params import Controller, Manipulator
 
 __all__ = ["COMPENSATE", "HOLD", "ToolPointLaw"]
 

@@ -1,7 +1,7 @@
 """Redundancy resolution: weighted pseudo-inverse (11)-(13) and joint-limit avoidance (15)-(16).
 
 Everything on 2x3 / 3x2 matrices is written out in closed form on Python floats
-(row-major tuples); :mod:`hil.oracle` holds the same equations in numpy for tests.
+(row-major tuples); :mod:`hil.control.oracle` holds the same equations in numpy for tests.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def joint_limit_gradient(q1: float, q2: float, q3: float, q_min: Vec3, q_max: Ve
 
     The null-space velocity *descends* this: qd0 = -k W^-1 dh/dq (docs/paper.md, departure 2;
     (14) as printed would ascend it and drive the joints into their limits; W^-1
-    makes the projected self-motion a descent direction, see hil.law).
+    makes the projected self-motion a descent direction, see hil.control.law).
     """
     (a1, a2, a3), (c1, c2, c3) = joint_limit_gradient_coefficients(q_min, q_max)
     return c1 * (q1 - a1), c2 * (q2 - a2), c3 * (q3 - a3)

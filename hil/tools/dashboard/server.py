@@ -6,7 +6,7 @@ in every browser, reconnecting by itself); the few commands go the other way as
 plain ``POST`` requests with a JSON reply. No web framework or websocket package
 is needed on the rig PC, and nothing is fetched at run time: the page, its script
 (the plots are a small canvas strip chart of this package, ``static/plot.js``) and
-its style are package data (``hil/dashboard/static``).
+its style are package data (``hil/tools/dashboard/static``).
 
 Routes::
 
@@ -35,8 +35,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any
 
-from hil import zenoh_link as zl
-from hil.dashboard.hub import DashboardHub, Limits
+from hil.link import zenoh_link as zl
+from hil.tools.dashboard.hub import DashboardHub, Limits
 
 __all__ = ["COMMANDS", "DashboardServer", "check_host"]
 
@@ -64,7 +64,7 @@ def check_host(host: str, allow_non_loopback: bool = False) -> str:
 
 
 def _static_files() -> dict[str, Any]:
-    root = resources.files("hil.dashboard").joinpath("static")
+    root = resources.files("hil.tools.dashboard").joinpath("static")
     return {p.name: p for p in root.iterdir() if p.is_file()}
 
 

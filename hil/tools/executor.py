@@ -2,7 +2,7 @@
 
 :class:`DaskExecutor` is what ``hil operability`` and ``hil tune --backend dask`` run their
 evaluations on. Each task is one call of :func:`run_batch_task` on a list of
-configurations: :func:`hil.tune.batch_run` (numpy over the batch) in one worker, the
+configurations: :func:`hil.tools.tune.batch_run` (numpy over the batch) in one worker, the
 summaries back in order. Tasks are batches sized to the workers (one per worker thread by
 default), never one scalar run per task: the vectorised loop costs nearly the same per
 cycle whatever the batch size, so fewer, larger batches are faster.
@@ -36,7 +36,7 @@ import uuid
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from hil.params import ConfigError
+from hil.model.params import ConfigError
 
 __all__ = ["DaskExecutor", "run_batch_task", "split_batches"]
 
@@ -47,15 +47,14 @@ _REPORT_EVERY_S = 1.0
 
 
 def run_batch_task(cfgs: list, topic: str | None, key: str, scalar: bool = False) -> list[dict | None]:
-    """One task: :func:`hil.tune.batch_run` over ``cfgs`` (trimmed summaries, in order); with
-    ``scalar``, one :func:`hil.sim.run_sim` each (the reference model, ``hil tune``'s held-out runs).
+    """One task: :func:`hil.tools.tune.batch_run` over ``cfgs`` (trimmed summaries, in order); with
+    ``scalar``, one :func:`hil.tools.sim.run_sim` each (the reference model, ``hil tune``'s held-out runs).
 
-    A batch whose model raises falls back to one :func:`hil.sim.run_sim` per configuration, and a
-    run that raises gives None (as :class:`hil.tune.Evaluator`'s vector backend). Progress goes to
+    A batch whose model raises falls back to one :func:`hil.tools.sim.run_sim` per configuration, and a
+    run that raises gives None (as :class:`hil.tools.tune.Evaluator`'s vector backend). Progress goes to
     the Dask event ``topic`` as ``{"key", "start", "done_s", "total_s", "pid"}`` (simulated seconds).
     """
-    from hil import tune
-
+    from hil.tools import tune
     total_s = float(sum(c.sim.duration_s for c in cfgs))
     worker = None
     if topic is not None:
@@ -203,7 +202,7 @@ class DaskExecutor:
         Configurations that do not share what a batch must share (manipulator, rate, rig step,
         duration, q0) go to separate batches. ``progress(runs_done, runs_total)`` is called from
         this thread about 5 times a second while tasks run; ``on_event`` gets every progress
-        event (tests use it to kill a worker mid-task). ``scalar``: one :func:`hil.sim.run_sim` task per
+        event (tests use it to kill a worker mid-task). ``scalar``: one :func:`hil.tools.sim.run_sim` task per
         configuration instead of batches.
         """
         self.start()

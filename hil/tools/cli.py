@@ -32,8 +32,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
-from hil.params import ConfigError, load_config
-from hil.rt import add_rt_argument, apply_rt_priority
+from hil.link.rt import add_rt_argument, apply_rt_priority
+from hil.model.params import ConfigError, load_config
 
 __all__ = ["main"]
 
@@ -105,7 +105,7 @@ def _demo_params(a: argparse.Namespace):
     """What ``hil demo`` will run with: defaults, hil/data/demo.toml, then the user's --config."""
     from importlib import resources
 
-    from hil.params import build_config, merge_overrides, raw_defaults, read_toml
+    from hil.model.params import build_config, merge_overrides, raw_defaults, read_toml
 
     demo = read_toml(Path(str(resources.files("hil").joinpath("data", "demo.toml"))))
     raw = merge_overrides(raw_defaults(), demo)
@@ -129,7 +129,7 @@ def _rig(path: str | None):
 def _live_checks(params, rig, rig_path: str | None) -> None:
     """The [loop] settings against the rig's rate, and the rig's cycle against its bus budget."""
     from devices.busload import cycle_budget
-    from hil.params import check_live
+    from hil.model.params import check_live
 
     check_live(params, rig.gateway.rate_hz, "gateway.rate_hz")
     b = cycle_budget(rig)
@@ -158,7 +158,7 @@ def _preflight(a: argparse.Namespace) -> None:
         params = _demo_params(a)
         import tomllib
 
-        rig = parse_rig_config(tomllib.loads(resources.files("hil").joinpath("data", "rig.toml").read_text("utf-8")))
+        rig = parse_rig_config(tomllib.loads(resources.files("devices").joinpath("data", "rig.toml").read_text("utf-8")))
         _live_checks(params, rig, None)
     if cmd in ("run", "rig", "busload"):
         rig = _rig(a.rig)
@@ -200,9 +200,9 @@ def _sim_overrides(a: argparse.Namespace) -> dict[str, Any]:
 
 
 def _cmd_sim(a: argparse.Namespace) -> int:
-    from hil.progress import ProgressBar
-    from hil.report import format_summary, write_run
-    from hil.sim import COLUMNS, run_sim
+    from hil.tools.progress import ProgressBar
+    from hil.tools.report import format_summary, write_run
+    from hil.tools.sim import COLUMNS, run_sim
 
     cfg = load_config(a.config, _sim_overrides(a))
     bar = ProgressBar(f"hil sim {cfg.sim.duration_s:g} s", enabled=not a.no_progress)
@@ -242,8 +242,7 @@ def _cmd_bus(a: argparse.Namespace) -> int:
 
 
 def _zenoh_config(a: argparse.Namespace):
-    from hil import zenoh_link as zl
-
+    from hil.link import zenoh_link as zl
     try:
         if a.zenoh_config:
             if not Path(a.zenoh_config).is_file():
@@ -266,25 +265,25 @@ def _add_zenoh_args(p: argparse.ArgumentParser, default_mode: str = "client") ->
 
 
 def _cmd_calibrate(a: argparse.Namespace) -> int:
-    from hil.calibrate import main_calibrate
+    from hil.tools.calibrate import main_calibrate
 
     return main_calibrate(a)
 
 
 def _cmd_tune(a: argparse.Namespace) -> int:
-    from hil.tune import main_tune
+    from hil.tools.tune import main_tune
 
     return main_tune(a)
 
 
 def _cmd_operability(a: argparse.Namespace) -> int:
-    from hil.operability import main_operability
+    from hil.tools.operability import main_operability
 
     return main_operability(a)
 
 
 def _cmd_demo(a: argparse.Namespace) -> int:
-    from hil.demo import main_demo
+    from hil.tools.demo import main_demo
 
     return main_demo(a.duration, a.out, a.json, not a.no_progress, a.config, interface=a.interface,
                      channel=a.channel, rate_hz=a.rate, bus_port=a.bus_port, zenoh_port=a.zenoh_port,
@@ -294,7 +293,7 @@ def _cmd_demo(a: argparse.Namespace) -> int:
 def _cmd_monitor(a: argparse.Namespace) -> int:
     import zenoh
 
-    from hil.monitor import run_monitor
+    from hil.tools.monitor import run_monitor
 
     session = zenoh.open(_zenoh_config(a))
     try:
@@ -309,8 +308,8 @@ def _cmd_record(a: argparse.Namespace) -> int:
 
     import zenoh
 
-    from hil import zenoh_link as zl
-    from hil.recording import Recorder
+    from hil.link import zenoh_link as zl
+    from hil.tools.recording import Recorder
 
     session = zenoh.open(_zenoh_config(a))
     stop = threading.Event()
@@ -331,8 +330,8 @@ def _cmd_record(a: argparse.Namespace) -> int:
 def _cmd_report(a: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from hil.recording import TIMESERIES_COLUMNS, load_recording, summarize, to_timeseries
-    from hil.report import write_csv, write_plots
+    from hil.tools.recording import TIMESERIES_COLUMNS, load_recording, summarize, to_timeseries
+    from hil.tools.report import write_csv, write_plots
 
     cfg = load_config(a.config)
     try:
@@ -356,14 +355,14 @@ def _cmd_report(a: argparse.Namespace) -> int:
 def _cmd_dashboard(a: argparse.Namespace) -> int:
     import zenoh
 
-    from hil.dashboard import check_host, limits_from_config, run_dashboard
+    from hil.tools.dashboard import check_host, limits_from_config, run_dashboard
 
     try:
         check_host(a.host, a.allow_non_loopback)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     if a.foxglove:
-        from hil.foxglove_bridge import foxglove_available
+        from hil.tools.foxglove_bridge import foxglove_available
 
         reason = foxglove_available()
         if reason:
@@ -409,7 +408,7 @@ def _cmd_platform(a: argparse.Namespace) -> int:
 
     import zenoh
 
-    from hil import zenoh_link as zl
+    from hil.link import zenoh_link as zl
     from simulated_bus.stewart import StewartSimulator
 
     params = load_config(a.config)
@@ -440,7 +439,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
     from devices.config import load_rig_config
     from devices.deviceset import AnotherMasterError, BusOpenError
     from devices.node import DeviceError
-    from hil.gateway import GatewayProcess, install_signal_handlers
+    from hil.gateway.process import GatewayProcess, install_signal_handlers
 
     rig = load_rig_config(a.rig)
     params = load_config(a.config)
@@ -509,7 +508,7 @@ def _cmd_rig(a: argparse.Namespace) -> int:
     except BusOpenError as exc:                               # one line: interface, channel, error, what to check
         print(f"hil rig: {_one_line(str(exc))}", file=sys.stderr)
         return 2
-    from hil.gateway import realtime_tuning
+    from hil.gateway.process import realtime_tuning
 
     realtime_tuning()
     tracker = None
@@ -545,8 +544,7 @@ class _Tracker:
 
         import zenoh
 
-        from hil import zenoh_link as zl
-
+        from hil.link import zenoh_link as zl
         self.runner, self.params = runner, params
         from simulated_bus.faults import RigFaultServer
 
@@ -563,8 +561,8 @@ class _Tracker:
 
         import numpy as np
 
-        from hil.kinematics import forward_kinematics
-        from hil.reference import tool_point_earth
+        from hil.control.reference import tool_point_earth
+        from hil.model.kinematics import forward_kinematics
 
         m = self.params.manipulator
         while not self._stop.wait(0.02):
@@ -617,8 +615,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     s.set_defaults(func=_cmd_sim)
 
-    from hil.calibrate import DESCRIPTION as CALIBRATE_DESCRIPTION
-    from hil.calibrate import add_arguments as add_calibrate_arguments
+    from hil.tools.calibrate import DESCRIPTION as CALIBRATE_DESCRIPTION
+    from hil.tools.calibrate import add_arguments as add_calibrate_arguments
 
     ca = sub.add_parser("calibrate", help="fit the rig model's uncertain parameters to a recording (Figs. 9-10)",
                         description=CALIBRATE_DESCRIPTION)
@@ -630,7 +628,7 @@ def _parser() -> argparse.ArgumentParser:
                                    "(bit stuffing), the total and the load at the configured rate and bitrate. "
                                    "Exit code 1 if the load is above bus.max_load_frac.")
     b.add_argument("--rig", "--config", dest="rig", metavar="FILE",
-                   help="rig configuration (default: the simulated rig, hil/data/rig.toml); --config is the old name")
+                   help="rig configuration (default: the simulated rig, devices/data/rig.toml); --config is the old name")
     b.add_argument("--rate", type=float, metavar="HZ", help="control rate to evaluate (default: gateway.rate_hz)")
     b.add_argument("--json", action="store_true", help="one JSON object: frames_per_cycle, bits_per_cycle, load_frac, ...")
     b.set_defaults(func=_cmd_busload)
@@ -646,7 +644,7 @@ def _parser() -> argparse.ArgumentParser:
                        description="Runs the rig model in real time behind simulated CANopen devices "
                                    "(encoders, measuring amplifiers, servo valves) on the bus of the rig "
                                    "configuration, until Ctrl-C, SIGTERM or --duration.")
-    r.add_argument("--rig", metavar="FILE", help="rig configuration (default hil/data/rig.toml: socketcand on "
+    r.add_argument("--rig", metavar="FILE", help="rig configuration (default devices/data/rig.toml: socketcand on "
                                                   "127.0.0.1:29536, start `hil bus` first)")
     r.add_argument("--config", metavar="FILE", help="model parameters over the defaults (as for hil sim)")
     r.add_argument("--platform", action="store_true", help="drive the base with the platform motion of the sea state")
@@ -702,7 +700,7 @@ def _parser() -> argparse.ArgumentParser:
                          "0: a free one) and print its URL")
     de.set_defaults(func=_cmd_demo)
 
-    from hil.tune import add_tune_arguments
+    from hil.tools.tune import add_tune_arguments
 
     tu = sub.add_parser("tune", help="tune the controller's gains on the rig model over sea states and seeds",
                         description="Optimises the gains on the model (parallel pattern search over several sea "
@@ -713,7 +711,7 @@ def _parser() -> argparse.ArgumentParser:
     add_tune_arguments(tu)
     tu.set_defaults(func=_cmd_tune)
 
-    from hil.operability import add_operability_arguments
+    from hil.tools.operability import add_operability_arguments
 
     op = sub.add_parser("operability", help="the sea-state envelope of the rig and gains over Hs x T, on Dask",
                         description="Runs the closed loop of hil sim (vectorised batches as Dask tasks: a "

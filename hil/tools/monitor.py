@@ -13,7 +13,7 @@ import threading
 import time
 from collections import deque
 
-from hil import zenoh_link as zl
+from hil.link import zenoh_link as zl
 
 __all__ = ["MonitorView", "render", "sparkline"]
 

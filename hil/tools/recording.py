@@ -4,7 +4,7 @@ A recording is JSON lines, one Zenoh sample each:
     {"key": "hil/rig1/state", "rx_s": <UNIX time of receipt>, "data": {...}}
 for the keys state, health, tracker (the simulated rig's true tool point) and
 mru. Writing happens on a thread fed by a queue, so subscribers never block.
-The same samples can go, from the same queue, to an MCAP file (hil.mcap_io:
+The same samples can go, from the same queue, to an MCAP file (hil.tools.mcap_io:
 one channel per key, JSON with JSON schemas, what Foxglove opens); a recording
 is either format, and ``load_recording`` reads both (by the file's magic).
 
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil import zenoh_link as zl
+from hil.link import zenoh_link as zl
 
 __all__ = ["TIMESERIES_COLUMNS", "Recorder", "load_recording", "summarize", "to_timeseries"]
 
@@ -55,7 +55,7 @@ class Recorder:
             self._fh = open(self.path, "w", encoding="utf-8")
         self._mcap = None
         if self.mcap_path is not None:
-            from hil.mcap_io import McapSink
+            from hil.tools.mcap_io import McapSink
 
             self._mcap = McapSink(self.mcap_path)
         self._q: queue.SimpleQueue = queue.SimpleQueue()
@@ -98,9 +98,9 @@ class Recorder:
 def load_recording(path: str | Path) -> dict[str, list[tuple[float, dict]]]:
     """{key suffix ("state", "health", "tracker", "mru"): [(rx_s, data), ...]}; bad lines skipped.
 
-    Reads JSON lines or MCAP (hil.mcap_io), told apart by the file's first bytes.
+    Reads JSON lines or MCAP (hil.tools.mcap_io), told apart by the file's first bytes.
     Raises OSError if the file cannot be read, ValueError for a damaged MCAP file."""
-    from hil.mcap_io import is_mcap, load_mcap
+    from hil.tools.mcap_io import is_mcap, load_mcap
 
     if is_mcap(path):
         return load_mcap(path)

@@ -12,7 +12,7 @@ What it does
            + w_lim * sum_i max(0, m_i - min_limit_margin_i) / m_i         margin to the limits
 
     A tuning run is (sea state, seed, duration) in closed loop on the model
-    (:func:`hil.sim.run_sim`); m_i is the required margin to joint i's limits
+    (:func:`hil.tools.sim.run_sim`); m_i is the required margin to joint i's limits
     (default ``loop.limit_margin``, where the live loop faults); a run that fails
     (non-finite figures, or an exception from the model) costs :data:`FAILED_COST`.
     The penalties are large against the error term (a good run has c of a few
@@ -64,7 +64,7 @@ Method: parallel coordinate pattern search in normalised gain space
       null-space gain).
 
 Evaluation in parallel, two ways (``--backend``; ``bench/tune.py`` measures both)
-    process:  each scenario is one :func:`hil.sim.run_sim` in a
+    process:  each scenario is one :func:`hil.tools.sim.run_sim` in a
               ``concurrent.futures.ProcessPoolExecutor`` (``--workers``, default 2).
     vector:   :func:`batch_run`, the same closed loop (sensors, velocity estimator,
               law, rig integrator) written over numpy arrays with one element per
@@ -78,7 +78,7 @@ Evaluation in parallel, two ways (``--backend``; ``bench/tune.py`` measures both
               wins when a batch is large (an iteration is about (2n + 2) x runs
               per candidate).
     dask:     the vector batches (and the held-out ``run_sim`` runs) as tasks on Dask
-              (:class:`hil.executor.DaskExecutor`, the executor of ``hil operability``): a
+              (:class:`hil.tools.executor.DaskExecutor`, the executor of ``hil operability``): a
               LocalCluster of ``--workers`` processes on 127.0.0.1, or ``--scheduler
               tcp://HOST:PORT``; the same figures as vector, on as many machines as the
               cluster has.
@@ -88,7 +88,7 @@ After the search
     The tuned gains are rounded to 4 significant digits and evaluated, with the
     starting gains, on held-out seeds (not those tuned on) at each sea state; the
     table gives both errors and the factor, and the gains are written as a TOML
-    fragment with a ``[controller]`` table that :func:`hil.params.load_config` (so
+    fragment with a ``[controller]`` table that :func:`hil.model.params.load_config` (so
     ``hil sim --config`` and ``hil run --config``) reads.
 """
 
@@ -104,7 +104,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.params import Config, ConfigError, build_config, merge_overrides, raw_defaults
+from hil.model.params import Config, ConfigError, build_config, merge_overrides, raw_defaults
 
 __all__ = [
     "DEFAULT_GAINS",
@@ -356,11 +356,11 @@ def scenario_cost(summary: dict | None, margin_m: Sequence[float], max_saturatio
 
 
 def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None = None) -> list[dict]:
-    """:func:`hil.sim.run_sim` for many configurations at once, vectorised with numpy.
+    """:func:`hil.tools.sim.run_sim` for many configurations at once, vectorised with numpy.
 
     Every configuration must share the manipulator, the controller rate, the rig
     step, the duration and q0; gains, sea state and seed may differ. Returns one
-    summary per configuration with the keys of :func:`hil.sim.summarize` (no
+    summary per configuration with the keys of :func:`hil.tools.sim.summarize` (no
     time series); ``progress`` gets the fraction done once per simulated second. Same
     models, same order of operations, same sensor noise stream
     as ``run_sim``; only the floating point of numpy's transcendental functions and
@@ -369,9 +369,9 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
     """
     import numpy as np
 
-    from hil.kinematics import forward_kinematics
-    from hil.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse, weighted_rates
-    from hil.reference import tool_point_earth
+    from hil.control.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse, weighted_rates
+    from hil.control.reference import tool_point_earth
+    from hil.model.kinematics import forward_kinematics
     from simulated_bus.platform import PlatformMotion
     from simulated_bus.rig import GRAVITY_M_S2, RigModel
     from simulated_bus.sensors import INT16_FULL_SCALE
@@ -822,7 +822,7 @@ def _trim(s: dict) -> dict:
 
 def _run_one(cfg: Config) -> dict | None:
     """One run_sim, its summary, or None if the model raised (an unstable candidate is bad, not fatal)."""
-    from hil.sim import run_sim
+    from hil.tools.sim import run_sim
 
     d = cfg.sim.duration_s
     last = [0.0]
@@ -856,12 +856,12 @@ def _run_batch(cfgs: list[Config]) -> list[dict | None]:
 class Evaluator:
     """Runs many closed-loop configurations, in parallel.
 
-    ``backend="process"``: one :func:`hil.sim.run_sim` per configuration in a process
+    ``backend="process"``: one :func:`hil.tools.sim.run_sim` per configuration in a process
     pool; ``"vector"``: :func:`batch_run` over the configurations, split into
     ``workers`` batches run in the pool. ``workers=1`` runs in this process.
     Worker processes are spawned once (single-threaded BLAS) and reused. ``"dask"``: the
     vector batches (and ``"process"`` runs, one ``run_sim`` each) as tasks on
-    :class:`hil.executor.DaskExecutor` (a LocalCluster of ``workers`` processes, or
+    :class:`hil.tools.executor.DaskExecutor` (a LocalCluster of ``workers`` processes, or
     ``scheduler``). Use as a context manager, or call :meth:`close`.
     """
 
@@ -874,7 +874,7 @@ class Evaluator:
         self.workers = workers
         self._dask = None
         if backend == "dask":
-            from hil.executor import DaskExecutor
+            from hil.tools.executor import DaskExecutor
 
             self._dask = DaskExecutor(scheduler, workers)
         self._pool = None
@@ -1332,7 +1332,7 @@ def _parse_bounds(items: Sequence[str]) -> dict[str, tuple[float, float]]:
 def main_tune(a: argparse.Namespace) -> int:
     """``hil tune``: search, held-out comparison, fragment. Exit 0 if the tuned gains are better on the
     held-out seeds, 1 if not (the fragment is still written, and says so)."""
-    from hil.progress import ProgressBar
+    from hil.tools.progress import ProgressBar
 
     wall0 = time.perf_counter()
     raw = _load_raw(a.config)
@@ -1427,7 +1427,7 @@ def main_tune(a: argparse.Namespace) -> int:
     say("tuned gains (start -> tuned):")
     for g, s0, v in zip(space, res.start, tuned):
         say(f"  {g.name:22s} {_fmt(s0):>10s} -> {_fmt(v)}")
-    say(f"held-out seeds {','.join(map(str, holdout))}, {a.eval_duration:g} s each (hil.sim.run_sim), "
+    say(f"held-out seeds {','.join(map(str, holdout))}, {a.eval_duration:g} s each (hil.tools.sim.run_sim), "
         "mean over seeds:")
     say(f"  {'sea state':22s} {'start RMS mm (ratio)':>20s}  {'tuned RMS mm (ratio)':>20s}  factor  "
         "peak mm start -> tuned  tuned sat  tuned min margin (rad/rad/m)")

@@ -1,7 +1,7 @@
 """Test oracle: the tool-point law's equations in plain numpy matrices.
 
-The same equations as :mod:`hil.kinematics`, :mod:`hil.redundancy`,
-:mod:`hil.actuator`, :mod:`hil.reference` and :class:`hil.law.ToolPointLaw`,
+The same equations as :mod:`hil.model.kinematics`, :mod:`hil.control.redundancy`,
+:mod:`hil.control.actuator`, :mod:`hil.control.reference` and :class:`hil.control.law.ToolPointLaw`,
 written the textbook way (2x3 Jacobian, ``np.linalg`` inverses, rotation
 matrices A and B of (31), the lever arm from vectors rather than the law of
 sines) so that the tests can compare two independent codings. Too slow for the
@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hil.params import Controller, Manipulator
+from hil.model.params import Controller, Manipulator
 
 __all__ = [
     "OracleLaw",
@@ -124,7 +124,7 @@ def valve_feedforward(v_m_s: ArrayLike, pa_pa: ArrayLike, pb_pa: ArrayLike, ps_p
 
     u = (v / K) sqrt((A_A^3 + A_B^3) / den) with
     den = A_A (p_s - p_A) + A_B (p_B - p_T) for v >= 0, A_A (p_A - p_T) + A_B (p_s - p_B)
-    for v < 0; K in m^3/s/sqrt(Pa). Guards as :func:`hil.actuator.valve_feedforward`:
+    for v < 0; K in m^3/s/sqrt(Pa). Guards as :func:`hil.control.actuator.valve_feedforward`:
     non-finite den -> (p_s - p_T)/2 (A_A + A_B); den floored at dp_min (A_A + A_B);
     u clipped to [-1, 1]; NaN v -> 0.
     """
@@ -192,7 +192,7 @@ def tool_point_earth(x_m: ArrayLike, h_m: float, phi_rad: float, e_m: float) -> 
 
 
 class OracleLaw:
-    """Numpy mirror of :class:`hil.law.ToolPointLaw` (same constructor, state and outputs).
+    """Numpy mirror of :class:`hil.control.law.ToolPointLaw` (same constructor, state and outputs).
 
     After :meth:`step` the attributes ``x``, ``xd``, ``x_ref``, ``xd_ref``, ``xd_cmd``,
     ``qd_ref``, ``v_ref``, ``u_ff`` hold the cycle's signals as arrays.

@@ -1,0 +1,4 @@
+"""The bottom layer: the crane's physical parameters and configuration (:mod:`.params`), its
+cylinder geometry (:mod:`.geometry`) and kinematics (:mod:`.kinematics`), and the one
+configuration error (:mod:`.errors`). Imports nothing else of the project.
+"""

@@ -1,0 +1,92 @@
+"""Clients of a running virtual bus (:mod:`simulated_bus.vbus`): one control command over its
+TCP port (``< stats >``, ``< fault {...} >``), its statistics, and the server as a child process
+for tests and benches. The server's defaults and greeting live here, and the server imports them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from typing import Any
+
+from simulated_bus.proc import python_cmd, run_process
+
+__all__ = ["DEFAULT_BITRATE", "DEFAULT_HOST", "DEFAULT_PORT", "GREETING", "ServerProcess", "control_request",
+           "query_stats", "run_server_process"]
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 29536
+DEFAULT_BITRATE = 1_000_000
+#: the socketcand server's greeting, the first thing a client reads
+GREETING = b"< hi >"
+
+
+def control_request(host: str, port: int, request: bytes, timeout: float = 5.0) -> bytes:
+    """One control command to a running server (``< stats >``, ``< fault {...} >``) in
+    place of ``< open CH >``: waits for the greeting, sends ``request``, returns the
+    one-line answer (the server closes after it), bounded by ``timeout``."""
+    with socket.create_connection((host, port), timeout=timeout) as s:
+        s.settimeout(timeout)
+        buf = b""
+        deadline = time.monotonic() + timeout
+        while GREETING not in buf:
+            chunk = s.recv(256)
+            if not chunk or time.monotonic() > deadline:
+                raise ConnectionError(f"no socketcand greeting from {host}:{port}")
+            buf += chunk
+        s.sendall(request)
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{request[:20]!r} to {host}:{port} timed out")
+    return buf
+
+
+def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: float = 5.0) -> dict[str, Any]:
+    """Ask a running server for :meth:`VirtualBusServer.stats` over TCP (``< stats >``)."""
+    return json.loads(control_request(host, port, b"< stats >", timeout))
+
+
+class ServerProcess:
+    """A ``python -m simulated_bus.vbus`` child (see :func:`run_server_process`)."""
+
+    def __init__(self, child, host: str, port: int) -> None:
+        self.child = child
+        self.proc = child.proc
+        self.host = host
+        self.port = port
+        self.lines = child.lines     # its stdout and stderr, line by line, as they come
+
+    @property
+    def pid(self) -> int:
+        return self.child.pid
+
+    def stats(self, timeout: float = 5.0) -> dict[str, Any]:
+        return query_stats(self.host, self.port, timeout)
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        """SIGTERM, wait up to ``timeout``, then SIGKILL. Returns the exit code."""
+        return self.child.stop(timeout)
+
+
+@contextlib.contextmanager
+def run_server_process(port: int = 0, channels: Iterable[str] = ("vcan0",), host: str = DEFAULT_HOST,
+                       bitrate: int = DEFAULT_BITRATE, extra_args: Sequence[str] = (),
+                       start_timeout: float = 10.0, stop_timeout: float = 5.0) -> Iterator[ServerProcess]:
+    """Run the bus as a subprocess for tests and benches; yields a :class:`ServerProcess`.
+
+    Returns once the server listens (it prints ``listening on HOST:PORT`` after
+    ``listen()``; with ``port=0`` that line gives the port). On exit the process is
+    stopped by its pid: SIGTERM, then SIGKILL after ``stop_timeout``.
+    """
+    cmd = python_cmd("-m", "simulated_bus.vbus", "--host", host, "--port", str(port),
+                     "--channels", ",".join(channels), "--bitrate", str(bitrate), *extra_args)
+    with run_process(cmd, r"listening on (\S+):(\d+)", start_timeout, stop_timeout) as child:
+        yield ServerProcess(child, child.match.group(1), int(child.match.group(2)))
