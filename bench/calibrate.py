@@ -25,7 +25,8 @@ import time
 from pathlib import Path
 
 from hil.model.params import load_config
-from hil.tools.calibrate import DEFAULT_PARAMS, SIGNALS, CalibrationError, make_recording, parse_params, run_calibrate
+from hil.tools.calibrate import DEFAULT_PARAMS, SIGNALS, CalibrationError, parse_params, run_calibrate
+from hil.tools.calibrate.synthetic import make_recording
 
 PARAM_TOL = 0.05      # issue 6: each identifiable parameter within 5 %
 PRESSURE_TOL = 2.0    # ... and the pressure RMS residual within 2x the sensor noise

@@ -383,7 +383,7 @@ def model_run(policy: str, fault: str, seed: int, t_fault_s: float = 9.0, observ
             break
     return {"policy": policy, "fault": fault, "seed": seed, "base_mm": 1e3 * base, "excursion_mm": 1e3 * exc,
             "safe": loop.safe, "to_safe_ms": 1e3 * (safe_k - k_fault) / rate if safe_k is not None else None,
-            "fault_text": loop.faults[0] if loop.faults else None, "du_normal": du_norm, "du_back": du_back}
+            "fault_text": loop.faults[0].text if loop.faults else None, "du_normal": du_norm, "du_back": du_back}
 
 
 def model_comparison(policies, faults, seeds, product: bool = False, out=print) -> list[dict]:

@@ -8,8 +8,12 @@ deviation (mm) and of the chamber pressures (bar) from the reference.
 For each fixed step it prints the accuracy and the real-time factor (median of
 --repeats runs); then, for solve_ivp methods at a ladder of tolerances, the
 cheapest run at least as accurate as the default 0.5 ms step, and the time ratio.
+Last, the batched model (simulated_bus.batch_rig.BatchRig with its spools, what hil tune's
+closed loop steps): CPU time per step over batches of 1 to 1000 trajectories, per
+trajectory-step, and against the scalar RigModel.step (why the scalar stays the reference
+for one run). --batch-only skips everything else.
 
-    python bench/rig_speed.py [--duration 5] [--repeats 5]
+    python bench/rig_speed.py [--duration 5] [--repeats 5] [--batch-only]
 """
 
 from __future__ import annotations
@@ -109,12 +113,55 @@ def deviation(cfg, a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return pos_mm, p_bar
 
 
+def batched_speed(cfg, repeats: int, steps: int = 2000) -> None:
+    """CPU microseconds per BatchRig step (spools integrated, base motion held) at several batch
+    sizes, median and range of ``repeats``, against the scalar RigModel.step per trajectory."""
+    from simulated_bus.batch_rig import BatchRig
+
+    m = cfg.manipulator
+    rig = RigModel(m)
+    x0 = rig.equilibrium_state(cfg.sim.q0)
+    base = (0.01, 0.02, 0.05, 0.1, 0.3)
+    u = (0.05, -0.04, 0.03)
+    scalar = []
+    for _ in range(repeats):
+        x = list(x0)
+        t0 = time.process_time()
+        for _ in range(steps):
+            rig.step(x, u, base)
+        scalar.append((time.process_time() - t0) / steps * 1e6)
+    s_med = statistics.median(scalar)
+    print(f"\nbatched rig (BatchRig.step + spool_step), CPU time, median of {repeats} x {steps} steps:")
+    print(f"  scalar RigModel.step: {s_med:.1f} us per step ({min(scalar):.1f}..{max(scalar):.1f})")
+    print(f"  {'batch':>6} {'us/step':>9} {'min..max':>15} {'us per run-step':>16} {'vs scalar':>10}")
+    for n in (1, 10, 100, 200, 1000):
+        br = BatchRig(m, rig.dt_s)
+        X = np.tile(np.array(x0).reshape(-1, 1), (1, n))
+        un = np.tile(np.array(u).reshape(-1, 1), (1, n))
+        field = br.acceleration_field([np.full(n, v) for v in base])
+        walls = []
+        for _ in range(repeats):
+            q, w, pa, pb = X[0:3].copy(), X[3:6].copy(), X[6:12:2].copy(), X[7:12:2].copy()
+            xs, vs = X[12:15].copy(), X[15:18].copy()
+            k = max(200, steps // max(1, n // 50))
+            t0 = time.process_time()
+            for _ in range(k):
+                br.step(q, w, pa, pb, br.spool_step(xs, vs, un), None, field=field)
+            walls.append((time.process_time() - t0) / k * 1e6)
+        med = statistics.median(walls)
+        print(f"  {n:6d} {med:9.1f} {min(walls):7.1f}..{max(walls):<7.1f} {med / n:16.2f} {med / n / s_med:9.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
     ap.add_argument("--repeats", type=int, default=5, help="timing repeats of the fixed-step runs")
+    ap.add_argument("--batch-only", action="store_true", help="only the batched model's timing")
     args = ap.parse_args()
     cfg = default_config()
+    if args.batch_only:
+        batched_speed(cfg, args.repeats)
+        return
     platform = PlatformMotion(cfg.sea, cfg.manipulator.base_offset_m, seed=0)
     dur = args.duration
     t_out = np.arange(0.0, dur - 1e-9, 0.01)
@@ -158,6 +205,7 @@ def main() -> None:
     print("\noil-column modes, linearised at rest at sim.q0 (Coulomb friction off):")
     for f, z in oil_column_modes(cfg):
         print(f"  {f:7.2f} Hz  damping ratio {z:.3f}   w dt at 0.5 ms = {2 * np.pi * f * 5e-4:.2f}")
+    batched_speed(cfg, args.repeats)
 
 
 if __name__ == "__main__":

@@ -16,10 +16,17 @@ from pathlib import Path
 from typing import Any
 
 from hil.model.errors import ConfigError, short_repr, unknown_key_message
+from hil.model.signals import REQUIRED_INPUTS, SPOOL_COMMANDS
 
 __all__ = [
     "PROFILES",
+    "REQUIRED_INPUTS",
+    "REQUIRED_OUTPUTS",
     "TYPES",
+    "VALVE_CONTROL_WORD",
+    "VALVE_SETPOINT",
+    "VALVE_SPOOL_ACTUAL",
+    "VALVE_STATUS_WORD",
     "BusConfig",
     "ConfigError",
     "Device",
@@ -41,9 +48,16 @@ TYPES: dict[str, tuple[str, int, int]] = {
     "u32": ("I", 32, 0x0007), "i32": ("i", 32, 0x0004),
 }
 
-# signals the control loop reads (TPDOs) and writes (RPDOs)
-REQUIRED_INPUTS = ("q1_rad", "q2_rad", "q3_m", "pa1_pa", "pb1_pa", "pa2_pa", "pb2_pa", "pa3_pa", "pb3_pa")
-REQUIRED_OUTPUTS = ("u1", "u2", "u3")
+# signals the control loop reads (TPDOs) and writes (RPDOs): hil.model.signals
+REQUIRED_OUTPUTS = SPOOL_COMMANDS
+
+# a CiA 408 valve's objects, (index, subindex): its TPDO maps the status word then the actual
+# spool, its RPDO the control word then the spool setpoint (checked below); code finds the
+# valve's signals by these (Device.signal_at), never by their place in the PDO
+VALVE_STATUS_WORD = (0x6041, 0)
+VALVE_SPOOL_ACTUAL = (0x6301, 1)
+VALVE_CONTROL_WORD = (0x6040, 0)
+VALVE_SETPOINT = (0x6300, 1)
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +134,15 @@ class Device:
     rpdos: tuple[Pdo, ...]
     consumer_heartbeat_ms: int = 0
     setpoint_timeout_ms: int = 0
+
+    def signal_at(self, obj: tuple[int, int]) -> Signal:
+        """The signal mapping object ``(index, subindex)`` in one of the device's PDOs
+        (KeyError naming the device if none does)."""
+        for p in (*self.tpdos, *self.rpdos):
+            for s in p.signals:
+                if (s.index, s.subindex) == obj:
+                    return s
+        raise KeyError(f"devices.{self.name}: no PDO maps 0x{obj[0]:04X}:{obj[1]}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -301,10 +324,10 @@ def _device(name: str, d: Any) -> Device:
         if len(dev.rpdos) != 1 or len(dev.tpdos) != 1:
             raise ConfigError(f"{where}: a cia408 valve needs exactly one tpdo and one rpdo")
         objs = [(s.index, s.subindex) for s in dev.rpdos[0].signals]
-        if objs != [(0x6040, 0), (0x6300, 1)]:
+        if objs != [VALVE_CONTROL_WORD, VALVE_SETPOINT]:
             raise ConfigError(f"{where}.rpdo[0].signals: must map 0x6040:0 (control word) then 0x6300:1 (setpoint)")
         objs = [(s.index, s.subindex) for s in dev.tpdos[0].signals]
-        if objs != [(0x6041, 0), (0x6301, 1)]:
+        if objs != [VALVE_STATUS_WORD, VALVE_SPOOL_ACTUAL]:
             raise ConfigError(f"{where}.tpdo[0].signals: must map 0x6041:0 (status word) then 0x6301:1 (actual)")
         if dev.consumer_heartbeat_ms == 0:
             raise ConfigError(f"{where}.consumer_heartbeat_ms: a valve must watch the master's heartbeat (> 0)")

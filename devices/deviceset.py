@@ -62,6 +62,7 @@ from devices.encoder import EncoderDriver
 from devices.node import DeviceDriver, DeviceError
 from devices.socketcand import SocketcandBus
 from devices.valve import STATE_HOLD, ValveDriver, ValveStatus
+from hil.link.faults import Fault, FaultKind
 
 __all__ = ["AnotherMasterError", "BusOpenError", "BusStats", "CycleInputs", "DeviceSet", "FrameRecorder", "eds_path",
            "gateway_filters", "make_driver", "open_bus"]
@@ -267,7 +268,7 @@ class CycleInputs:
     missing: dict[str, float]         # "device TPDOn" not received this cycle -> s since its last frame
     sync_time_s: float                # time.monotonic() at SYNC
     arrival_s: tuple[float, ...]      # time.monotonic() of each TPDO's arrival (nan if missing)
-    faults: tuple[str, ...] = field(default=())
+    faults: tuple[Fault, ...] = field(default=())   # hil.link.faults: the bus's first, then foreign frames, ...
 
 
 class _Slot:
@@ -320,7 +321,7 @@ class DeviceSet:
         self._node_of = {d.name: d.node_id for d in rig.devices}
         self._hb_last: dict[int, float] = {}
         self._hb_state: dict[int, int] = {}
-        self._faults: list[str] = []
+        self._faults: list[Fault] = []      # EMCY and NMT state faults since the last reset (receive path)
         self._running = False
         self._inline = False
         self._hb_task = None
@@ -329,7 +330,6 @@ class DeviceSet:
         self._known = set(self._slots)
         for d in rig.devices:
             self._known.update((cob_heartbeat(d.node_id), cob_emcy(d.node_id), cob_sdo_tx(d.node_id)))
-        self._valve_slot = {v.dev.name: self._slots[v.dev.tpdos[0].cob_id] for v in self.valves}
         # the gateway's own voice: COB-ids only it produces -> what they are (see the module docstring)
         gw = rig.gateway
         self._own: dict[int, str] = {gw.sync_cob_id: f"SYNC 0x{gw.sync_cob_id:03X}",
@@ -342,7 +342,7 @@ class DeviceSet:
         for d in rig.devices:
             self._own[0x600 + d.node_id] = f"{d.name} SDO request 0x{0x600 + d.node_id:03X}"
         self._foreign_first: dict[int, tuple[float, str]] = {}    # cob -> (time.time(), text) of the first frame
-        self._voice_faults: dict[int, str] = {}    # cob -> fault text, since the last reset (while running)
+        self._voice_faults: dict[int, Fault] = {}  # cob -> its fault, since the last reset (while running)
         self._voice_events: list[dict] = []        # health events not yet taken by pending_events()
         self._unknown_new: list[int] = []          # unknown heartbeat nodes not yet reported
 
@@ -454,13 +454,11 @@ class DeviceSet:
             if cob not in self._foreign_first:
                 self._foreign_first[cob] = (now, text)
             if self._running and cob not in self._voice_faults:
-                if cob in self._own and " RPDO " in self._own[cob]:
-                    fault = f"another master on the bus: {text} written by someone else"
-                else:
-                    fault = f"another master on the bus: {text} from someone else"
+                how = "written by" if cob in self._own and " RPDO " in self._own[cob] else "from"
+                fault = Fault(key, FaultKind.FOREIGN_MASTER, f"{text} {how} someone else", now)
                 self._voice_faults[cob] = fault
                 self._voice_events.append({"t_s": now, "event": "foreign_frames", "cob_id": key, "count": n,
-                                           "first_t_s": self._foreign_first[cob][0], "fault": fault})
+                                           "first_t_s": self._foreign_first[cob][0], **fault.event_fields()})
 
     def _unknown_heartbeat(self, msg: can.Message) -> None:
         node = msg.arbitration_id - 0x700
@@ -542,7 +540,7 @@ class DeviceSet:
     def _reset_edge(self, values: dict[str, float]) -> list[str]:
         """Send the CiA 408 fault reset (control word bit 3, a rising edge: the next
         write clears it) to every valve whose status word reports a fault; returns their names."""
-        faulted = [v for v in self.valves if ValveStatus(_word(values[v.dev.tpdos[0].signals[0].name])).fault]
+        faulted = [v for v in self.valves if ValveStatus(_word(values[v.status_signal])).fault]
         if faulted:
             self._send_cycle([(v.dev.rpdos[0].cob_id, v.encode_command(STATE_HOLD, 0.0, reset=True))
                               for v in faulted])
@@ -613,7 +611,7 @@ class DeviceSet:
             if self._running and state != HB_OPERATIONAL:
                 name = self._by_node[node].name
                 what = "reset (boot-up message) mid-run" if state == HB_BOOTUP else f"left OPERATIONAL: {HB_STATES[state]}"
-                self._faults.append(f"devices.{name}: {what}")
+                self._faults.append(Fault(name, FaultKind.NMT_STATE, what, time.time()))
 
     def _on_emcy(self, cob_id: int, data: bytearray, timestamp: float) -> None:
         node = cob_id - 0x80
@@ -627,7 +625,7 @@ class DeviceSet:
         if e.code == 0x0000:  # error reset
             return
         with self._lock:
-            self._faults.append(f"devices.{self._by_node[node].name}: {e.text}")
+            self._faults.append(Fault(self._by_node[node].name, FaultKind.EMCY, e.text, time.time()))
 
     # ------------------------------------------------------------------ the cycle
 
@@ -747,14 +745,15 @@ class DeviceSet:
             last = self._hb_last.get(d.node_id)
             limit = self._hb_factor * d.heartbeat_ms / 1000.0
             if d.heartbeat_ms and (last is None or now - last > limit):
-                faults.append(f"devices.{d.name}: heartbeat silent for more than {1e3 * limit:.0f} ms")
+                faults.append(Fault(d.name, FaultKind.HEARTBEAT_LOST,
+                                    f"heartbeat silent for more than {1e3 * limit:.0f} ms", time.time()))
         for v in self.valves:
-            st = ValveStatus(int(values[v.dev.tpdos[0].signals[0].name]) if not math.isnan(
-                values[v.dev.tpdos[0].signals[0].name]) else 0)
+            st = ValveStatus(_word(values[v.status_signal]))
             if st.fault:
-                faults.append(f"devices.{v.dev.name}: valve in {st.text}")
+                faults.append(Fault(v.dev.name, FaultKind.VALVE_FAULT, f"valve in {st.text}", time.time()))
         if self.lost is not None:
-            faults.insert(0, f"bus {self.rig.bus.channel}: connection lost ({self.lost})")
+            faults.insert(0, Fault(self.rig.bus.channel, FaultKind.BUS_LOST, f"connection lost ({self.lost})",
+                                   time.time()))
         return CycleInputs(values, missing, self._sync_time, arrival, tuple(faults))
 
     def write(self, spool_frac: tuple[float, ...], state: str) -> None:
@@ -771,8 +770,7 @@ class DeviceSet:
         with self._lock:
             out = {}
             for v in self.valves:
-                raw = self.values[self._index[v.dev.tpdos[0].signals[0].name]]
-                out[v.dev.name] = ValveStatus(0 if math.isnan(raw) else int(raw)).state
+                out[v.dev.name] = ValveStatus(_word(self.values[self._index[v.status_signal]])).state
         return out
 
     def node_operational(self, name: str) -> bool:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from devices.config import VALVE_SPOOL_ACTUAL, VALVE_STATUS_WORD, Device
 from devices.node import TRANSMISSION_ASYNC, DeviceDriver, SdoLike
 
 __all__ = [
@@ -108,7 +109,15 @@ class ValveStatus:
 
 
 class ValveDriver(DeviceDriver):
+    """A CiA 408 valve. ``status_signal`` and ``spool_signal`` are the names (in the rig
+    configuration) of its status word (0x6041) and actual spool (0x6301:1), found by object."""
+
     profile = "cia408"
+
+    def __init__(self, dev: Device) -> None:
+        super().__init__(dev)
+        self.status_signal = dev.signal_at(VALVE_STATUS_WORD).name
+        self.spool_signal = dev.signal_at(VALVE_SPOOL_ACTUAL).name
 
     def configure_profile(self, sdo: SdoLike, master_node_id: int) -> None:
         d = self.dev

@@ -15,8 +15,9 @@ server, NMT slave and heartbeat producer come from canopen. On top:
 
 This is the only place that imports both the device layer and the rig model.
 Which physical reading feeds which object is the rig's wiring: it follows the
-signal names of the rig configuration (``q1_rad`` -> encoder counts of joint 1,
-``pa2_pa`` -> chamber A pressure of cylinder 2, ...).
+signal names of the rig configuration (hil.model.signals: ``q1_rad`` -> encoder counts of
+joint 1, ``pa2_pa`` -> chamber A pressure of cylinder 2, ...); a valve's objects are its
+CiA 408 ones (devices.config.VALVE_STATUS_WORD, ...).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import time
 import canopen
 
 from devices.cia301 import HB_OPERATIONAL, cob_heartbeat, encode_emcy
-from devices.config import Device, RigConfig
+from devices.config import VALVE_CONTROL_WORD, VALVE_SETPOINT, VALVE_SPOOL_ACTUAL, VALVE_STATUS_WORD, Device, RigConfig
 from devices.deviceset import eds_path, send_frames
 from devices.valve import (
     CW_ACTIVE,
@@ -41,14 +42,14 @@ from devices.valve import (
     STATE_HOLD,
     status_word,
 )
+from hil.model.signals import SENSOR_READINGS
 
 __all__ = ["SENSOR_WIRING", "SPOOL_FULL_SCALE", "SimulatedNode", "SimulatedSensor", "SimulatedValve", "build_nodes"]
 
 SPOOL_FULL_SCALE = 16384  # CiA 408: 0x4000 = 100 %
 
 # signal name -> index into SensorModel.raw()'s flat tuple (e1, e2, pot, pA1, pB1, pA2, pB2, pA3, pB3, p_supply)
-SENSOR_WIRING = {"q1_rad": 0, "q2_rad": 1, "q3_m": 2, "pa1_pa": 3, "pb1_pa": 4, "pa2_pa": 5, "pb2_pa": 6,
-                 "pa3_pa": 7, "pb3_pa": 8, "ps_pa": 9}
+SENSOR_WIRING = {name: i for i, name in enumerate(SENSOR_READINGS)}
 
 _TYPE_CODE = {(8, True): "b", (8, False): "B", (16, True): "h", (16, False): "H", (32, True): "i", (32, False): "I"}
 
@@ -261,8 +262,8 @@ class SimulatedValve(SimulatedNode):
         if m is None or len(data) != m[1].size or not self.operational:
             return
         vals = dict(zip(m[2], m[1].unpack(bytes(data))))
-        cw = vals.get((0x6040, 0), 0)
-        sp = vals.get((0x6300, 1), 0)
+        cw = vals.get(VALVE_CONTROL_WORD, 0)
+        sp = vals.get(VALVE_SETPOINT, 0)
         with self._lock:
             self._last_rpdo = time.monotonic()
             self._apply_control_word(cw)
@@ -322,7 +323,8 @@ class SimulatedValve(SimulatedNode):
         actual = round(self._spool_actual() * SPOOL_FULL_SCALE)
         actual = max(-32768, min(32767, actual))
         status = self.status
-        self.collect_tpdos(lambda o: status if o == (0x6041, 0) else (actual if o == (0x6301, 1) else 0), out)
+        self.collect_tpdos(lambda o: status if o == VALVE_STATUS_WORD else (actual if o == VALVE_SPOOL_ACTUAL else 0),
+                           out)
 
 
 class SyncResponder:

@@ -17,7 +17,18 @@ import numpy as np
 from hil.model.params import SeaState
 from simulated_bus.waves import WaveSeries, spectrum_for
 
-__all__ = ["PlatformMotion", "PlatformSamples"]
+__all__ = ["PlatformMotion", "PlatformSamples", "base_acceleration"]
+
+
+def base_acceleration(pitch_rad, pitch_rate_rad_s, pitch_acc_rad_s2, heave_acc_m_s2, base_offset_m: float):
+    """(a_Ax, a_Ay) m/s^2: the earth-frame acceleration of joint 1 at x_A = [-e cos phi, h - e sin phi]
+    (32), the second time derivative of x_A; floats or numpy arrays."""
+    e = base_offset_m
+    c, s = np.cos(pitch_rad), np.sin(pitch_rad)
+    w2 = pitch_rate_rad_s * pitch_rate_rad_s
+    ax = e * (c * w2 + s * pitch_acc_rad_s2)
+    ay = heave_acc_m_s2 + e * (s * w2 - c * pitch_acc_rad_s2)
+    return ax, ay
 
 
 @dataclass(frozen=True)
@@ -71,8 +82,5 @@ class PlatformMotion:
         phi = sp * w * z1
         phid = sp * (w1 * z1 + w * z2)
         phidd = sp * (w2 * z1 + 2 * w1 * z2 + w * z3)
-        e = self.base_offset_m
-        c, s = np.cos(phi), np.sin(phi)
-        ax = e * (c * phid**2 + s * phidd)
-        ay = hdd + e * (s * phid**2 - c * phidd)
+        ax, ay = base_acceleration(phi, phid, phidd, hdd, self.base_offset_m)
         return PlatformSamples(t, h, hd, hdd, phi, phid, phidd, ax, ay)

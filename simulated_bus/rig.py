@@ -65,7 +65,8 @@ from hil.model.geometry import cylinder_geometry, cylinder_length, lever_arm
 from hil.model.params import Manipulator
 from simulated_bus.hydraulics import valve_flows
 
-__all__ = ["GRAVITY_M_S2", "STATE_SIZE", "BaseMotion", "RigModel"]
+__all__ = ["GRAVITY_M_S2", "STATE_SIZE", "BaseMotion", "RigModel", "SpoolCoefficients", "body_constants",
+           "spool_discretisation"]
 
 STATE_SIZE = 18
 GRAVITY_M_S2 = 9.81
@@ -76,6 +77,35 @@ BaseMotion = tuple[float, float, float, float, float]
 REST: BaseMotion = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
+SpoolCoefficients = tuple[float, float, float, float, float, float]
+"""(e00, e01, e02, e10, e11, e12): one step of a spool, x' = e00 x + e01 v + e02 u, v' = e10 x + e11 v + e12 u."""
+
+
+def spool_discretisation(manip: Manipulator, dt_s: float) -> tuple[SpoolCoefficients, ...]:
+    """Each valve's spool step over dt_s (s): the exact zero-order-hold discretisation of
+    x'' = w^2 (u - x) - 2 zeta w x' (w = 2 pi valve_bandwidth_hz, zeta = valve_damping_ratio),
+    the command u held over the step. The one discretisation of the scalar and batched rigs."""
+    out = []
+    for i in range(3):
+        w = 2.0 * math.pi * manip.valve_bandwidth_hz[i]
+        z = manip.valve_damping_ratio[i]
+        a = np.array([[0.0, 1.0, 0.0], [-w * w, -2.0 * z * w, w * w], [0.0, 0.0, 0.0]])
+        e = expm(a * dt_s)
+        out.append((float(e[0, 0]), float(e[0, 1]), float(e[0, 2]), float(e[1, 0]), float(e[1, 1]), float(e[1, 2])))
+    return tuple(out)
+
+
+def body_constants(manip: Manipulator) -> tuple[float, ...]:
+    """The bodies' constants of the mechanics, in the order the models unpack them:
+    (L1 m, L2 m, m1 kg, lc1 m, I1 kg m^2, m2 kg, lc2 m, I2 kg m^2, m3 kg, lc3 m, I3 kg m^2, m_payload kg):
+    link 1, link 2 and the telescope (mass, COM from their joint along the link, inertia about
+    the COM; the telescope's COM at lc3 + q3 from joint 2) and the point payload at the tool."""
+    m = manip
+    return (m.link1_m, m.link2_m, m.link1_kg, m.link1_com_m, m.link1_inertia_kg_m2,
+            m.link2_kg, m.link2_com_m, m.link2_inertia_kg_m2,
+            m.telescope_kg, m.link2_m - m.telescope_com_from_tip_m, m.telescope_inertia_kg_m2, m.payload_kg)
+
+
 @dataclass(frozen=True, slots=True)
 class _Derived:
     l_min: tuple[float, float]       # cylinder length at q_min (m), joints 1-2
@@ -83,7 +113,10 @@ class _Derived:
 
 
 class RigModel:
-    """The rig's physics for given :class:`hil.model.params.Manipulator` parameters."""
+    """The rig's physics for given :class:`hil.model.params.Manipulator` parameters.
+
+    ``spool_coefficients``: the spools' step over ``dt_s``, :func:`spool_discretisation`.
+    """
 
     def __init__(self, manip: Manipulator, dt_s: float = 5e-4) -> None:
         self.params = manip
@@ -99,14 +132,7 @@ class RigModel:
         for i in range(2):
             if not self.derived.stroke[i] > 0.0:
                 raise ValueError(f"lever.joint{i + 1}: the cylinder must extend as q{i + 1} rises")
-        # Spool: exact ZOH discretisation of x'' = w^2 (u - x) - 2 zeta w x'
-        self._spool = []
-        for i in range(3):
-            w = 2.0 * math.pi * manip.valve_bandwidth_hz[i]
-            z = manip.valve_damping_ratio[i]
-            a = np.array([[0.0, 1.0, 0.0], [-w * w, -2.0 * z * w, w * w], [0.0, 0.0, 0.0]])
-            e = expm(a * dt_s)
-            self._spool.append(tuple(float(v) for v in (e[0, 0], e[0, 1], e[0, 2], e[1, 0], e[1, 1], e[1, 2])))
+        self.spool_coefficients = spool_discretisation(manip, dt_s)
         self._spool_w = tuple(2.0 * math.pi * f for f in manip.valve_bandwidth_hz)
         self._hyd = tuple(
             (c.area_a_m2, c.area_b_m2, manip.valve_gain(i), manip.valve_null_leakage_m3_s_pa[i],
@@ -115,12 +141,7 @@ class RigModel:
         self._fr = tuple(
             (manip.viscous_n_s_m[i], manip.coulomb_n[i], manip.stop_stiffness_n_m[i], manip.stop_damping_n_s_m[i],
              manip.q_min[i], manip.q_max[i]) for i in range(3))
-        m = manip
-        self._k = (
-            m.link1_m, m.link2_m, m.link1_kg, m.link1_com_m, m.link1_inertia_kg_m2,
-            m.link2_kg, m.link2_com_m, m.link2_inertia_kg_m2,
-            m.telescope_kg, m.link2_m - m.telescope_com_from_tip_m, m.telescope_inertia_kg_m2, m.payload_kg,
-        )
+        self._k = body_constants(manip)
 
     # ------------------------------------------------------------------ helpers
 
@@ -296,7 +317,7 @@ class RigModel:
         for i in range(3):
             ui = u[i]
             ui = 1.0 if ui > 1.0 else (-1.0 if ui < -1.0 else (ui if ui == ui else 0.0))
-            e00, e01, e02, e10, e11, e12 = self._spool[i]
+            e00, e01, e02, e10, e11, e12 = self.spool_coefficients[i]
             xs, vs = x[12 + i], x[15 + i]
             x[12 + i] = e00 * xs + e01 * vs + e02 * ui
             x[15 + i] = e10 * xs + e11 * vs + e12 * ui

@@ -17,9 +17,19 @@ import numpy as np
 
 from hil.model.params import Manipulator
 
-__all__ = ["INT16_FULL_SCALE", "SensorModel"]
+__all__ = ["INT16_FULL_SCALE", "NOISE_DRAWS_PER_READING", "SensorModel", "sensor_steps"]
 
 INT16_FULL_SCALE = 32767
+
+NOISE_DRAWS_PER_READING = 8
+"""Standard normals one reading draws, in order: the potentiometer, then pA1 pB1 pA2 pB2 pA3 pB3 p_supply."""
+
+
+def sensor_steps(manip: Manipulator) -> tuple[float, float, float]:
+    """The quantisation steps: (rad per encoder count, m per potentiometer LSB, Pa per pressure LSB).
+    Raw values are rounded half to even and (pot, pressures) clipped to INT16."""
+    return (2.0 * math.pi / manip.encoder_counts_per_rev, manip.pot_range_m / INT16_FULL_SCALE,
+            manip.pressure_range_pa / INT16_FULL_SCALE)
 
 
 class SensorModel:
@@ -27,9 +37,7 @@ class SensorModel:
 
     def __init__(self, manip: Manipulator, seed: int, block: int = 4096) -> None:
         self.manip = manip
-        self.rad_per_count = 2.0 * math.pi / manip.encoder_counts_per_rev
-        self.m_per_lsb = manip.pot_range_m / INT16_FULL_SCALE
-        self.pa_per_lsb = manip.pressure_range_pa / INT16_FULL_SCALE
+        self.rad_per_count, self.m_per_lsb, self.pa_per_lsb = sensor_steps(manip)
         self._rng = np.random.default_rng(seed)
         self._block = block
         self._noise: list[float] = []

@@ -50,6 +50,7 @@ from typing import Any
 import zenoh
 
 from hil.link import zenoh_link as zl
+from hil.link.commands import send_command
 from hil.link.rt import SIM_PRIORITY
 from simulated_bus.buswatch import BusWatch
 from simulated_bus.demo_config import demo_overrides, demo_rig_text, to_toml
@@ -137,7 +138,7 @@ class Operator:
             self.alive_at.append((time.time(), alive))
 
     def command(self, name: str, timeout_s: float = 5.0, **args: Any) -> dict:
-        return zl.send_command(self.session, self.keys, name, args, timeout_s=timeout_s)
+        return send_command(self.session, self.keys, name, args, timeout_s=timeout_s)
 
     def query(self, key: str, payload: dict, timeout_s: float = 5.0) -> dict:
         """One JSON query on ``key`` (e.g. the rig's fault queryable); the first reply."""

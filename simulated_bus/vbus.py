@@ -949,7 +949,9 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
     if a.rt_priority:
         from hil.link.rt import apply_rt_priority
 
-        apply_rt_priority(a.rt_priority, prog)      # before the server's thread: it inherits it
+        note = apply_rt_priority(a.rt_priority, prog)      # before the server's thread: it inherits it
+        if note:
+            print(note, file=sys.stderr, flush=True)
     try:
         server = VirtualBusServer(host=a.host, port=a.port, channels=a.channels, bitrate=a.bitrate,
                                   queue_frames=a.queue_frames, wire_time=a.wire_time)

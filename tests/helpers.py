@@ -120,8 +120,13 @@ def ready_idle(s) -> float:
         s.start_process("gateway")
     op = s.operator
     assert wait_for(lambda: op.alive and op.alive[-1] is True)
-    t = time.time()
-    assert wait_for(lambda: op.command("reset")["accepted"] and op.command("mode", mode="idle")["accepted"], 10.0)
-    assert s.wait_state(lambda st: st.get("mode") == "idle" and not st.get("stopped") and not st.get("safe"), t), \
-        op.last_state().get("faults")
-    return time.time()
+    # A precondition, not the subject of any test: on a loaded 2-core machine a process stall
+    # can trip a fault (a device heartbeat silent for 300 ms) again right after the reset, so
+    # the reset is tried up to three times before the precondition is called failed
+    for _attempt in range(3):
+        t = time.time()
+        assert wait_for(lambda: op.command("reset")["accepted"] and op.command("mode", mode="idle")["accepted"],
+                        10.0)
+        if s.wait_state(lambda st: st.get("mode") == "idle" and not st.get("stopped") and not st.get("safe"), t):
+            return time.time()
+    raise AssertionError(f"not ready and idle after three resets: {op.last_state().get('faults')}")

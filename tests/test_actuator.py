@@ -6,13 +6,8 @@ import numpy as np
 import pytest
 
 from hil.control import oracle
-from hil.control.actuator import (
-    clip_spool,
-    cylinder_length,
-    lever_arm,
-    pi_step,
-    valve_feedforward,
-)
+from hil.control.actuator import clip_spool, pi_step, valve_feedforward
+from hil.model.geometry import cylinder_length, lever_arm
 from hil.model.params import default_config
 from simulated_bus.hydraulics import valve_flows
 

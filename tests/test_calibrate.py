@@ -1,4 +1,4 @@
-"""``hil calibrate`` (hil/tools/calibrate.py): the batched rig model against RigModel, recordings,
+"""``hil calibrate`` (hil/tools/calibrate/): the batched rig model against RigModel, recordings,
 the fit on a short synthetic recording, refusals of unidentifiable recordings, the
 calibrated TOML and the residual report. Fixed seeds throughout; no timing assertions.
 """
@@ -6,6 +6,7 @@ calibrated TOML and the residual report. Fixed seeds throughout; no timing asser
 import argparse
 import dataclasses
 import json
+import logging
 import math
 
 import numpy as np
@@ -13,6 +14,8 @@ import pytest
 
 from hil.model.params import ConfigError, load_config
 from hil.tools import calibrate as cal
+from hil.tools.calibrate import command
+from hil.tools.calibrate.synthetic import make_recording
 from hil.tools.report import read_csv, write_csv
 from hil.tools.sim import COLUMNS, run_sim
 from simulated_bus.platform import PlatformMotion
@@ -40,7 +43,7 @@ def off_by(frac: float) -> dict:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    return cal.make_recording(CFG, DURATION_S, SEED, tmp_path_factory.mktemp("rec") / "timeseries.csv")
+    return make_recording(CFG, DURATION_S, SEED, tmp_path_factory.mktemp("rec") / "timeseries.csv")
 
 
 @pytest.fixture(scope="module")
@@ -77,65 +80,7 @@ def open_loop_recording(path, u_of_t, duration_s=2.0):
 # =========================================================================== the batched model
 
 
-def test_batch_rig_equals_rig_model_step():
-    """Four trajectories with different fitted parameters, one pressed into end stops,
-    under base motion and sign-changing spools: BatchRig tracks RigModel.step."""
-    rng = np.random.default_rng(5)
-    S, dt, n = 4, 5e-4, 800
-    scale = 1.0 + 0.3 * rng.standard_normal((5, S))
-    mans = [dataclasses.replace(
-        TRUE, valve_nominal_flow_m3_s=tuple(np.array(TRUE.valve_nominal_flow_m3_s) * scale[0, s]),
-        bulk_modulus_pa=TRUE.bulk_modulus_pa * scale[1, s],
-        viscous_n_s_m=tuple(np.array(TRUE.viscous_n_s_m) * scale[2, s]),
-        coulomb_n=tuple(np.array(TRUE.coulomb_n) * scale[3, s]), payload_kg=TRUE.payload_kg * scale[4, s])
-        for s in range(S)]
-    rigs = [RigModel(m, dt) for m in mans]
-    q0s = [(1.45, 1.30, 0.04), (1.11, 2.19, 0.199), (2.69, 0.99, 0.001), (1.9, 1.6, 0.1)]
-    xs = [r.equilibrium_state(q0) for r, q0 in zip(rigs, q0s)]
-    br = cal.BatchRig(TRUE, dt, batch_ndim=1)
-    q = np.array([x[0:3] for x in xs]).T.copy()
-    w = np.array([x[3:6] for x in xs]).T.copy()
-    pa = np.array([x[6:12:2] for x in xs]).T.copy()
-    pb = np.array([x[7:12:2] for x in xs]).T.copy()
-    kv = np.array([[m.valve_gain(i) for m in mans] for i in range(3)])
-    beta = np.array([m.bulk_modulus_pa for m in mans])
-    visc = np.array([m.viscous_n_s_m for m in mans]).T
-    coul = np.array([m.coulomb_n for m in mans]).T
-    pay = np.array([m.payload_kg for m in mans])
-    ps = PlatformMotion(CFG.sea, TRUE.base_offset_m, 0).sample(np.arange(n) * dt + 10.0)
-    hit_stop = False
-    for k in range(n):
-        t = k * dt
-        us = [(0.4 * math.sin(9 * t + s), 0.3 * math.sin(13 * t + 2 * s), -0.5 * math.sin(7 * t + s)) for s in range(S)]
-        base = (ps.pitch_rad[k], ps.pitch_rate_rad_s[k], ps.pitch_acc_rad_s2[k], ps.base_acc_x_m_s2[k],
-                ps.base_acc_y_m_s2[k])
-        for s in range(S):
-            rigs[s].step(xs[s], us[s], base)
-        opening = np.clip(np.array([[xs[s][12 + i] for s in range(S)] for i in range(3)]), -1.0, 1.0)
-        br.step(q, w, pa, pb, opening, [np.full(S, v) for v in base], kv, beta, visc, coul, pay)
-        hit_stop |= any(x[2] > TRUE.q_max[2] or x[2] < TRUE.q_min[2] for x in xs)
-    X = np.array(xs)
-    assert hit_stop
-    np.testing.assert_allclose(q, X[:, 0:3].T, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(w, X[:, 3:6].T, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(pa, X[:, 6:12:2].T, rtol=1e-10, atol=1e-3)
-    np.testing.assert_allclose(pb, X[:, 7:12:2].T, rtol=1e-10, atol=1e-3)
-
-
-def test_spool_openings_follow_the_rig_spools():
-    rig = RigModel(TRUE, 5e-4)
-    x = rig.equilibrium_state(CFG.sim.q0)
-    u = np.array([(1.5 * math.sin(0.05 * k), 0.2 * math.cos(0.11 * k), -0.01 * k) for k in range(60)])
-    op = cal.spool_openings(u, TRUE, 5e-4, 4)
-    ref = []
-    for row in u:
-        for _ in range(4):
-            rig.step(x, tuple(row), (0.0,) * 5)
-            ref.append([min(1.0, max(-1.0, v)) for v in x[12:15]])
-    np.testing.assert_allclose(op, np.array(ref), rtol=0, atol=1e-13)
-
-
-# =========================================================================== recordings
+# The batched model against RigModel (fitted parameters, spools, openings): tests/test_batch_rig.py
 
 
 def test_make_recording_applies_the_sensor_model(recording):
@@ -324,3 +269,29 @@ def test_refuses_a_parameter_the_jacobian_cannot_pin_down(recording):
                           max_rel_sigma=1e-7, verbose=False)
     assert exc.value.params == ("payload",)
     assert "mass.payload_kg (payload): its 1-sigma would be" in str(exc.value)
+
+
+# =========================================================================== the library logs, the command prints
+
+
+def test_the_library_logs_its_progress_and_prints_nothing(recording, caplog, capsys):
+    """run_calibrate reports through the logger of hil.tools.calibrate.fit, never on stdout/stderr."""
+    with caplog.at_level(logging.INFO, logger="hil.tools.calibrate.fit"), pytest.raises(cal.CalibrationError):
+        cal.run_calibrate(recording, None, ("payload",), start={"sea": {"ramp_s": 1.0}}, segment_s=SEGMENT_S,
+                          max_rel_sigma=1e-7)
+    lines = [r.getMessage() for r in caplog.records if r.name == "hil.tools.calibrate.fit"]
+    assert lines and lines[0].startswith("hil calibrate: 1 parameters, 12 segments x 250 rows")
+    assert capsys.readouterr() == ("", "")
+
+
+def test_the_command_writes_progress_on_stderr(recording, tmp_path, capsys):
+    """Without --quiet, `hil calibrate` (command.run) writes the progress lines on stderr, not stdout."""
+    ap = argparse.ArgumentParser()
+    command.add_arguments(ap)
+    a = ap.parse_args([str(recording), "--fit", "payload", "--segment", "0.5", "--out", str(tmp_path / "cli"),
+                       "--config", str(_start_file(tmp_path)), "--max-rel-sigma", "1e-7"])
+    with pytest.raises(cal.CalibrationError, match="mass.payload_kg"):
+        command.run(a)
+    out, err = capsys.readouterr()
+    assert out == "" and err.startswith("hil calibrate: 1 parameters, 12 segments x 250 rows")
+    assert command.main_calibrate is command.run and cal.main_calibrate is command.run

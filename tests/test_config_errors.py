@@ -1,10 +1,10 @@
 """Configuration error sweep: every bad configuration gives one line naming its field, exit code 2.
 
 The bad variants are generated from the shipped files (hil/data/control.toml,
-manipulator.toml, rig.toml): for every key of every table it is dropped, misspelt
+manipulator.toml, devices/data/rig.toml): for every key of every table it is dropped, misspelt
 and given values of the wrong type, and every number is made NaN, infinite,
 negative, zero and huge. Most go through the Python loaders (hil.model.params.load_config,
-devices.config.parse_rig_config, the CLI's pre-flight hil.tools.cli._preflight) and must
+devices.config.parse_rig_config, the CLI's pre-flight hil.tools.commands.common.preflight) and must
 raise ConfigError naming the field; a representative subset goes through the real
 command line (``python3 -m hil ...`` in subprocesses, a few at a time) and must exit
 with code 2 and print exactly one line on stderr naming the field, no traceback.
@@ -31,12 +31,14 @@ import pytest
 from devices.config import parse_rig_config
 from hil.model.params import ConfigError, check_live, default_config, load_config, read_toml
 from hil.tools import cli
+from hil.tools.commands import common
 
 DATA = resources.files("hil").joinpath("data")
+RIG_DATA = resources.files("devices").joinpath("data")       # rig.toml
 
 
 def _shipped(name: str) -> dict[str, Any]:
-    return tomllib.loads(DATA.joinpath(name).read_text(encoding="utf-8"))
+    return tomllib.loads((RIG_DATA if name == "rig.toml" else DATA).joinpath(name).read_text(encoding="utf-8"))
 
 
 Path_ = tuple  # a path into a parsed TOML document: keys (str) and list indices (int)
@@ -410,7 +412,7 @@ def test_rig_tpdo_as_a_single_table_says_array_of_tables():
 # =========================================================================== the CLI's pre-flight, in process
 
 def _ns(argv: list[str]) -> argparse.Namespace:
-    return cli._parser().parse_args(argv)
+    return cli.parser().parse_args(argv)
 
 
 def _write(tmp_path: Path, name: str, text: str) -> str:
@@ -420,7 +422,7 @@ def _write(tmp_path: Path, name: str, text: str) -> str:
 
 
 def _rig_text(old: str, new: str) -> str:
-    text = DATA.joinpath("rig.toml").read_text(encoding="utf-8")
+    text = RIG_DATA.joinpath("rig.toml").read_text(encoding="utf-8")
     assert old in text
     return text.replace(old, new, 1)
 
@@ -445,51 +447,51 @@ def _rig_text(old: str, new: str) -> str:
     (["calibrate", "rec.jsonl", "--max-nfev", "0"], "--max-nfev"),
 ])
 def test_preflight_numeric_options(argv, field):
-    assert _error(cli._preflight, _ns(argv)).startswith(field + ":")
+    assert _error(common.preflight, _ns(argv)).startswith(field + ":")
 
 
 @pytest.mark.parametrize("argv", [["sim"], ["busload"], ["run"], ["rig"], ["platform"], ["demo"], ["monitor"],
                                   ["router"], ["bus"], ["tune"], ["record", "--out", "x.jsonl"],
                                   ["calibrate", "rec.jsonl"]], ids=lambda a: a[0])
 def test_preflight_every_command_with_good_options_passes(argv):
-    assert cli._preflight(_ns(argv)) is None         # raises ConfigError naming the field otherwise
+    assert common.preflight(_ns(argv)) is None         # raises ConfigError naming the field otherwise
 
 
 @pytest.mark.parametrize("command", ["sim", "run", "rig", "platform", "demo", "tune", "report"])
 def test_preflight_params_file_error_names_file_and_field(tmp_path, command):
     path = _write(tmp_path, "c.toml", "[controller]\nkp = 5.0\n")
     argv = [command, "--config", path] + (["rec.jsonl"] if command == "report" else [])
-    msg = _error(cli._preflight, _ns(argv))
+    msg = _error(common.preflight, _ns(argv))
     assert msg.startswith(f"{path}: controller.kp: unknown key") and "'kp_task_1_s'" in msg
 
 
 @pytest.mark.parametrize("command", ["run", "rig", "busload"])
 def test_preflight_rig_file_error_names_file_and_field(tmp_path, command):
     path = _write(tmp_path, "r.toml", _rig_text("node_id = 12", "node_id = 11"))
-    assert _error(cli._preflight, _ns([command, "--rig", path])).startswith(f"{path}: devices.encoder2.node_id")
+    assert _error(common.preflight, _ns([command, "--rig", path])).startswith(f"{path}: devices.encoder2.node_id")
 
 
 def test_preflight_run_refuses_a_bus_over_budget(tmp_path):
     path = _write(tmp_path, "r.toml", _rig_text("rate_hz = 500.0", "rate_hz = 1000.0"))
-    msg = _error(cli._preflight, _ns(["run", "--rig", path]))
+    msg = _error(common.preflight, _ns(["run", "--rig", path]))
     assert msg.startswith(f"{path}: bus.max_load_frac") and "114 %" in msg
-    cli._preflight(_ns(["rig", "--rig", path]))        # the simulated rig does not budget
-    cli._preflight(_ns(["busload", "--rig", path]))    # busload reports it (exit 1), see test_devices_config
+    common.preflight(_ns(["rig", "--rig", path]))        # the simulated rig does not budget
+    common.preflight(_ns(["busload", "--rig", path]))    # busload reports it (exit 1), see test_devices_config
 
 
 def test_preflight_run_checks_the_loop_against_the_rig_rate(tmp_path):
     rig = _write(tmp_path, "r.toml", _rig_text("rate_hz = 500.0", "rate_hz = 250.0"))
     cfg = _write(tmp_path, "c.toml", "[loop]\ntelemetry_hz = 300.0\n")
-    msg = _error(cli._preflight, _ns(["run", "--rig", rig, "--config", cfg]))
+    msg = _error(common.preflight, _ns(["run", "--rig", rig, "--config", cfg]))
     assert msg.startswith("loop.telemetry_hz") and "gateway.rate_hz = 250" in msg
-    cli._preflight(_ns(["sim", "--config", cfg]))      # hil sim runs no live loop
+    common.preflight(_ns(["sim", "--config", cfg]))      # hil sim runs no live loop
 
 
 def test_preflight_demo_validates_the_user_file_over_demo_toml(tmp_path):
     cfg = _write(tmp_path, "c.toml", "[loop]\ncollect_frac = 0.95\nspin_s = 0.0003\n")
-    assert _error(cli._preflight, _ns(["demo", "--config", cfg])).startswith("loop.spin_s")
+    assert _error(common.preflight, _ns(["demo", "--config", cfg])).startswith("loop.spin_s")
     missing = str(tmp_path / "nope.toml")
-    assert _error(cli._preflight, _ns(["demo", "--config", missing])).startswith(f"{missing}: cannot read")
+    assert _error(common.preflight, _ns(["demo", "--config", missing])).startswith(f"{missing}: cannot read")
 
 
 @pytest.mark.parametrize("text,needle", [
@@ -503,12 +505,12 @@ def test_preflight_zenoh_config_errors_are_one_line(tmp_path, text, needle):
     path = tmp_path / "z.json5"
     if text is not None:
         path.write_text(text)
-    msg = _error(cli._preflight, _ns(["platform", "--zenoh-config", str(path)]))
+    msg = _error(common.preflight, _ns(["platform", "--zenoh-config", str(path)]))
     assert msg.startswith("zenoh: ") and needle in msg and ".rs:" not in msg
 
 
 def test_one_line_collapses_and_drops_source_locations():
-    assert cli._one_line(" --> 2:1\n  |\n2 | \n  = expected x at /a/b/lib.rs:1486.") == "--> 2:1 | 2 | = expected x"
+    assert common.one_line(" --> 2:1\n  |\n2 | \n  = expected x at /a/b/lib.rs:1486.") == "--> 2:1 | 2 | = expected x"
 
 
 # =========================================================================== the real command line

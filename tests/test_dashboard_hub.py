@@ -19,6 +19,7 @@ import pytest
 import zenoh
 
 from hil.link import zenoh_link as zl
+from hil.link.commands import CommandServer
 from hil.tools.dashboard import DashboardServer, check_host
 from hil.tools.dashboard.hub import COMMANDS_KEPT, FRAMES_KEPT, HEALTH_KEPT, DashboardHub, Limits, predict_refusals
 from simulated_bus.system import wait_for
@@ -129,7 +130,7 @@ def served(router):
     cmd = token = pub = None
     try:
         dash.start()
-        cmd = zl.CommandServer(gw_s, keys, handler)
+        cmd = CommandServer(gw_s, keys, handler)
         token = zl.declare_alive(gw_s, keys)
         pub = gw_s.declare_publisher(keys.state, encoding=zenoh.Encoding.APPLICATION_JSON,
                                              congestion_control=zenoh.CongestionControl.BLOCK)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from hil.gateway.loop import COMPENSATE, DEGRADED_POLICIES, ControlLoop
+from hil.link.faults import FaultKind
 from hil.model.params import load_config
 from simulated_bus.system import TOLERANT_CONTROL
 from tests.helpers import Harness
@@ -152,7 +153,8 @@ def test_the_missing_threshold_still_ends_in_the_safe_state():
     assert not r.loop.safe
     r.hw.silent = {"encoder1 TPDO1"}
     r.cycles(1 + n)
-    assert r.loop.safe and r.loop.faults[0].startswith("encoder1 TPDO1: silent for")
+    assert r.loop.safe and (r.loop.faults[0].kind, r.loop.faults[0].source) == (FaultKind.INPUT_SILENT,
+                                                                                   "encoder1 TPDO1")
 
 
 @pytest.mark.parametrize("policy", ["predict_ref", "last_value"])
@@ -196,7 +198,7 @@ def test_a_stale_mru_is_predicted_at_most_max_predict_then_the_safe_state():
     assert [n > 0 for _, n, _ in tel] == [age > lim.max_predict_s for age, _, _ in tel]
     assert all(frozen for age, _, frozen in tel if age > lim.max_predict_s)
     assert any(n > 0 for _, n, _ in tel)
-    assert r.loop.faults[0].startswith("mru: feed stale")
+    assert r.loop.faults[0].kind is FaultKind.MRU_STALE
     # the error before the safe state: within what the prediction allows (docs/faults.md):
     # constant-rate extrapolation for t_p = max_predict_s (0.5 a_max t_p^2), then the
     # reference held there while its rate goes on (at most v_max (stale_s - t_p))

@@ -75,7 +75,7 @@ def test_the_printed_attach_commands_parse():
     assert (ns.interface, ns.channel, ns.bus_kwargs) == ("socketcand", "vcan0", {"host": "127.0.0.1", "port": 40123})
     mon = shlex.split(e.monitor_command)
     assert mon[:3] == ["python3", "-m", "hil"]
-    a = cli._parser().parse_args(mon[3:])
+    a = cli.parser().parse_args(mon[3:])
     assert (a.command, a.zenoh_port, a.rig_name) == ("monitor", 40124, "demo")
     k = DemoEndpoints("socketcan", "vcan0", None, 40124)
     ns, _ = can.viewer._parse_viewer_args(shlex.split(k.viewer_command)[3:])
@@ -113,7 +113,7 @@ def test_the_by_hand_recipe_uses_the_demos_tolerances(tmp_path):
     cfg = load_config(tmp_path / "config.toml")
     tol = demo_overrides()
     assert cfg.mru.stale_s == tol["mru"]["stale_s"] and cfg.loop.missing_cycles_fault == tol["loop"]["missing_cycles_fault"]
-    parser = cli._parser()
+    parser = cli.parser()
     used = set()
     for line in commands:
         if line.startswith("T="):

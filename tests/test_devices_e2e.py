@@ -16,6 +16,7 @@ import pytest
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
+from hil.link.faults import FaultKind
 from hil.model.params import default_config
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.system import wait_for
@@ -94,8 +95,10 @@ def test_valve_goes_neutral_when_the_master_heartbeat_stops(rig_and_gateway):
     assert all(v.emcy_sent == [0x8130] for v in runner.valve_nodes)
     assert wait_for(lambda: ds.stats.emcy >= 3)
     faults = cycle(ds).faults
-    assert any("devices.valve1: EMCY 0x8130 (life guard or heartbeat error)" in f for f in faults)
-    assert any("valve1: valve in FAULT_HOLD (master heartbeat lost)" in f for f in faults)
+    emcy = [f for f in faults if (f.kind, f.source) == (FaultKind.EMCY, "valve1")]
+    assert emcy and emcy[0].text.startswith("devices.valve1: EMCY 0x8130 (life guard or heartbeat error)"), faults
+    state = [f for f in faults if (f.kind, f.source) == (FaultKind.VALVE_FAULT, "valve1")]
+    assert state and state[0].detail == "valve in FAULT_HOLD (master heartbeat lost)", faults
 
 
 def test_valve_goes_neutral_when_setpoints_stop(rig_and_gateway):
@@ -138,7 +141,9 @@ def test_boot_up_mid_run_is_a_fault(rig_and_gateway):
     ds.start_up()
     cycle(ds)
     runner.valve_nodes[2].node.nmt.send_command(0x81)    # the valve resets: boot-up message
-    assert wait_for(lambda: any("valve3: reset (boot-up message) mid-run" in f for f in ds.read().faults))
+    assert wait_for(lambda: any((f.kind, f.source, f.detail) == (FaultKind.NMT_STATE, "valve3",
+                                                                 "reset (boot-up message) mid-run")
+                                for f in ds.read().faults))
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf", ".log"])

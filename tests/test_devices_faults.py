@@ -16,6 +16,7 @@ from devices.config import ConfigError, default_rig_config, parse_rig_config
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
 from hil.gateway.process import DeviceSetHardware
+from hil.link.faults import FaultKind
 from hil.model.params import default_config
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.system import wait_for
@@ -92,7 +93,8 @@ def test_reset_faults_sends_the_fault_reset_to_faulted_valves_only(started):
     node = runner.valve_nodes[0]
     node.internal_fault(0x5000)
     assert wait_for(lambda: cycle(ds) and ds.valve_states()["valve1"] == STATE_FAULT_HOLD)
-    assert any("EMCY 0x5000" in f for f in ds.read().faults)
+    assert any((f.kind, f.source) == (FaultKind.EMCY, "valve1") and f.detail.startswith("EMCY 0x5000")
+               for f in ds.read().faults)
     assert ds.reset_faults() == ["valve1"]
     assert wait_for(lambda: cycle(ds) and ds.valve_states()["valve1"] == STATE_HOLD)
     inp = cycle(ds)
@@ -119,7 +121,7 @@ def test_a_valve_that_reset_mid_run_counts_as_neutral_and_asks_for_reinit(starte
     runner.valve_nodes[0].reset_node()
     assert wait_for(lambda: (_cyc(ds, (0.3, 0.0, 0.0), STATE_ACTIVE), not ds.node_operational("valve1"))[1])
     m = hw.read()
-    assert any("valve1: reset (boot-up message) mid-run" in f for f in m.faults)
+    assert any((f.kind, f.source) == (FaultKind.NMT_STATE, "valve1") for f in m.faults), m.faults
     # its last status word still says ACTIVE, but a node that is not OPERATIONAL has its outputs off
     assert ds.valve_states()["valve1"] == STATE_ACTIVE
     ds.neutral()
@@ -127,7 +129,9 @@ def test_a_valve_that_reset_mid_run_counts_as_neutral_and_asks_for_reinit(starte
     assert ds.not_operational() == ["valve1"]
     hw2 = DeviceSetHardware(ds, reopen=lambda: (_ for _ in ()).throw(RuntimeError("not in this test")))
     assert hw2.reset_faults().startswith("re-initialising valve1")
-    assert ds.lost is not None and "valve1 not OPERATIONAL" in ds.read().faults[0]
+    first = ds.read().faults[0]
+    assert ds.lost is not None and (first.kind, first.source) == (FaultKind.BUS_LOST, rig.bus.channel)
+    assert "valve1 not OPERATIONAL" in first.detail
 
 
 def test_rig_with_ranges_round_trips_through_dataclasses():

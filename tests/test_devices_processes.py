@@ -15,6 +15,7 @@ import pytest
 from devices.config import load_rig_config
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
+from hil.link.faults import FaultKind
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for
 from simulated_bus.vbus_client import run_server_process
@@ -67,7 +68,7 @@ def test_rig_process_killed_is_seen_as_silent_devices(bus_and_rig):
         rig_proc.stop(sig=signal.SIGKILL)
         ok, inp = cycle(ds, timeout_s=0.05)
         assert not ok and len(inp.missing) == 8
-        assert wait_for(lambda: any("heartbeat silent" in f for f in cycle(ds, timeout_s=0.01)[1].faults))
+        assert wait_for(lambda: any(f.kind is FaultKind.HEARTBEAT_LOST for f in cycle(ds, timeout_s=0.01)[1].faults))
     finally:
         ds.close()
 
@@ -91,7 +92,7 @@ def test_master_heartbeat_stop_puts_the_valves_in_fault_hold(bus_and_rig):
         def neutral_and_reported() -> bool:       # the spools settle (80 Hz spool), the EMCY arrives
             inp = cycle(ds)[1]
             return (all(abs(inp.values[f"spool{i}"]) < 0.01 for i in (1, 2, 3))
-                    and any("EMCY 0x8130" in f for f in inp.faults))
+                    and any(f.kind is FaultKind.EMCY and f.detail.startswith("EMCY 0x8130") for f in inp.faults))
 
         assert wait_for(neutral_and_reported)
     finally:

@@ -232,7 +232,9 @@ def test_a_silent_sensor_enters_the_safe_state_and_recovers(system):
     assert s.rig_fault({"op": "silent", "device": "encoder2"})["ok"]
     try:
         ev = _safe_event(s, t0)
-        assert "encoder2" in ev["fault"], ev                  # its TPDO (silent / missing) or its heartbeat
+        # its TPDO (silent / late or missing) or its heartbeat
+        assert ev["fault_kind"] in ("input_silent", "input_late", "heartbeat_lost"), ev
+        assert ev["fault_source"] in ("encoder2", "encoder2 TPDO1") and "encoder2" in ev["fault"], ev
         assert _confirmed(s, t0)                                         # valves report neutral on the bus
         assert s.operator.command("mode", mode="hold")["accepted"] is False    # latched
     finally:
@@ -263,7 +265,7 @@ def test_a_share_of_dropped_tpdos_is_held_not_a_fault(system):
     if own_share + 0.1 < limit - 0.15:                                # room for the drop, with a margin
         # no fault of PRESS2's (a stall of this shared machine may trip another input's check:
         # not this test's fault, tests/test_faults_zenoh.py's other_fault does the same)
-        mine = [ev for ev in s.operator.health_since(t0, "safe_state") if ev["fault"].startswith("pressure TPDO2")]
+        mine = [ev for ev in s.operator.health_since(t0, "safe_state") if ev["fault_source"] == "pressure TPDO2"]
         assert mine == [], (own_share, mine)
 
 
@@ -279,7 +281,7 @@ def test_late_tpdos_enter_the_safe_state(system):
     assert s.bus_fault({"op": "delay", "cob_id": POT3, "delay_ms": 3.2})["ok"]
     try:
         ev = _safe_event(s, t0, 15.0)             # a bound: ~2.8 x missing_cycles_fault cycles, slower when loaded
-        assert ev["fault"].startswith("pot3 TPDO1: "), ev
+        assert (ev["fault_kind"], ev["fault_source"]) in (("input_late", "pot3 TPDO1"), ("input_silent", "pot3 TPDO1")), ev
         rule = s.bus_fault({"op": "list"})["rules"][0]
         assert rule["delayed"] > 0 and rule["delayed"] == rule["matched"], rule     # every pot3 frame, late
     finally:
@@ -294,7 +296,8 @@ def test_wrong_dlc_frames_are_dropped_then_the_device_is_silent(system):
     assert s.bus_fault({"op": "dlc", "cob_id": ENC1, "dlc": 2})["ok"]
     try:
         ev = _safe_event(s, t0)
-        assert ev["fault"].startswith("encoder1 TPDO1: "), ev        # silent / late or missing
+        assert (ev["fault_kind"], ev["fault_source"]) in (("input_silent", "encoder1 TPDO1"),   # silent / late or missing
+                                                          ("input_late", "encoder1 TPDO1")), ev
         assert _confirmed(s, t0)
         rewritten = s.bus_fault({"op": "list"})["rules"][0]["rewritten"]
         assert rewritten > 0
@@ -344,7 +347,7 @@ def test_a_flood_of_unknown_ids_at_bus_capacity_is_counted(system):
     _run_cycles(s, 50)
     assert _gateway_bus(s)["unknown_ids"] - unknown0 == injected - dropped, (injected, dropped)
     for ev in s.operator.health_since(t0, "safe_state"):             # an input missing: a TPDO or a heartbeat
-        assert " TPDO" in ev["fault"] or "heartbeat silent" in ev["fault"], ev
+        assert ev["fault_kind"] in ("input_silent", "input_late", "heartbeat_lost"), ev
     assert s.alive("gateway")
 
 
@@ -424,7 +427,8 @@ def test_a_valve_reset_mid_run_enters_the_safe_state(system):
     resets0 = s.rig_fault({"op": "status"})["nodes"]["valve1"]["resets"]
     assert s.rig_fault({"op": "reset", "device": "valve1"})["nmt"] == "PRE-OPERATIONAL"
     ev = _safe_event(s, t0)
-    assert ev["fault"] == "devices.valve1: reset (boot-up message) mid-run", ev
+    assert (ev["fault_kind"], ev["fault_source"]) == ("nmt_state", "valve1"), ev
+    assert ev["fault"] == "devices.valve1: reset (boot-up message) mid-run", ev          # the published text
     v1 = s.rig_fault({"op": "status"})["nodes"]["valve1"]
     assert v1["state"] == "DISABLED" and v1["resets"] == resets0 + 1            # its outputs off, as after power-on
     assert w_boot(s, t0)
@@ -449,6 +453,7 @@ def test_the_bus_killed_and_restarted(system):
     connections0 = s.watch.connections
     t_kill = s.kill("bus")
     ev = _safe_event(s, t0)
+    assert (ev["fault_kind"], ev["fault_source"]) == ("bus_lost", "vcan0"), ev
     assert ev["fault"].startswith("bus vcan0: connection lost"), ev
     assert wait_for(lambda: s.operator.health_since(t_kill, "bus_lost"), 5.0)
     n = _cycles(s)
@@ -491,6 +496,7 @@ def test_a_valve_emcy_enters_the_safe_state(system):
     t0 = _compensating(s)
     assert s.rig_fault({"op": "emcy", "device": "valve2", "code": 0x5000})["state"] == "FAULT_HOLD"
     ev = _safe_event(s, t0)
+    assert (ev["fault_kind"], ev["fault_source"]) == ("emcy", "valve2"), ev
     assert ev["fault"].startswith("devices.valve2: EMCY 0x5000"), ev
     assert _confirmed(s, t0)
     assert s.watch.emcy_since(t0, 0x5000)

@@ -9,7 +9,7 @@ Three layers, each proving the designed reaction of docs/faults-zenoh.md:
 2. the control loop in virtual time (hil.tools.sim.SimHardware, cycles stepped by hand) fed
    through the injector: a stale or rejected feed in compensate puts the loop in the
    safe state, latched until reset;
-3. the command queryable in-process on a loopback router (hil.link.zenoh_link.CommandServer
+3. the command queryable in-process on a loopback router (hil.link.commands.CommandServer
    in front of a real ControlLoop.command): malformed commands refused with a reason and
    never reaching the loop, a flood answered one reply per query.
 
@@ -34,6 +34,8 @@ import zenoh
 from hil.gateway.loop import COMPENSATE, HOLD, IDLE, ControlLoop
 from hil.gateway.mru import MruFilter, MruLimits
 from hil.link import zenoh_link as zl
+from hil.link.commands import CommandServer, send_command
+from hil.link.faults import FaultKind
 from hil.model.params import default_config, load_config
 from hil.tools.sim import SimHardware
 from simulated_bus.mru_faults import FAULT_MODES, Emit, MruFaultInjector, parse_fault
@@ -266,7 +268,8 @@ def test_a_dead_or_rejected_feed_in_compensate_is_the_safe_state_latched_until_r
     r.run(0.3)
     assert r.loop.safe and r.loop.mode == IDLE and r.loop.last_u == (0.0, 0.0, 0.0) and r.hw.active is False
     assert r.health[-1]["event"] in ("safe_state", "safe_state_confirmed")
-    assert any(h["event"] == "safe_state" and h["fault"].startswith("mru: feed stale") for h in r.health)
+    assert any(h["event"] == "safe_state" and h["fault_kind"] == "mru_stale" for h in r.health)
+    assert r.loop.faults[0].kind is FaultKind.MRU_STALE and r.loop.faults[0].text.startswith("mru: feed stale (")
     r.fault(mode="none")
     r.run(1.5)                                         # feed back (a step fault: accepted afresh after 1 s)
     assert r.loop.safe, "the safe state latches"
@@ -320,10 +323,11 @@ class NullHardware:
     def wait_inputs(self, timeout_s: float) -> bool: return True
     def read(self): raise AssertionError("not cycled")
     def write(self, u, active) -> None: ...
+    def reset_faults(self) -> str: return "no device reset"
 
 
 @pytest.fixture(scope="module")
-def cmd_zenoh() -> Iterator[tuple[zenoh.Session, zl.Keys, ControlLoop, zl.CommandServer]]:
+def cmd_zenoh() -> Iterator[tuple[zenoh.Session, zl.Keys, ControlLoop, CommandServer]]:
     port = zl.free_tcp_port()
     router = zenoh.open(zl.make_config("router", port=port))
     server_s = client = srv = None
@@ -332,7 +336,7 @@ def cmd_zenoh() -> Iterator[tuple[zenoh.Session, zl.Keys, ControlLoop, zl.Comman
         client = zenoh.open(zl.make_config("client", port=port))
         keys = zl.Keys("cmdfaults")
         loop = ControlLoop(CFG, NullHardware(), MruFilter(CFG.mru))
-        srv = zl.CommandServer(server_s, keys, loop.command)
+        srv = CommandServer(server_s, keys, loop.command)
         querier = client.declare_querier(keys.cmd("mode"))
         end = time.monotonic() + 10.0
         while not querier.matching_status.matching and time.monotonic() < end:
@@ -410,7 +414,7 @@ def test_wrong_commands_are_refused_by_the_loop_with_a_reason_and_nothing_is_eva
     client, keys, loop, srv = cmd_zenoh
     monkeypatch.chdir(tmp_path)
     drain(loop)
-    r = zl.send_command(client, keys, name, args, timeout_s=5.0)
+    r = send_command(client, keys, name, args, timeout_s=5.0)
     assert r["accepted"] is False and reason in r["reason"], r
     assert drain(loop) == [] and not (tmp_path / "PWNED").exists()
 
@@ -475,13 +479,13 @@ def wait_fault_done(s: System, timeout_s: float = 10.0) -> None:
 
 def mru_safe_events(s: System, t_s: float) -> list[dict]:
     """safe_state events since ``t_s`` caused by the MRU feed (those the Zenoh faults may cause)."""
-    return [h for h in s.operator.health_since(t_s, "safe_state") if str(h.get("fault", "")).startswith("mru")]
+    return [h for h in s.operator.health_since(t_s, "safe_state") if h.get("fault_source") == "mru"]
 
 
 def other_fault(s: System, t_s: float) -> bool:
     """True if a safe state since ``t_s`` had a cause outside this file's faults: a CAN-side
     check tripped by this shared VM's stalls (tests/test_faults_can.py's business)."""
-    return any(not str(h.get("fault", "")).startswith("mru") for h in s.operator.health_since(t_s, "safe_state"))
+    return any(h.get("fault_source") != "mru" for h in s.operator.health_since(t_s, "safe_state"))
 
 
 def ready(s: System) -> None:
@@ -553,7 +557,7 @@ def test_sys_a_stalled_feed_in_compensate_is_the_safe_state_latched_until_reset(
     assert wait_for(lambda: mru_safe_events(s, t0) or other_fault(s, t0), 10.0)
     if not other_fault(s, t0):
         ev = s.operator.health_since(t0, "safe_state")[0]
-        assert ev["fault"].startswith("mru: feed stale"), ev
+        assert ev["fault_kind"] == "mru_stale" and ev["fault"].startswith("mru: feed stale"), ev
     assert wait_for(lambda: s.operator.health_since(t0, "safe_state_confirmed"), 10.0)   # valves neutral on the bus
     wait_fault_done(s)                                                # the feed resumes by itself
     assert wait_for(lambda: (s.operator.last_state().get("mru_age_s") or 1.0) < 0.1, 10.0)
@@ -618,7 +622,7 @@ def test_sys_zenoh_router_restart_pauses_telemetry_not_the_loop(system: System) 
     assert wait_for(lambda: len(states_since(s, t_back)) > 5, 20.0), "telemetry did not resume"
     after = states_since(s, t_back)[-1]
     assert gap == []                                     # telemetry paused while the router was away
-    assert not any(f.startswith("mru") for f in after["faults"]), after["faults"]     # hold needs no MRU
+    assert not any(r["source"] == "mru" for r in after["fault_records"]), after["faults"]     # hold needs no MRU
     assert other_fault(s, before["t_s"]) or (after["mode"] == "hold" and not after["safe"]), after["faults"]
     dc = after["loop"]["cycles"] - before["loop"]["cycles"]
     do = after["loop"]["overruns"] - before["loop"]["overruns"]

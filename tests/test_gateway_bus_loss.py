@@ -23,6 +23,7 @@ from devices.deviceset import DeviceSet
 from hil.gateway.loop import ControlLoop
 from hil.gateway.mru import MruFilter
 from hil.gateway.process import DeviceSetHardware, live_config
+from hil.link.faults import FaultKind
 from hil.model.params import load_config
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for
@@ -71,9 +72,11 @@ def test_a_killed_bus_is_a_fault_the_loop_survives_and_a_returned_bus_is_reopene
 
         bus.child.stop(5.0, sig=signal.SIGKILL)
         assert wait_for(lambda: loop.safe, 10.0), "no safe state after the bus died"
-        assert loop.faults[0].startswith("bus vcan0: connection lost"), loop.faults
-        assert any(e["event"] == "bus_lost" for e in events), events
-        assert any(h["event"] == "safe_state" and "bus vcan0" in h["fault"] for h in health), health
+        assert (loop.faults[0].kind, loop.faults[0].source) == (FaultKind.BUS_LOST, "vcan0"), loop.faults
+        assert any(e["event"] == "bus_lost" and e["fault_kind"] == "bus_lost" for e in events), events
+        safe = [h for h in health if h["event"] == "safe_state"]
+        assert safe and (safe[0]["fault_kind"], safe[0]["fault_source"]) == ("bus_lost", "vcan0"), health
+        assert safe[0]["fault"].startswith("bus vcan0: connection lost ("), safe     # the published text
         n_lost = loop.stats.n
         assert wait_for(lambda: loop.stats.n > n_lost + 100, 10.0), "the loop stopped cycling without its bus"
         assert runner.is_alive()

@@ -103,7 +103,8 @@ def test_a_silent_rig_puts_the_gateway_in_the_safe_state(system):
     t_kill = s.kill("rig")                            # SIGKILL: every device falls silent at once
     assert wait_for(lambda: op.health_since(t_kill, "safe_state"), 10.0)
     ev = op.health_since(t_kill, "safe_state")[0]
-    assert "silent" in ev["fault"] or "heartbeat" in ev["fault"]
+    assert ev["fault_kind"] in ("input_silent", "input_late", "heartbeat_lost"), ev      # its TPDOs or heartbeats
+    assert "silent" in ev["fault"] or "heartbeat" in ev["fault"] or "late" in ev["fault"]
     assert s.wait_state(lambda st: st.get("safe") is True, t_kill)
     assert op.command("mode", mode="hold")["accepted"] is False
 

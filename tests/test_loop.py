@@ -11,6 +11,7 @@ import time
 import pytest
 
 from hil.gateway.loop import COMPENSATE, HOLD, IDLE
+from hil.link.faults import Fault, FaultKind
 from hil.model.params import load_config
 from tests.helpers import Harness
 
@@ -78,8 +79,13 @@ def test_stale_mru_stops_compensation_on_purpose():
     h.feed = False
     h.run(0.2)                                           # 200 ms without MRU > 50 ms stale limit
     assert h.loop.safe and h.loop.mode == IDLE and not h.hw.active
-    assert h.loop.faults[0].startswith("mru: feed stale")
-    assert h.health[0]["event"] == "safe_state" and h.health[0]["fault"].startswith("mru: feed stale")
+    f = h.loop.faults[0]
+    assert f.kind is FaultKind.MRU_STALE and f.source == "mru"
+    assert 0.0 < f.t_s <= h.hw.clock()                   # the loop's (virtual) clock at the fault
+    ev = h.health[0]
+    assert ev["event"] == "safe_state" and ev["fault_kind"] == "mru_stale" and ev["fault_source"] == "mru"
+    assert ev["fault"] == f.text and ev["fault"].startswith("mru: feed stale (")     # the published text
+    assert ev["fault_records"] == [f.as_dict()]
     assert h.loop.safe_confirmed and h.health[-1]["event"] == "safe_state_confirmed"
     r = h.loop.command("mode", {"mode": "compensate"})
     assert r["accepted"] is False and "safe state" in r["reason"]
@@ -104,19 +110,29 @@ def test_a_silent_device_puts_the_loop_in_the_safe_state():
     assert not h.loop.safe                               # n - 1 silent cycles: tolerated
     h.loop.cycle()
     ms = round(1e3 * n / h.cfg.controller.rate_hz)
-    assert h.loop.safe and h.loop.faults == [f"encoder1 TPDO1: silent for {ms} ms (>= {n} cycles)"]
+    assert h.loop.safe and [(f.kind, f.source) for f in h.loop.faults] == [(FaultKind.INPUT_SILENT, "encoder1 TPDO1")]
+    assert h.loop.faults[0].text == f"encoder1 TPDO1: silent for {ms} ms (>= {n} cycles)"     # the readable text
     assert not h.hw.active
 
 
 def test_device_fault_and_joint_limit_are_faults():
     h = Harness()
     h.run(0.1)
-    h.hw.faults = ("devices.valve2: EMCY 0x8130 (life guard or heartbeat error)",)
+    emcy = Fault("valve2", FaultKind.EMCY, "EMCY 0x8130 (life guard or heartbeat error)", 1.0)
+    hb = Fault("pot3", FaultKind.HEARTBEAT_LOST, "heartbeat silent for more than 300 ms", 1.0)
+    h.hw.faults = (emcy, hb)
     h.loop.cycle()
-    assert h.loop.safe and "EMCY 0x8130" in h.loop.faults[0]
+    assert h.loop.safe and h.loop.faults == [emcy]                 # the first of the cycle wins
+    ev = next(e for e in h.health if e["event"] == "safe_state")
+    assert ev["fault"] == "devices.valve2: EMCY 0x8130 (life guard or heartbeat error)"
+    assert [r["kind"] for r in ev["fault_records"]] == ["emcy", "heartbeat_lost"]     # every one kept
+    st = h.loop.telemetry(h.hw.clock(), (0.0, 0.0, 0.0, 0.0))
+    assert st["faults"] == [emcy.text] and st["fault_records"] == [emcy.as_dict()]
     h2 = Harness({"sim": {"seed": 4, "q0": [1.11, 1.3, 0.04]}})     # 10 mrad from q1's lower limit
     h2.loop.cycle()
-    assert h2.loop.safe and h2.loop.faults[0].startswith("joint 1:")
+    f = h2.loop.faults[0]
+    assert h2.loop.safe and (f.kind, f.source) == (FaultKind.JOINT_LIMIT, "q1_rad")
+    assert f.text.startswith("joint 1: q = ")
 
 
 @pytest.mark.parametrize("change, reason", [
@@ -195,7 +211,8 @@ def test_an_input_late_in_most_cycles_is_a_fault_sporadic_misses_are_not():
         h2.loop.cycle()
         if h2.loop.safe:
             break
-    assert h2.loop.safe and h2.loop.faults[0].startswith("pot3 TPDO1: late or missing in"), h2.loop.faults
+    assert h2.loop.safe, h2.loop.faults
+    assert (h2.loop.faults[0].kind, h2.loop.faults[0].source) == (FaultKind.INPUT_LATE, "pot3 TPDO1"), h2.loop.faults
 
 
 def test_a_reset_leaves_the_safe_state_only_once_the_fault_is_gone():
@@ -203,7 +220,7 @@ def test_a_reset_leaves_the_safe_state_only_once_the_fault_is_gone():
     _hold(h)
     calls = []
     h.hw.reset_faults = lambda: calls.append(h.loop._k) or "fault reset sent to valve2"
-    h.hw.faults = ("devices.valve2: valve in FAULT_HOLD (setpoint timeout)",)
+    h.hw.faults = (Fault("valve2", FaultKind.VALVE_FAULT, "valve in FAULT_HOLD (setpoint timeout)", 0.0),)
     h.loop.cycle()
     assert h.loop.safe
     assert h.loop.command("reset", {})["accepted"]
@@ -224,14 +241,15 @@ def test_a_reset_is_refused_after_the_wait_if_the_fault_stays():
 
     h = Harness()
     _hold(h)
-    h.hw.faults = ("devices.valve1: EMCY 0x5000 (device hardware)",)
+    h.hw.faults = (Fault("valve1", FaultKind.EMCY, "EMCY 0x5000 (device hardware)", 0.0),)
     h.loop.cycle()
     h.loop.command("reset", {})
     for _ in range(round(RESET_WAIT_S * h.cfg.controller.rate_hz) + 2):
         h.loop.cycle()
     assert h.loop.safe and h.loop._reset_cycles == 0
     refused = [e for e in h.health if e["event"] == "reset_refused"]
-    assert len(refused) == 1 and "EMCY 0x5000" in refused[0]["fault"]
+    assert len(refused) == 1 and (refused[0]["fault_kind"], refused[0]["fault_source"]) == ("emcy", "valve1")
+    assert refused[0]["fault"] == "devices.valve1: EMCY 0x5000 (device hardware)"
 
 
 def test_the_mode_the_loop_is_in_is_a_no_op_nothing_recaptured():

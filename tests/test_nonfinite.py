@@ -19,6 +19,7 @@ import pytest
 
 from hil.control.estimator import VelocityEstimator
 from hil.gateway.loop import COMPENSATE, HOLD, IDLE
+from hil.link.faults import FaultKind
 from hil.model.params import load_config
 from tests.helpers import Harness
 
@@ -184,7 +185,8 @@ def test_a_nonfinite_input_for_the_missing_threshold_is_a_named_fault(mode, name
     r.cycles(1)
     ms = round(1e3 * n / r.cfg.controller.rate_hz)
     assert r.loop.safe and r.loop.mode == IDLE and not r.hw.active
-    assert r.loop.faults == [f"{name}: not finite for {ms} ms (>= {n} cycles)"]
+    assert [(f.kind, f.source) for f in r.loop.faults] == [(FaultKind.INPUT_NONFINITE, name)]
+    assert r.loop.faults[0].text == f"{name}: not finite for {ms} ms (>= {n} cycles)"
     assert [e["event"] for e in r.health if e["event"].startswith("safe")][0] == "safe_state"
 
 
@@ -195,7 +197,7 @@ def test_a_nonfinite_mru_feed_is_the_stale_fault_in_compensate():
     r.run(RAMP_S + SETTLE_S)
     r.bad = {"mru.heave_m": math.nan}
     r.run(2 * r.cfg.mru.stale_s)
-    assert r.loop.safe and r.loop.faults[0].startswith("mru: feed stale")
+    assert r.loop.safe and r.loop.faults[0].kind is FaultKind.MRU_STALE
     assert r.mru.counters()["nonfinite_fields"]["heave_m"] >= 1
 
 

@@ -36,6 +36,7 @@ from devices.deviceset import AnotherMasterError, DeviceSet
 from devices.socketcand import SocketcandBus
 from devices.valve import STATE_HOLD, ValveDriver
 from hil.link import zenoh_link as zl
+from hil.link.faults import FaultKind
 from hil.model.params import default_config
 from simulated_bus.proc import ROOT
 from simulated_bus.rig_runner import RigRunner
@@ -144,10 +145,12 @@ def test_own_cob_ids_from_someone_else_are_named_faults_latched_until_reset(inje
     inj.send(_msg(RPDO1, _hold_rpdo(rig)))
     assert wait_for(lambda: ds.stats.foreign_frames == 1)
     text = "another master on the bus: valve1 RPDO 0x215 written by someone else"
-    assert cycle(ds).faults[0] == text
-    assert cycle(ds).faults[0] == text                           # latched in the device set until reset
+    first = cycle(ds).faults[0]
+    assert (first.kind, first.source, first.text) == (FaultKind.FOREIGN_MASTER, "0x215", text)
+    assert cycle(ds).faults[0] == first                          # latched in the device set until reset
     ev = ds.pending_events()
-    assert [(e["event"], e["cob_id"], e["count"], e["fault"]) for e in ev] == [("foreign_frames", "0x215", 1, text)]
+    assert [(e["event"], e["cob_id"], e["count"], e["fault"], e["fault_kind"], e["fault_source"]) for e in ev] == \
+        [("foreign_frames", "0x215", 1, text, "foreign_master", "0x215")]
     assert ev[0]["first_t_s"] >= t0 and ev[0]["t_s"] >= ev[0]["first_t_s"]
     assert ds.stats.as_dict()["foreign"] == {"0x215": 1}
     ds.reset_faults()
@@ -160,7 +163,8 @@ def test_own_cob_ids_from_someone_else_are_named_faults_latched_until_reset(inje
         n = ds.stats.foreign_frames
         inj.send(_msg(cob, data))
         assert wait_for(lambda n=n: ds.stats.foreign_frames == n + 1)
-        assert cycle(ds).faults[0] == text
+        first = cycle(ds).faults[0]
+        assert (first.kind, first.source, first.text) == (FaultKind.FOREIGN_MASTER, f"0x{cob:03X}", text)
         assert [e["cob_id"] for e in ds.pending_events()] == [f"0x{cob:03X}"]
         ds.reset_faults()
         assert cycle(ds).faults == ()
@@ -170,7 +174,8 @@ def test_own_cob_ids_from_someone_else_are_named_faults_latched_until_reset(inje
     ds.sync()
     ds.wait(0.1)
     faults = ds.read().faults
-    assert faults[0] == "another master on the bus: NMT stop to pot3 (node 13) from someone else", faults
+    assert faults[0].kind is FaultKind.FOREIGN_MASTER, faults
+    assert faults[0].text == "another master on the bus: NMT stop to pot3 (node 13) from someone else", faults
     assert ds.stats.foreign_frames == 5
 
 
@@ -362,7 +367,8 @@ def test_a_second_gateway_refuses_and_the_first_is_undisturbed(system, tmp_path)
 def _assert_foreign_fault(s: System, t0: float, text: str, cob: str) -> None:
     op = s.operator
     assert wait_for(lambda: op.health_since(t0, "safe_state"), 10.0), op.health_since(t0)
-    assert op.health_since(t0, "safe_state")[0]["fault"] == text
+    safe = op.health_since(t0, "safe_state")[0]
+    assert (safe["fault"], safe["fault_kind"], safe["fault_source"]) == (text, "foreign_master", cob), safe
     ev = op.health_since(t0, "foreign_frames")
     assert ev and ev[0]["cob_id"] == cob and ev[0]["count"] >= 1 and ev[0]["fault"] == text, ev
     assert wait_for(lambda: op.last_state().get("bus", {}).get("foreign", {}).get(cob, 0) >= 1, 5.0)
@@ -370,6 +376,8 @@ def _assert_foreign_fault(s: System, t0: float, text: str, cob: str) -> None:
     time.sleep(0.2)
     st = op.last_state()
     assert st["safe"] and text in st["faults"], st.get("faults")                   # latched
+    assert {"kind": "foreign_master", "source": cob, "text": text}.items() <= \
+        next(r for r in st["fault_records"] if r["text"] == text).items(), st.get("fault_records")
     assert op.command("mode", mode="compensate")["accepted"] is False
     assert s.compensate(15.0), op.last_state().get("faults")                       # the operator's reset
 

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from hil.control import oracle
-from hil.control.reference import compensation_reference, tool_point_earth
+from hil.control.reference import compensation_reference
+from hil.model.kinematics import tool_point_earth
 from hil.model.params import default_config
 
 E = default_config().manipulator.base_offset_m

@@ -1,19 +1,12 @@
-"""The soak's trend test (bench/soak.py): pure functions on synthetic series, fixed seeds."""
+"""The soak's trend test (simulated_bus.soak_trend, used by bench/soak.py): pure functions on
+synthetic series, fixed seeds."""
 
 from __future__ import annotations
-
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-_PATH = Path(__file__).resolve().parents[1] / "bench" / "soak.py"
-_spec = importlib.util.spec_from_file_location("bench_soak", _PATH)
-soak = importlib.util.module_from_spec(_spec)
-sys.modules["bench_soak"] = soak
-_spec.loader.exec_module(soak)
+from simulated_bus import soak_trend as soak
 
 T_MIN = np.arange(60) / 6.0                    # 10 min sampled every 10 s, in minutes
 

@@ -39,8 +39,8 @@ import pytest
 import zenoh
 
 import hil
+from hil.link.commands import CommandServer, send_command
 from hil.link.zenoh_link import (
-    CommandServer,
     Keys,
     Publisher,
     Subscriber,
@@ -50,7 +50,6 @@ from hil.link.zenoh_link import (
     encode_json,
     free_tcp_port,
     make_config,
-    send_command,
     watch_alive,
 )
 

@@ -18,9 +18,9 @@ from collections.abc import Callable, Iterator
 import pytest
 import zenoh
 
+from hil.link.commands import CommandServer, send_command
 from hil.link.zenoh_link import (
     MAX_PAYLOAD_BYTES,
-    CommandServer,
     Keys,
     Publisher,
     Subscriber,
@@ -30,7 +30,6 @@ from hil.link.zenoh_link import (
     encode_json,
     free_tcp_port,
     make_config,
-    send_command,
     watch_alive,
 )
 from simulated_bus.proc import python_cmd, run_process

@@ -27,9 +27,9 @@ from hil.control.redundancy import (
     velocity_weights_inverse,
     weighted_rates,
 )
-from hil.control.reference import compensation_reference, tool_point_earth
+from hil.control.reference import compensation_reference
 from hil.model.geometry import lever_arm
-from hil.model.kinematics import forward_kinematics, kinematics
+from hil.model.kinematics import forward_kinematics, kinematics, tool_point_earth
 from hil.model.params import Controller, Manipulator
 
 __all__ = ["COMPENSATE", "HOLD", "ToolPointLaw"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from math import cos, sin
 
-__all__ = ["compensation_reference", "tool_point_earth"]
+__all__ = ["compensation_reference"]
 
 
 def compensation_reference(xt_m: float, yt_m: float, h_m: float, hd_m_s: float, phi_rad: float,
@@ -33,9 +33,3 @@ def compensation_reference(xt_m: float, yt_m: float, h_m: float, hd_m_s: float, 
             phid_rad_s * (-s * px + c * py) + c * pxd + s * pyd,
             phid_rad_s * (-c * px - s * py) - s * pxd + c * pyd)
 
-
-def tool_point_earth(x1_m: float, x2_m: float, h_m: float, phi_rad: float, e_m: float
-                     ) -> tuple[float, float]:
-    """Earth-frame position of a base-frame point: x^(0) = x_A + A(phi)^T x."""
-    c, s = cos(phi_rad), sin(phi_rad)
-    return -e_m * c + c * x1_m - s * x2_m, h_m - e_m * s + s * x1_m + c * x2_m

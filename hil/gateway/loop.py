@@ -17,7 +17,15 @@ non-blocking publisher every ``1 / telemetry_hz``.
 The hardware is anything with the :class:`Hardware` methods: the CANopen device
 set (``hil.gateway.process``), or a mock. The law never sees it.
 
-Inputs (:data:`INPUTS`, by signal name) are conditioned before anything stateful
+Faults are :class:`hil.link.faults.Fault` records (source, kind, detail, time): the
+hardware's (``Measurement.faults``) and the loop's own (an input silent, late or not
+finite, a joint near its limit, the MRU feed stale). The first one of a cycle puts the
+loop in the safe state and is kept in ``ControlLoop.faults``; the ``safe_state`` health
+event carries it (``fault`` its text, ``fault_kind``, ``fault_source``) and every other
+fault of that cycle (``fault_records``); the state sample lists the texts (``faults``)
+and the records (``fault_records``).
+
+Inputs (:data:`INPUTS`, by signal name: hil.model.signals) are conditioned before anything stateful
 sees them. A non-finite value (NaN, +-inf) is skipped: the last good value of that
 input is held, the velocity estimate skips it (hil.control.estimator), and it is counted
 (``nonfinite_inputs`` in telemetry); the same input non-finite for
@@ -56,17 +64,18 @@ import numpy as np
 
 from hil.control.estimator import VelocityEstimator
 from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
-from hil.control.reference import tool_point_earth
 from hil.gateway.mru import MruFilter
+from hil.link.faults import Fault, FaultKind
+from hil.model.kinematics import tool_point_earth
 from hil.model.params import Config
+from hil.model.signals import INPUTS
 
 __all__ = ["COMPENSATE", "DEGRADED_POLICIES", "HOLD", "IDLE", "INPUTS", "MODES", "ControlLoop", "Hardware",
            "LoopStats", "Measurement"]
 
 IDLE = "idle"
-INPUTS = ("q1_rad", "q2_rad", "q3_m", "pa1_pa", "pa2_pa", "pa3_pa", "pb1_pa", "pb2_pa", "pb3_pa", "ps_pa")
-"""The measurement's inputs by signal name (the rig configuration's names), in the order
-q, pa, pb, ps of :class:`Measurement`."""
+# INPUTS (hil.model.signals): the measurement's inputs by signal name (the rig configuration's
+# names), in the order q, pa, pb, ps of :class:`Measurement`
 DEGRADED_POLICIES = ("predict_ref", "predict_est", "hold_command", "neutral", "last_value")
 """What a cycle with a joint missing or non-finite does (docs/faults.md, "Degraded mode"):
 ``predict_ref`` (the default, chosen by measurement) the joint from its last good
@@ -90,16 +99,29 @@ class Measurement:
     ps_pa: float
     spool: tuple[float, float, float]          # valves' reported spool positions (fraction)
     missing: dict[str, float]                  # frames not arrived this cycle -> seconds since their last one
-    faults: tuple[str, ...]                    # device faults (EMCY, heartbeat, valve fault states)
+    faults: tuple[Fault, ...]                  # device faults (EMCY, heartbeat, valve fault states, the bus)
     valves_neutral: bool                       # every valve reports a neutral state and spool
     stale: tuple[str, ...] = ()                # inputs (INPUTS names) whose value is not this cycle's
 
 
 class Hardware(Protocol):
-    def start_cycle(self) -> None: ...
-    def wait_inputs(self, timeout_s: float) -> bool: ...
-    def read(self) -> Measurement: ...
-    def write(self, u: tuple[float, float, float], active: bool) -> None: ...
+    """Every call the loop makes on its hardware, all from the loop's thread."""
+
+    def start_cycle(self) -> None:
+        """Start a cycle (SYNC out)."""
+
+    def wait_inputs(self, timeout_s: float) -> bool:
+        """Wait at most ``timeout_s`` (s) for this cycle's inputs; True if all came."""
+
+    def read(self) -> Measurement:
+        """This cycle's inputs (SI), what is missing or stale, and the device faults."""
+
+    def write(self, u: tuple[float, float, float], active: bool) -> None:
+        """Spool commands (fraction of stroke); ``active`` False: valves held neutral."""
+
+    def reset_faults(self) -> str:
+        """The operator's reset in the safe state: clear the devices' faults (valve fault
+        reset, re-initialisation); returns what was done, for the health event."""
 
 
 #: the stages of one cycle, in order, each timed every cycle (LoopStats.stage):
@@ -214,7 +236,7 @@ class ControlLoop:
         self.mode = IDLE
         self.safe = False                  # latched safe state
         self.stopped = False               # operator stop, latched
-        self.faults: list[str] = []
+        self.faults: list[Fault] = []      # the fault of each safe-state entry since the last reset
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._decim = max(1, round(cfg.controller.rate_hz / cfg.loop.telemetry_hz))
@@ -268,8 +290,8 @@ class ControlLoop:
                 if self.stopped:
                     return {"accepted": False, "reason": "stop is latched: send reset first"}
                 if self.safe and mode != IDLE:
-                    return {"accepted": False, "reason": "in the safe state: send reset first "
-                                                         f"({'; '.join(self.faults[-3:]) or 'no fault text'})"}
+                    why = "; ".join(f.text for f in self.faults[-3:]) or "no fault text"
+                    return {"accepted": False, "reason": f"in the safe state: send reset first ({why})"}
                 if mode == COMPENSATE:
                     now = self.clock()
                     if self.mru.stale(now, time.monotonic()):
@@ -283,7 +305,7 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ the cycle
 
-    def _finish_reset(self, fault: str | None, now: float) -> None:
+    def _finish_reset(self, fault: Fault | None, now: float) -> None:
         """A reset leaves the safe state only once a cycle finds no fault; it waits up to
         RESET_WAIT_S for the devices to clear (valve fault reset, re-initialisation)."""
         if fault is None:
@@ -295,18 +317,22 @@ class ControlLoop:
             return
         self._reset_cycles -= 1
         if self._reset_cycles == 0 and self.publish_health is not None:
-            self.publish_health({"t_s": now, "event": "reset_refused", "fault": fault,
+            self.publish_health({"t_s": now, "event": "reset_refused", **fault.event_fields(),
                                  "detail": f"a fault is still there after {RESET_WAIT_S:g} s: the safe state stays"})
 
-    def _enter_safe(self, reason: str) -> None:
+    def _enter_safe(self, fault: Fault, others: tuple[Fault, ...] = ()) -> None:
+        """The safe state for ``fault`` (the first of the cycle); ``others``: the cycle's
+        device faults, published with it."""
         if not self.safe:
             self.safe = True
-            self.faults.append(reason)
+            self.faults.append(fault)
             self.mode = IDLE
             self.safe_confirmed = False
             self.hw.write((0.0, 0.0, 0.0), False)
             if self.publish_health is not None:
-                self.publish_health({"t_s": self.clock(), "event": "safe_state", "fault": reason})
+                seen = [fault, *(f for f in others if f is not fault)]
+                self.publish_health({"t_s": self.clock(), "event": "safe_state", **fault.event_fields(),
+                                     "fault_records": [f.as_dict() for f in seen]})
 
     def _apply_commands(self, q: tuple[float, float, float], mru4) -> None:
         while True:
@@ -322,8 +348,7 @@ class ControlLoop:
                 self.stopped = False
                 self._miss.clear()                 # the operator's reset restarts the late-share memory
                 if self.safe:
-                    hw_reset = getattr(self.hw, "reset_faults", None)
-                    done = hw_reset() if hw_reset is not None else "no device reset"
+                    done = self.hw.reset_faults()
                     self._reset_cycles = max(1, round(RESET_WAIT_S / self.period_s))
                     if self.publish_health is not None:
                         self.publish_health({"t_s": self.clock(), "event": "reset_requested", "devices": done})
@@ -341,7 +366,7 @@ class ControlLoop:
                     self.law.capture_target(q, mru4, HOLD)
                 self.mode = arg
 
-    def _misses(self, m: Measurement) -> str | None:
+    def _misses(self, m: Measurement, now: float) -> Fault | None:
         """Per input frame: consecutive cycles without it by the read, and the share of
         recent cycles without it (exponential average over twice ``missing_cycles_fault``
         cycles, so that a device gone silent trips the first bound first). Either past
@@ -357,13 +382,15 @@ class ControlLoop:
             share = (1.0 - a) * st[2] * (1.0 - a) ** max(k - st[1] - 1, 0) + a
             st[0], st[1], st[2] = run, k, share
             if run >= n:
-                return f"{label}: silent for {1e3 * run * self.period_s:.0f} ms (>= {n} cycles)"
+                return Fault(label, FaultKind.INPUT_SILENT,
+                             f"silent for {1e3 * run * self.period_s:.0f} ms (>= {n} cycles)", now)
             if share > self.cfg.loop.late_share_fault:
-                return (f"{label}: late or missing in {100 * share:.1f} % of the last ~{2 * n} cycles "
-                        f"(> {100 * self.cfg.loop.late_share_fault:.0f} %)")
+                return Fault(label, FaultKind.INPUT_LATE,
+                             f"late or missing in {100 * share:.1f} % of the last ~{2 * n} cycles "
+                             f"(> {100 * self.cfg.loop.late_share_fault:.0f} %)", now)
         return None
 
-    def _condition(self, m: Measurement) -> tuple[list[float], list[int], str | None]:
+    def _condition(self, m: Measurement, now: float) -> tuple[list[float], list[int], Fault | None]:
         """This cycle's inputs: the value where it is this cycle's and finite, else the last
         good one. Returns (values in INPUTS order, indices of the degraded inputs, the
         non-finite fault or None). Counts non-finite values per input, and the cycle in
@@ -389,19 +416,23 @@ class ControlLoop:
                 self._bad_run[j] += 1
                 n = self._bad_run[j]
                 if fault is None and n >= self.cfg.loop.missing_cycles_fault:
-                    fault = (f"{INPUTS[j]}: not finite for {1e3 * n * self.period_s:.0f} ms "
-                             f"(>= {self.cfg.loop.missing_cycles_fault} cycles)")
+                    fault = Fault(INPUTS[j], FaultKind.INPUT_NONFINITE,
+                                  f"not finite for {1e3 * n * self.period_s:.0f} ms "
+                                  f"(>= {self.cfg.loop.missing_cycles_fault} cycles)", now)
             deg_run[j] += 1
             deg.append(j)
         if bad:
             self.stats.nonfinite += 1
         return good, deg, fault
 
-    def _check(self, m: Measurement, q_used, nonfinite: str | None, now: float, now_mono: float) -> str | None:
+    def _check(self, m: Measurement, q_used, nonfinite: Fault | None, now: float,
+               now_mono: float) -> Fault | None:
+        """This cycle's fault, the first of: the hardware's, an input frame silent or late,
+        an input not finite, a joint near its limit, the MRU stale while compensating."""
         if m.faults:
             return m.faults[0]
         if m.missing:
-            missing = self._misses(m)
+            missing = self._misses(m, now)
             if missing is not None:
                 return missing
         if nonfinite is not None:
@@ -412,9 +443,11 @@ class ControlLoop:
             if not math.isfinite(q):
                 continue       # no good reading yet: the law is skipped
             if not man.q_min[i] + marg[i] <= q <= man.q_max[i] - marg[i]:
-                return f"joint {i + 1}: q = {q:.4f} within {marg[i]} of its limits [{man.q_min[i]}, {man.q_max[i]}]"
+                return Fault(INPUTS[i], FaultKind.JOINT_LIMIT, f"q = {q:.4f} within {marg[i]} of its limits "
+                                                               f"[{man.q_min[i]}, {man.q_max[i]}]", now)
         if self.mode == COMPENSATE and self.mru.stale(now, now_mono):
-            return f"mru: feed stale ({1e3 * self.mru.age(now, now_mono):.0f} ms > {1e3 * self.mru.limits.stale_s:.0f} ms)"
+            return Fault("mru", FaultKind.MRU_STALE, f"feed stale ({1e3 * self.mru.age(now, now_mono):.0f} ms > "
+                                                     f"{1e3 * self.mru.limits.stale_s:.0f} ms)", now)
         return None
 
     def cycle(self) -> tuple[float, float, tuple[float, float, float, float]]:
@@ -435,7 +468,7 @@ class ControlLoop:
         now, now_mono = self.clock(), time.monotonic()
         mru4 = self.mru.predict(now, now_mono)
         self._k += 1
-        v, deg, nonfinite = self._condition(m)
+        v, deg, nonfinite = self._condition(m, now)
         q_deg = [j for j in deg if j < 3]
         if q_deg:                                  # the estimator skips what is not this cycle's
             q_est = [v[0], v[1], v[2]]
@@ -457,7 +490,7 @@ class ControlLoop:
         if self._reset_cycles:
             self._finish_reset(fault, now)
         elif fault is not None and not self.safe:
-            self._enter_safe(fault)
+            self._enter_safe(fault, m.faults)
         finite = all(x - x == 0.0 for x in v[:9])  # every input has had a good value
         if self.mode == COMPENSATE and self.mru.age(now, now_mono) > self.mru.limits.max_predict_s:
             self._mru_deg += 1                     # the reference no longer predicted: degraded
@@ -474,7 +507,7 @@ class ControlLoop:
                 self.safe_confirmed = True          # the valves report neutral on the bus
                 if self.publish_health is not None:
                     self.publish_health({"t_s": now, "event": "safe_state_confirmed",
-                                         "fault": self.faults[-1] if self.faults else "stop"})
+                                         **(self.faults[-1].event_fields() if self.faults else {"fault": "stop"})})
         elif policy is None or policy == "last_value":
             u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4)
             ts[5] = time.perf_counter()
@@ -575,9 +608,10 @@ class ControlLoop:
         x = law.tool_point(self.q_used) if m is not None else (math.nan, math.nan)
         xe = tool_point_earth(x[0], x[1], mru4[0], mru4[2], e)
         err = (xe[0] - law.target[0], xe[1] - law.target[1]) if self.mode == COMPENSATE else (math.nan, math.nan)
+        recent = self.faults[-5:]
         return {
             "t_s": now, "mode": self.mode, "safe": self.safe, "stopped": self.stopped,
-            "faults": self.faults[-5:],
+            "faults": [f.text for f in recent], "fault_records": [f.as_dict() for f in recent],
             "q": list(m.q) if m else None, "qd": list(self.est.qd),
             "pa_pa": list(m.pa) if m else None, "pb_pa": list(m.pb) if m else None,
             "ps_pa": m.ps_pa if m else None,

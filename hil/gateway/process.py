@@ -31,14 +31,12 @@ from devices.deviceset import AnotherMasterError, DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus
 from hil.gateway.loop import ControlLoop, Measurement
 from hil.gateway.mru import MruFilter
+from hil.link.faults import FaultKind
 from hil.link.rt import IO_BELOW_LOOP, sched_fifo
 from hil.model.params import Config
+from hil.model.signals import JOINTS, PRESSURES_A, PRESSURES_B, SUPPLY
 
 __all__ = ["DeviceSetHardware", "GatewayProcess", "live_config", "refuse_if_gateway_alive"]
-
-_Q = ("q1_rad", "q2_rad", "q3_m")
-_PA = ("pa1_pa", "pa2_pa", "pa3_pa")
-_PB = ("pb1_pa", "pb2_pa", "pb3_pa")
 
 
 class DeviceSetHardware:
@@ -56,8 +54,8 @@ class DeviceSetHardware:
     def __init__(self, ds: DeviceSet, reopen: Callable[[], DeviceSet] | None = None, retry_s: float = 1.0,
                  on_event: Callable[[dict], None] | None = None) -> None:
         self.ds = ds
-        self._status = tuple(v.dev.tpdos[0].signals[0].name for v in ds.valves)
-        self._spool = tuple(v.dev.tpdos[0].signals[1].name for v in ds.valves)
+        self._status = tuple(v.status_signal for v in ds.valves)      # by object (0x6041), see devices.valve
+        self._spool = tuple(v.spool_signal for v in ds.valves)        # 0x6301:1
         self._valve_names = tuple(v.dev.name for v in ds.valves)
         # input frame (the device set's label) -> its signals: a missing frame's values are stale
         self._frame_signals = {f"{d.name} TPDO{p.number}": tuple(sig.name for sig in p.signals)
@@ -111,7 +109,8 @@ class DeviceSetHardware:
     def _announce(self) -> None:
         if self._announced != self.ds.lost:
             self._announced = self.ds.lost
-            self._event("bus_lost", fault=self.ds.lost)
+            self._event("bus_lost", fault=self.ds.lost, fault_kind=FaultKind.BUS_LOST.value,
+                        fault_source=self.ds.rig.bus.channel)
 
     def start_cycle(self) -> None:
         if self.ds.lost is not None:
@@ -157,8 +156,9 @@ class DeviceSetHardware:
                     break
         missing = inp.missing
         stale = tuple(n for label in missing for n in self._frame_signals.get(label, ())) if missing else ()
-        return Measurement(tuple(v[n] for n in _Q), tuple(v[n] for n in _PA), tuple(v[n] for n in _PB),
-                           v.get("ps_pa", math.nan), spool, missing, inp.faults, neutral, stale)
+        return Measurement(tuple(v[n] for n in JOINTS), tuple(v[n] for n in PRESSURES_A),
+                           tuple(v[n] for n in PRESSURES_B), v.get(SUPPLY, math.nan), spool, missing, inp.faults,
+                           neutral, stale)
 
     def write(self, u: tuple[float, float, float], active: bool) -> None:
         self.ds.write(u, STATE_ACTIVE if active else STATE_HOLD)
@@ -207,6 +207,7 @@ class GatewayProcess:
 
     def start(self) -> None:
         from hil.link import zenoh_link as zl
+        from hil.link.commands import CommandServer
         self.recorder = FrameRecorder(self.record_path) if self.record_path else None
         if self.recorder is not None:
             self._closers.append(self.recorder.stop)
@@ -249,7 +250,7 @@ class GatewayProcess:
                                 extra_telemetry=self.link_counters)
         self.mru_sub = zl.Subscriber(session, keys.mru, lambda d, info: mru.offer(d, time.monotonic()))
         self._closers.append(self.mru_sub.close)
-        self.cmd = zl.CommandServer(session, keys, lambda name, args: self.loop.command(name, args))
+        self.cmd = CommandServer(session, keys, lambda name, args: self.loop.command(name, args))
         self._closers.append(self.cmd.close)
         token = zl.declare_alive(session, keys)
         self._closers.append(token.undeclare)

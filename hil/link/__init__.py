@@ -1,4 +1,5 @@
 """The bottom layer's wire contract: Zenoh keys, payloads, session configs and commands
-(:mod:`.zenoh_link`), the telemetry channels' JSON schemas (:mod:`.telemetry_schemas`) and the
-processes' real-time priorities (:mod:`.rt`). Imports nothing of the project but hil.model.
+(:mod:`.zenoh_link`), the telemetry channels' JSON schemas (:mod:`.telemetry_schemas`), the
+fault record every layer reports and publishes (:mod:`.faults`) and the processes' real-time
+priorities (:mod:`.rt`). Imports nothing of the project but hil.model.
 """

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 __all__ = ["IO_BELOW_LOOP", "SIM_PRIORITY", "add_rt_argument", "apply_rt_priority", "sched_fifo"]
 
@@ -57,9 +56,10 @@ def add_rt_argument(ap: argparse.ArgumentParser) -> None:
                          f"hil demo uses {SIM_PRIORITY}, below the gateway's, as for separate devices")
 
 
-def apply_rt_priority(priority: int, who: str) -> None:
-    """Apply ``--rt-priority`` at process start (before any thread, so all inherit it);
-    one line on stderr if not permitted, and the process goes on at normal priority."""
+def apply_rt_priority(priority: int, who: str) -> str | None:
+    """Apply ``--rt-priority`` at process start (before any thread, so all inherit it).
+
+    Returns None, or, if not permitted, the one line for the command to print (the
+    process goes on at normal priority)."""
     note = sched_fifo(priority)
-    if note:
-        print(f"{who}: --rt-priority {priority}: {note}; running at normal priority", file=sys.stderr, flush=True)
+    return f"{who}: --rt-priority {priority}: {note}; running at normal priority" if note else None

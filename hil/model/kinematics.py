@@ -47,3 +47,11 @@ def kinematics(q1: float, q2: float, q3: float, l1_m: float, l2_m: float
     c1, s1 = l1_m * cos(q1), l1_m * sin(q1)
     rs, rc = r * sa, r * ca
     return c1 + rc, s1 + rs, -s1 - rs, rs, ca, c1 + rc, -rc, sa
+
+
+def tool_point_earth(x1_m: float, x2_m: float, h_m: float, phi_rad: float, e_m: float
+                     ) -> tuple[float, float]:
+    """Earth-frame position (m) of a base-frame point (x1_m, x2_m), the base heaved by h_m and
+    pitched by phi_rad, its origin at e_m from the pitch axis: x^(0) = x_A + A(phi)^T x (29)."""
+    c, s = cos(phi_rad), sin(phi_rad)
+    return -e_m * c + c * x1_m - s * x2_m, h_m - e_m * s + s * x1_m + c * x2_m

@@ -2,10 +2,12 @@
 
 :class:`DaskExecutor` is what ``hil operability`` and ``hil tune --backend dask`` run their
 evaluations on. Each task is one call of :func:`run_batch_task` on a list of
-configurations: :func:`hil.tools.tune.batch_run` (numpy over the batch) in one worker, the
-summaries back in order. Tasks are batches sized to the workers (one per worker thread by
-default), never one scalar run per task: the vectorised loop costs nearly the same per
-cycle whatever the batch size, so fewer, larger batches are faster.
+configurations: the caller's task function (for both commands
+:func:`hil.tools.tune.closed_loop.run_batch`, the vectorised closed loop, numpy over the batch)
+in one worker, the summaries back in order; the executor knows nothing of the model. Tasks
+are batches sized to the workers (one per worker thread by default), never one scalar run per
+task: the vectorised loop costs nearly the same per cycle whatever the batch size, so fewer,
+larger batches are faster.
 
 Embedded default: ``LocalCluster(n_workers=cores, threads_per_worker=1, processes=True,
 host="127.0.0.1", dashboard_address="127.0.0.1:0")`` (loopback only; the scheduler's HTTP endpoint,
@@ -46,15 +48,15 @@ _REPORT_EVERY_S = 1.0
 """Wall seconds between two progress events of one task."""
 
 
-def run_batch_task(cfgs: list, topic: str | None, key: str, scalar: bool = False) -> list[dict | None]:
-    """One task: :func:`hil.tools.tune.batch_run` over ``cfgs`` (trimmed summaries, in order); with
-    ``scalar``, one :func:`hil.tools.sim.run_sim` each (the reference model, ``hil tune``'s held-out runs).
-
-    A batch whose model raises falls back to one :func:`hil.tools.sim.run_sim` per configuration, and a
-    run that raises gives None (as :class:`hil.tools.tune.Evaluator`'s vector backend). Progress goes to
-    the Dask event ``topic`` as ``{"key", "start", "done_s", "total_s", "pid"}`` (simulated seconds).
+def run_batch_task(task: Callable[[list, Callable[[float], None]], list], cfgs: list, topic: str | None,
+                   key: str) -> list[dict | None]:
+    """One Dask task: ``task(cfgs, progress)``, the summaries of ``cfgs`` in order (None: that run
+    failed). ``task`` is a module-level function (it is pickled to the worker), e.g.
+    :func:`hil.tools.tune.closed_loop.run_batch` (the vectorised batch, one run_sim each if it
+    raises) or :func:`hil.tools.tune.closed_loop.run_each` (one run_sim each); it calls
+    ``progress(fraction done)``. Progress goes to the Dask event ``topic`` as ``{"key", "start",
+    "done_s", "total_s", "pid"}`` (simulated seconds).
     """
-    from hil.tools import tune
     total_s = float(sum(c.sim.duration_s for c in cfgs))
     worker = None
     if topic is not None:
@@ -80,13 +82,7 @@ def run_batch_task(cfgs: list, topic: str | None, key: str, scalar: bool = False
             last[0] = now
             emit(frac * total_s)
 
-    if scalar:
-        out = [tune._run_one(c) for c in cfgs]
-    else:
-        try:
-            out = [tune._trim(s) for s in tune.batch_run(cfgs, prog)]
-        except (ArithmeticError, ValueError, OverflowError):
-            out = [tune._run_one(c) for c in cfgs]
+    out = task(cfgs, prog)
     emit(total_s)
     return out
 
@@ -195,15 +191,17 @@ class DaskExecutor:
 
     # --- work
     def run(self, cfgs: Sequence[Any], progress: Callable[[float, int], None] | None = None, *,
+            task: Callable[[list, Callable[[float], None]], list],
             max_batch: int | None = None, n_tasks: int | None = None, retries: int = 2,
             on_event: Callable[[dict], None] | None = None, scalar: bool = False) -> list[dict | None]:
-        """One summary per configuration, in order (None: that run failed).
+        """One summary per configuration, in order (None: that run failed), each task computed by
+        ``task(cfgs, progress)`` (:func:`run_batch_task`).
 
         Configurations that do not share what a batch must share (manipulator, rate, rig step,
         duration, q0) go to separate batches. ``progress(runs_done, runs_total)`` is called from
         this thread about 5 times a second while tasks run; ``on_event`` gets every progress
-        event (tests use it to kill a worker mid-task). ``scalar``: one :func:`hil.tools.sim.run_sim` task per
-        configuration instead of batches.
+        event (tests use it to kill a worker mid-task). ``scalar``: one task per configuration
+        instead of batches (for a ``task`` that runs the scalar model).
         """
         self.start()
         cfgs = list(cfgs)
@@ -243,7 +241,7 @@ class DaskExecutor:
         try:
             for k, job in enumerate(jobs):
                 key = f"{topic}-{k}"
-                futures.append(self.client.submit(run_batch_task, [cfgs[i] for i in job], topic, key, scalar,
+                futures.append(self.client.submit(run_batch_task, task, [cfgs[i] for i in job], topic, key,
                                                   key=key, pure=False, retries=retries))
             index = {f.key: k for k, f in enumerate(futures)}
             results: list[Any] = [None] * len(futures)

@@ -25,7 +25,7 @@ What it computes
     saturation is an event, so the worst seed counts. ``limited_by`` names what failed.
 
 How it runs
-    Every run is one element of a :func:`hil.tools.tune.batch_run` batch (the vectorised closed
+    Every run is one element of a :func:`hil.tools.tune.closed_loop.batch_run` batch (the vectorised closed
     loop, tested against ``run_sim`` to 1e-4); the batches are Dask tasks on
     :class:`hil.tools.executor.DaskExecutor` (a LocalCluster on 127.0.0.1 by default, or
     ``--scheduler tcp://HOST:PORT``), one per worker thread unless ``--batch`` caps their
@@ -141,7 +141,9 @@ def grid_configs(raw: dict[str, Any], hs_m: Sequence[float], period_s: Sequence[
 def run_grid(cfgs: Sequence[Any], executor, progress: Callable[[float, int], None] | None = None,
              max_batch: int | None = None, on_event: Callable[[dict], None] | None = None) -> list[dict | None]:
     """Every configuration's summary, in order, on ``executor`` (:class:`hil.tools.executor.DaskExecutor`)."""
-    return executor.run(cfgs, progress, max_batch=max_batch, on_event=on_event)
+    from hil.tools.tune.closed_loop import run_batch
+
+    return executor.run(cfgs, progress, task=run_batch, max_batch=max_batch, on_event=on_event)
 
 
 # --------------------------------------------------------------------------- per cell
@@ -434,10 +436,10 @@ def main_operability(a: argparse.Namespace, executor=None,
 
     from hil.tools.executor import DaskExecutor
     from hil.tools.progress import ProgressBar
-    from hil.tools.tune import _load_raw
+    from hil.tools.tune.command import load_raw
 
     wall0 = time.perf_counter()
-    raw = _load_raw(a.config)
+    raw = load_raw(a.config)
     hs = parse_grid(a.hs, "operability.hs", 0.0)
     periods = parse_grid(a.period, "operability.period", 0.0, open_min=True)
     if a.seeds < 1:

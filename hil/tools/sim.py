@@ -21,9 +21,10 @@ import numpy as np
 
 from hil.control.estimator import VelocityEstimator
 from hil.control.law import ToolPointLaw
-from hil.control.reference import tool_point_earth
-from hil.model.kinematics import forward_kinematics
+from hil.link.faults import Fault
+from hil.model.kinematics import forward_kinematics, tool_point_earth
 from hil.model.params import Config
+from hil.model.signals import JOINTS, PRESSURES_A, PRESSURES_B, SENSOR_READINGS, SUPPLY
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
 from simulated_bus.sensors import SensorModel
@@ -162,6 +163,7 @@ class SimHardware:
     that do not arrive (fault injection): as on the bus, they are reported missing,
     and their signals keep the last value that arrived and are named in
     ``Measurement.stale``. The valves report neutral unless commanded active.
+    ``faults`` (hil.link.faults.Fault records) are reported by every ``read`` until cleared.
     """
 
     def __init__(self, cfg: Config, platform: PlatformMotion | None = None) -> None:
@@ -177,7 +179,7 @@ class SimHardware:
         self.active = False
         self.silent: set[str] = set()
         self._silent_cycles: dict[str, int] = {}
-        self.faults: tuple[str, ...] = ()
+        self.faults: tuple[Fault, ...] = ()
         from devices.config import default_rig_config
 
         self.frames: dict[str, tuple[str, ...]] = {
@@ -211,6 +213,10 @@ class SimHardware:
     def wait_inputs(self, timeout_s: float) -> bool:
         return not self.silent
 
+    def reset_faults(self) -> str:
+        """No device to reset: the faults set in ``faults`` stay until cleared."""
+        return "no device reset"
+
     def read(self):
         from hil.gateway.loop import Measurement
 
@@ -223,17 +229,15 @@ class SimHardware:
         for k in self.silent:
             self._silent_cycles[k] = self._silent_cycles.get(k, 0) + 1
         missing = {k: n * self.period_s for k, n in self._silent_cycles.items()}
-        now = {"q1_rad": q[0], "q2_rad": q[1], "q3_m": q[2], "pa1_pa": p[0], "pb1_pa": p[1], "pa2_pa": p[2],
-               "pb2_pa": p[3], "pa3_pa": p[4], "pb3_pa": p[5], "ps_pa": p[6]}
+        now = dict(zip(SENSOR_READINGS, (*q, *p)))
         stale: tuple[str, ...] = ()
         if self.silent:
             stale = tuple(n for k in self.silent for n in self.frames.get(k, ()) if n in now)
             for n in stale:
                 now[n] = self._last.get(n, float("nan"))
         self._last.update(now)
-        return Measurement((now["q1_rad"], now["q2_rad"], now["q3_m"]), (now["pa1_pa"], now["pa2_pa"], now["pa3_pa"]),
-                           (now["pb1_pa"], now["pb2_pa"], now["pb3_pa"]), now["ps_pa"], spool, missing, self.faults,
-                           neutral, stale)
+        return Measurement(tuple(now[n] for n in JOINTS), tuple(now[n] for n in PRESSURES_A),
+                           tuple(now[n] for n in PRESSURES_B), now[SUPPLY], spool, missing, self.faults, neutral, stale)
 
     def write(self, u: tuple[float, float, float], active: bool) -> None:
         self.active = active

@@ -22,6 +22,7 @@ from devices.config import load_rig_config
 from devices.deviceset import DeviceSet
 from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
+from hil.link.faults import FaultKind
 from simulated_bus.proc import python_cmd, run_process
 
 pytestmark = pytest.mark.vcan
@@ -109,9 +110,13 @@ def test_nmt_stop_and_reset_node_are_seen_in_the_heartbeats(ds, listener):
     assert cycle(ds)[0]
     node = ds.rig.device("encoder2").node_id
     listener.send(can.Message(arbitration_id=0x000, data=bytes((0x02, node)), is_extended_id=False))   # NMT stop
-    assert wait_for(lambda: any("encoder2: left OPERATIONAL: STOPPED" in f for f in cycle(ds)[1].faults))
+    assert wait_for(lambda: any((f.kind, f.source, f.detail) == (FaultKind.NMT_STATE, "encoder2",
+                                                                 "left OPERATIONAL: STOPPED")
+                                for f in cycle(ds)[1].faults))
     listener.send(can.Message(arbitration_id=0x000, data=bytes((0x81, node)), is_extended_id=False))   # reset node
-    assert wait_for(lambda: any("encoder2: reset (boot-up message) mid-run" in f for f in cycle(ds)[1].faults))
+    assert wait_for(lambda: any((f.kind, f.source, f.detail) == (FaultKind.NMT_STATE, "encoder2",
+                                                                 "reset (boot-up message) mid-run")
+                                for f in cycle(ds)[1].faults))
     assert wait_for(lambda: "encoder2" in ds.not_operational())
     assert ds.node_operational("encoder1")
 
@@ -133,7 +138,8 @@ def test_valve_state_machine_active_hold_setpoint_timeout_and_fault_reset(ds, li
         return ds.read().values
 
     assert wait_for(lambda: sync_only() is not None and ds.valve_states()["valve1"] == STATE_FAULT_HOLD)
-    assert wait_for(lambda: any("EMCY 0x8250" in f for f in cycle(ds)[1].faults))
+    assert wait_for(lambda: any(f.kind is FaultKind.EMCY and f.detail.startswith("EMCY 0x8250")
+                                for f in cycle(ds)[1].faults))
     assert "valve1" in ds.reset_faults()                 # CiA 408 fault reset (control word bit 3)
     assert wait_for(lambda: cycle(ds)[1] is not None and ds.valve_states()["valve1"] == STATE_HOLD)
 
@@ -149,7 +155,7 @@ def test_master_heartbeat_lost_valves_fault_hold_and_emcy(ds):
     def neutral_and_reported() -> bool:
         inp = cycle(ds)[1]
         return (all(abs(inp.values[f"spool{i}"]) < 0.01 for i in (1, 2, 3))
-                and any("EMCY 0x8130" in f for f in inp.faults))
+                and any(f.kind is FaultKind.EMCY and f.detail.startswith("EMCY 0x8130") for f in inp.faults))
 
     assert wait_for(neutral_and_reported)
 
@@ -185,7 +191,8 @@ def test_send_on_a_downed_interface_marks_the_bus_lost_not_raised(ds, rig_proc):
         ds.sync()                                        # can.CanOperationError inside: caught, bus marked lost
         assert ds.lost is not None and ds.lost.startswith("send: ") and "Network is down" in ds.lost, ds.lost
         faults = ds.read().faults
-        assert faults[0].startswith(f"bus {CHANNEL}: connection lost (send: ")
+        assert (faults[0].kind, faults[0].source) == (FaultKind.BUS_LOST, CHANNEL), faults
+        assert faults[0].text.startswith(f"bus {CHANNEL}: connection lost (send: ")
         ds.write((0.0, 0.0, 0.0), STATE_HOLD)            # no raise either; nothing sent
     finally:
         ip_link("up")

@@ -36,6 +36,7 @@ from importlib import resources
 from typing import Any
 
 from hil.link import zenoh_link as zl
+from hil.link.commands import send_command
 from hil.tools.dashboard.hub import DashboardHub, Limits
 
 __all__ = ["COMMANDS", "DashboardServer", "check_host"]
@@ -210,7 +211,7 @@ class DashboardServer:
             reply = {"accepted": False, "reason": f"unknown command {name!r} (one of {', '.join(COMMANDS)})"}
         else:
             try:
-                reply = zl.send_command(self.session, self.keys, name, args, timeout_s=CMD_TIMEOUT_S)
+                reply = send_command(self.session, self.keys, name, args, timeout_s=CMD_TIMEOUT_S)
             except TimeoutError:
                 reply = {"accepted": False, "reason": f"no reply from the gateway within {CMD_TIMEOUT_S:g} s "
                                                       "(is it running?)"}

@@ -1,0 +1,86 @@
+"""``hil run``: the control process of the rig PC: CANopen devices over CAN, MRU over Zenoh,
+the tool-point law at the rig's SYNC rate.
+
+It loads only what the rig PC needs: hil.gateway, devices, hil.control, hil.model, hil.link
+(tests/test_cli_imports.py checks that none of the simulator or the offline tools is loaded)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from hil.tools.commands.common import add_zenoh_args, one_line, zenoh_config
+
+DESCRIPTION = ("Opens the bus, brings the devices up (identity checked), opens a Zenoh "
+               "session, and runs the tool-point law at the rig's SYNC rate until SIGINT/"
+               "SIGTERM or --duration. Exit: 0 done, 2 configuration error, 3 a device "
+               "failed its start-up.")
+
+
+def add_arguments(rn: argparse.ArgumentParser) -> None:
+    rn.add_argument("--rig", metavar="FILE", help="rig configuration (default: the simulated rig)")
+    rn.add_argument("--config", metavar="FILE", help="controller, loop and MRU settings over the defaults")
+    rn.add_argument("--record", metavar="FILE", help="record every CAN frame (.blf, .asc, .log)")
+    rn.add_argument("--duration", type=float, metavar="S")
+    rn.add_argument("--start-mode", default="idle", choices=("idle", "hold", "compensate"),
+                    help="mode requested once running (default idle)")
+    rn.add_argument("--json", action="store_true", help="print the loop statistics as JSON at exit")
+    add_zenoh_args(rn)
+
+
+def _print_nodes(nodes: list[dict]) -> None:
+    """Who answered on the bus, and who is there unasked."""
+    for n in nodes:
+        if n["known"]:
+            i = n["identity"]
+            print(f"hil run: node {n['node_id']} {n['name']} ({n['profile']}, vendor 0x{i['vendor_id']:08X} "
+                  f"product 0x{i['product_code']:08X} revision 0x{i['revision']:08X}, identity checked): "
+                  f"{n['state']}", file=sys.stderr)
+        else:
+            print(f"hil run: node {n['node_id']} is not in the rig file but produces a heartbeat "
+                  f"({n['state']}): unknown node on the bus, not used", file=sys.stderr)
+
+
+def run(a: argparse.Namespace) -> int:
+    import threading
+    import time
+
+    from devices.config import load_rig_config
+    from devices.deviceset import AnotherMasterError, BusOpenError
+    from devices.node import DeviceError
+    from hil.gateway.process import GatewayProcess, install_signal_handlers
+    from hil.model.params import load_config
+
+    rig = load_rig_config(a.rig)
+    params = load_config(a.config)
+    gw = GatewayProcess(params, rig, a.rig_name, zenoh_config(a), a.record)
+    try:
+        try:
+            gw.start()
+        except DeviceError as exc:
+            print(f"hil run: device start-up failed: {exc}", file=sys.stderr)
+            return 3
+        except (BusOpenError, AnotherMasterError) as exc:     # one line, nothing sent on the bus
+            print(f"hil run: {one_line(str(exc))}", file=sys.stderr)
+            return 2
+        _print_nodes(gw.ds.nodes_found())
+        install_signal_handlers(gw)
+        if a.start_mode != "idle":
+            def request() -> None:
+                end = time.monotonic() + 10.0
+                while time.monotonic() < end:
+                    if gw.loop.command("mode", {"mode": a.start_mode})["accepted"]:
+                        return
+                    time.sleep(0.05)
+            threading.Thread(target=request, daemon=True).start()
+        print(f"hil run: {len(rig.devices)} devices up, loop at {gw.cfg.controller.rate_hz:g} Hz, "
+              f"keys hil/{a.rig_name}/...", file=sys.stderr, flush=True)
+        summary = gw.run(a.duration)
+        summary["mru_rejected"] = dict(gw.loop.mru.rejected)
+        summary["mru_accepted"] = gw.loop.mru.accepted
+        summary["faults"] = [f.text for f in gw.loop.faults]
+        print(json.dumps(summary) if a.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
+        return 0
+    finally:
+        gw.close()

@@ -1,0 +1,90 @@
+"""``hil sim``: the tool-point law against the rig model, offline, as fast as the machine allows."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+DESCRIPTION = ("Run the tool-point law against the simulated rig under the platform motion, "
+               "as fast as the machine allows, and print the compensation summary. "
+               "Defaults: hil/data/manipulator.toml and hil/data/control.toml.")
+
+
+def _floats3(text: str) -> list[float]:
+    parts = text.split(",")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not three comma-separated numbers") from None
+    if len(vals) == 1:
+        vals = vals * 3
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r} must be one number or three, comma-separated")
+    return vals
+
+
+def add_arguments(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--config", metavar="FILE", help="TOML file over the defaults (any subset of their keys)")
+    s.add_argument("--duration", type=float, metavar="S", help="simulated time (s)")
+    s.add_argument("--seed", type=int, metavar="N", help="sea-state and sensor-noise seed")
+    s.add_argument("--sea-height", type=float, metavar="M", help="significant wave height H_1/3 (m)")
+    s.add_argument("--sea-period", type=float, metavar="S", help="mean wave period T (s)")
+    s.add_argument("--spectrum", choices=("pm", "jonswap"), help="wave spectrum")
+    s.add_argument("--kp", type=float, metavar="1/S", help="task-space position gain Kp (1/s)")
+    s.add_argument("--kd", type=float, metavar="X", help="task-space velocity gain Kd (-)")
+    s.add_argument("--null-gain", type=float, metavar="X", help="null-space gain k_h")
+    s.add_argument("--null-space", dest="null_space", action="store_true", default=None,
+                   help="null-space joint-limit avoidance on")
+    s.add_argument("--no-null-space", dest="null_space", action="store_false", help="null-space term off")
+    s.add_argument("--pi-kp", type=_floats3, metavar="A[,B,C]", help="actuator PI proportional gains (1/(m/s))")
+    s.add_argument("--pi-ki", type=_floats3, metavar="A[,B,C]", help="actuator PI integral gains (1/m)")
+    s.add_argument("--ff-weight", type=float, metavar="X", help="feed-forward weight (1 = model)")
+    s.add_argument("--rate", type=float, metavar="HZ", help="control rate (Hz)")
+    s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    s.add_argument("--out", metavar="DIR", help="write timeseries.csv, summary.json and PNG plots here")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _overrides(a: argparse.Namespace) -> dict[str, Any]:
+    """Command-line options as a dictionary in the shape of the TOML files."""
+    ov: dict[str, dict[str, Any]] = {"sim": {}, "sea": {}, "controller": {}}
+    for key, table, name in (
+        ("duration", "sim", "duration_s"), ("seed", "sim", "seed"),
+        ("sea_height", "sea", "significant_height_m"), ("sea_period", "sea", "mean_period_s"),
+        ("spectrum", "sea", "spectrum"),
+        ("kp", "controller", "kp_task_1_s"), ("kd", "controller", "kd_task"),
+        ("null_gain", "controller", "null_space_gain"), ("null_space", "controller", "null_space"),
+        ("pi_kp", "controller", "pi_kp_1_m_s"), ("pi_ki", "controller", "pi_ki_1_m"),
+        ("ff_weight", "controller", "ff_weight"), ("rate", "controller", "rate_hz"),
+    ):
+        value = getattr(a, key)
+        if value is not None:
+            ov[table][name] = value
+    return {k: v for k, v in ov.items() if v}
+
+
+def run(a: argparse.Namespace) -> int:
+    from hil.model.params import load_config
+    from hil.tools.progress import ProgressBar
+    from hil.tools.report import format_summary, write_run
+    from hil.tools.sim import COLUMNS, run_sim
+
+    cfg = load_config(a.config, _overrides(a))
+    bar = ProgressBar(f"hil sim {cfg.sim.duration_s:g} s", enabled=not a.no_progress)
+    try:
+        result = run_sim(cfg, progress=bar)
+    finally:
+        bar.close()
+    written = []
+    if a.out is not None:
+        written = write_run(Path(a.out), result.data, COLUMNS, result.summary,
+                            cfg.manipulator.q_min, cfg.manipulator.q_max)
+    if a.json:
+        print(json.dumps(result.summary))
+    else:
+        print(format_summary(result.summary))
+        for p in written:
+            print(f"wrote {p}")
+    return 0
