@@ -18,6 +18,7 @@ COB-ids come with ``foreign_frames`` health events (COB-id, count, time).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import signal
 import sys
@@ -38,6 +39,8 @@ from hil.model.signals import JOINTS, PRESSURES_A, PRESSURES_B, SUPPLY
 
 __all__ = ["DeviceSetHardware", "GatewayProcess", "live_config", "refuse_if_gateway_alive"]
 
+
+_log = logging.getLogger(__name__)
 
 class DeviceSetHardware:
     """The loop's Hardware protocol over a started :class:`DeviceSet`.
@@ -203,6 +206,7 @@ class GatewayProcess:
         self.loop: ControlLoop | None = None
         self.mru_sub = None
         self.cmd = None
+        self.rt_note: str | None = None     # what realtime_tuning() could not do, for the command to print
         self._closers: list = []
 
     def start(self) -> None:
@@ -255,9 +259,7 @@ class GatewayProcess:
         token = zl.declare_alive(session, keys)
         self._closers.append(token.undeclare)
         health_pub.put({"t_s": time.time(), "event": "started", "devices": [d.name for d in self.rig.devices]})
-        note = realtime_tuning(rt_priority=self.cfg.loop.rt_priority)
-        if note:
-            print(f"hil run: {note}", file=sys.stderr, flush=True)
+        self.rt_note = realtime_tuning(rt_priority=self.cfg.loop.rt_priority)   # the command prints it
 
     def link_counters(self) -> dict:
         """Counters of the Zenoh side and the bus, for telemetry and the exit summary:
@@ -325,8 +327,8 @@ class GatewayProcess:
             except Exception as exc:  # keep closing the rest
                 errors.append(exc)
         self._closers.clear()
-        if errors:
-            print(f"hil run: while closing: {errors[0]}", file=sys.stderr)
+        for exc in errors:
+            _log.warning("while closing: %s", exc)
 
 
 def realtime_tuning(switch_interval_s: float = 0.0005, rt_priority: int = 0) -> str | None:

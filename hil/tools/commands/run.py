@@ -64,6 +64,8 @@ def run(a: argparse.Namespace) -> int:
         except (BusOpenError, AnotherMasterError) as exc:     # one line, nothing sent on the bus
             print(f"hil run: {one_line(str(exc))}", file=sys.stderr)
             return 2
+        if gw.rt_note:
+            print(f"hil run: {gw.rt_note}", file=sys.stderr, flush=True)
         _print_nodes(gw.ds.nodes_found())
         install_signal_handlers(gw)
         if a.start_mode != "idle":

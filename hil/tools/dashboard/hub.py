@@ -299,6 +299,11 @@ class DashboardHub:
                     "series": {k: list(v) for k, v in self._series.items()}, **self._status(),
                     "health": list(self.health), "commands": list(self.commands)}
 
+    def wake_waiters(self) -> None:
+        """Wake every :meth:`frames_after` waiting for a frame (the server is closing)."""
+        with self._cond:
+            self._cond.notify_all()
+
     def frames_after(self, seq: int, timeout_s: float) -> list[dict] | None:
         """Frames newer than ``seq`` (waits up to ``timeout_s`` for one); None if ``seq``
         is older than the frames kept (send a snapshot instead); [] on timeout or close."""

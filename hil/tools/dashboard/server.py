@@ -223,8 +223,7 @@ class DashboardServer:
 
     def close(self) -> None:
         self.closing.set()
-        with self.hub._cond:
-            self.hub._cond.notify_all()
+        self.hub.wake_waiters()
         if self._threads:                  # shutdown() waits for serve_forever: only if it runs
             with contextlib.suppress(Exception):
                 self.httpd.shutdown()
