@@ -515,7 +515,10 @@ class DeviceSet:
             drv.configure(node.sdo, gw.node_id)
         self._hb_task = _Heartbeat(self, cob_heartbeat(gw.node_id), gw.heartbeat_ms / 1000.0)
         self.send(0x000, nmt_frame(NMT_START, 0))
-        deadline = time.monotonic() + max(3.0 * max(d.heartbeat_ms for d in self.rig.devices) / 1000.0, 0.5)
+        # three heartbeat periods, and never less than the answer time the rig file allows a
+        # device (gateway.sdo_timeout_s: a rig file for a loaded machine raises both together)
+        hb_s = 3.0 * max(d.heartbeat_ms for d in self.rig.devices) / 1000.0
+        deadline = time.monotonic() + max(hb_s, gw.sdo_timeout_s, 0.5)
         while True:
             waiting = [d.name for d in self.rig.devices if self._hb_state.get(d.node_id) != HB_OPERATIONAL]
             if not waiting:
