@@ -124,9 +124,14 @@ def test_nmt_stop_and_reset_node_are_seen_in_the_heartbeats(ds, listener):
 def test_valve_state_machine_active_hold_setpoint_timeout_and_fault_reset(ds, listener):
     ds.start_up()
     ds.receive_inline()                                  # as the loop runs it: the cycle's thread owns the socket
-    assert wait_for(lambda: cycle(ds, (0.3, -0.3, 0.0), STATE_ACTIVE)[1].values["spool1"] > 0.2)
-    inp = cycle(ds, (0.3, -0.3, 0.0), STATE_ACTIVE)[1]
-    assert ds.valve_states()["valve1"] == STATE_ACTIVE and inp.values["spool2"] < -0.2
+    # each valve follows its own setpoint once it is ACTIVE; the two need not get there in the
+    # same cycle in the emulated guest (valve2's spool was seen still 0.0 one cycle after valve1's)
+    def both_follow() -> bool:
+        v = cycle(ds, (0.3, -0.3, 0.0), STATE_ACTIVE)[1].values
+        return v["spool1"] > 0.2 and v["spool2"] < -0.2
+
+    assert wait_for(both_follow)
+    assert ds.valve_states()["valve1"] == STATE_ACTIVE and ds.valve_states()["valve2"] == STATE_ACTIVE
     assert wait_for(lambda: abs(cycle(ds, (0.3, -0.3, 0.0), STATE_HOLD)[1].values["spool1"]) < 0.01)
     assert ds.valve_states()["valve1"] == STATE_HOLD
     # SYNC and master heartbeat go on, the setpoints stop: the valves' setpoint watchdog trips
