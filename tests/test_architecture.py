@@ -184,7 +184,7 @@ def test_an_allowed_import_is_not_reported():
     mods = product_modules()
     source = "from hil.model.params import Config\nfrom devices.config import RigConfig\nimport numpy\n"
     edges = [("simulated_bus.rig", line, dst) for line, dst in imports_of("simulated_bus.rig", source, mods)]
-    assert [d for _l, _s, d in [(e[1], e[0], e[2]) for e in edges]] == ["hil.model.params", "devices.config"]
+    assert [dst for _src, _line, dst in edges] == ["hil.model.params", "devices.config"]
     assert violations(edges) == []
 
 
