@@ -277,15 +277,24 @@ def test_late_tpdos_enter_the_safe_state(system):
     collect window looks like a slow answer to that cycle's SYNC: no PDO without a SYNC
     counter tells them apart; bench/faults.py's tpdo_late_5ms.)"""
     s = system
-    t0 = _compensating(s)
-    assert s.bus_fault({"op": "delay", "cob_id": POT3, "delay_ms": 3.2})["ok"]
-    try:
-        ev = _safe_event(s, t0, 15.0)             # a bound: ~2.8 x missing_cycles_fault cycles, slower when loaded
-        assert (ev["fault_kind"], ev["fault_source"]) in (("input_late", "pot3 TPDO1"), ("input_silent", "pot3 TPDO1")), ev
-        rule = s.bus_fault({"op": "list"})["rules"][0]
-        assert rule["delayed"] > 0 and rule["delayed"] == rule["matched"], rule     # every pot3 frame, late
-    finally:
-        assert s.bus_fault({"op": "clear"})["ok"]
+    # The detectable window is only 0.5 ms wide (between the read, 1.5 ms after SYNC, and the
+    # next SYNC); a loaded machine shifts the answer by as much. So the delay is swept across
+    # the window, each try bounded: with late detection broken, none of them trips.
+    ev = None
+    for delay_ms in (3.2, 3.35, 3.05):
+        t0 = _compensating(s)
+        assert s.bus_fault({"op": "delay", "cob_id": POT3, "delay_ms": delay_ms})["ok"]
+        try:
+            if wait_for(lambda t0=t0: s.operator.health_since(t0, "safe_state"), 12.0):
+                ev = s.operator.health_since(t0, "safe_state")[0]
+                rule = s.bus_fault({"op": "list"})["rules"][0]
+                assert rule["delayed"] > 0 and rule["delayed"] == rule["matched"], rule     # every pot3 frame, late
+        finally:
+            assert s.bus_fault({"op": "clear"})["ok"]
+        if ev is not None:
+            break
+    assert ev is not None, "late TPDOs never entered the safe state: " + repr(s.operator.health_since(t0))
+    assert (ev["fault_kind"], ev["fault_source"]) in (("input_late", "pot3 TPDO1"), ("input_silent", "pot3 TPDO1")), ev
     assert s.compensate(15.0), s.operator.last_state().get("faults")
 
 
