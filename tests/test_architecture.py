@@ -144,8 +144,15 @@ def project_edges() -> list[tuple[str, int, str]]:
 
 # --------------------------------------------------------------------------- the rule itself
 def test_every_product_module_is_in_a_layer():
+    unplaced = []
     for name in product_modules():
-        layer_of(name)          # raises, naming the module, for one outside the rule
+        try:
+            layer_of(name)
+        except KeyError:
+            unplaced.append(name)
+    assert not unplaced, f"modules in no layer of the rule: {unplaced}"
+    with pytest.raises(KeyError):
+        layer_of("bench.soak")  # outside the product's packages: in no layer
 
 
 def test_the_product_keeps_the_dependency_rule():
