@@ -16,7 +16,11 @@ scenario (median and p99 over the repeats):
   the valves report neutral; for a killed gateway or bus: the rig's spools neutral);
 - excursion: the largest distance of the true tool point (the rig's tracker, earth
   frame) from the gateway's target while the fault lasted (fault -> safe, or the
-  observation window), mm; ``base`` is the same over 0.5 s before the fault;
+  observation window), mm; ``base`` is the same over 0.5 s before the fault. Each fault
+  is injected from a settled arm: the error within SETTLE_MM for SETTLE_HOLD_S (waited
+  for at most SETTLE_TIMEOUT_S; ``settled`` in the rows, the count in the table). For a
+  fault without a safe state also the RMS error over the window against the RMS over as
+  long a window before the fault (``rms_ratio``: the normal error's multiple);
 - recovered: repeats in which compensation resumed after ``reset`` (where designed).
 
 Then the "nothing lost" check: the gateway's .blf frames (``hil run --record``) against
@@ -57,6 +61,7 @@ __all__ = ["CAN_SCENARIOS", "nothing_lost", "run_scenario"]
 ENC1, ENC2, POT3, PRESS1, PRESS2 = 0x18B, 0x18C, 0x18D, 0x18E, 0x28E
 OWN_IDS = frozenset({0x000, 0x080, 0x701, 0x215, 0x216, 0x217, *range(0x600, 0x680)})   # sent by the gateway
 RAMP_S = 3.0
+SETTLE_MM, SETTLE_HOLD_S, SETTLE_TIMEOUT_S = 0.5, 1.0, 20.0   # each fault from a settled arm (settle())
 
 
 # --------------------------------------------------------------------------- observation
@@ -87,12 +92,30 @@ def first_emcy_time(s: System, t_fault: float) -> float | None:
 
 def excursion_mm(s: System, t0_s: float, t1_s: float) -> float | None:
     """Largest tool-point distance (mm) from the gateway's earth-frame target set before t0_s."""
-    before = _states(s, t1_s=t0_s)
+    e = s.operator.tool_error_m(t0_s, t1_s)
+    return None if e is None else 1e3 * e
+
+
+def rms_against_normal(s: System, t_fault: float, t_end: float) -> dict[str, Any]:
+    """For a fault that compensation rides through: the RMS tool error (mm) over the
+    observation window against the normal error, the RMS over a window as long just
+    before the fault (ending 0.2 s before it, the target of the same state), and their
+    ratio (the "no worse than twice the normal error" of a fault without a safe state)."""
+    w = t_end - t_fault
+    before = _states(s, t1_s=t_fault)
     target = before[-1].get("target_earth_m") if before else None
-    tr = s.operator.tracker_between(t0_s, t1_s)
-    if not target or None in target or not tr:
-        return None
-    return 1e3 * max(math.hypot(d["tool_earth_m"][0] - target[0], d["tool_earth_m"][1] - target[1]) for d in tr)
+    rms = s.operator.tool_error_rms_m(t_fault, t_end, target)
+    normal = s.operator.tool_error_rms_m(t_fault - 0.2 - w, t_fault - 0.2, target)
+    return {"rms_mm": None if rms is None else 1e3 * rms, "normal_rms_mm": None if normal is None else 1e3 * normal,
+            "rms_ratio": rms / normal if rms is not None and normal else None}
+
+
+def settle(s: System) -> dict[str, Any]:
+    """Wait (at most SETTLE_TIMEOUT_S) until the tool error has stayed within SETTLE_MM for
+    SETTLE_HOLD_S: the row's ``settled`` and ``settle_s`` say whether and how long it took."""
+    t = time.time()
+    e = s.operator.wait_settled(SETTLE_MM * 1e-3, hold_s=SETTLE_HOLD_S, timeout_s=SETTLE_TIMEOUT_S)
+    return {"settled": e is not None, "settle_s": time.time() - t}
 
 
 # --------------------------------------------------------------------------- CAN scenarios
@@ -217,10 +240,14 @@ def run_scenario(s: System, sc: Scenario, measures: dict[str, Callable] | None =
                 return {"name": sc.name, "error": "could not enter compensate before the fault"}
     since = s.compensating_since() or time.time()
     time.sleep(max(0.5, since + RAMP_S + 1.0 - time.time()))     # past the ramp, then a baseline
+    settled = settle(s)
     t_fault, t_end, row = observe_fault(s, sc)
+    row.update(settled)
     safe_at = t_fault + row["safe_s"] if row["safe_s"] is not None else t_end
     row["excursion_mm"] = excursion_mm(s, t_fault, safe_at)
     row["base_mm"] = excursion_mm(s, t_fault - 0.7, t_fault - 0.2)
+    if not sc.expect_safe:                 # compensation goes on: its error against the normal error
+        row.update(rms_against_normal(s, t_fault, t_end))
     if measures and sc.name in measures:
         row.update(measures[sc.name](s, t_fault, t_end))
     if sc.clear is not None:
@@ -249,8 +276,9 @@ def summarise(rows: list[dict]) -> dict[str, Any]:
                            "detected": sum(bool(r.get("detected")) for r in rows),
                            "safe": sum(bool(r.get("safe")) for r in rows),
                            "recovered": sum(bool(r.get("recovered")) for r in rows),
-                           "as_designed": sum(bool(r.get("as_designed")) for r in rows)}
-    for k in ("detect_s", "safe_s", "excursion_mm", "base_mm", "recover_s"):
+                           "as_designed": sum(bool(r.get("as_designed")) for r in rows),
+                           "settled": sum(bool(r.get("settled")) for r in rows)}
+    for k in ("detect_s", "safe_s", "excursion_mm", "base_mm", "recover_s", "rms_ratio"):
         out[k] = _stat(rows, k)
     return out
 
@@ -451,7 +479,8 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {"product_defaults": a.product, "repeats": a.repeats, "scenarios": {}}
     if not a.json:
         print(f"{'scenario':34s} {'designed':>8s} {'detect':>6s} {'safe':>5s} {'to safe ms':>11s} "
-              f"{'excursion mm':>13s} {'base mm':>8s} {'recovered':>9s}   (median/p99 over {a.repeats})", flush=True)
+              f"{'excursion mm':>13s} {'base mm':>8s} {'recovered':>9s} {'settled':>7s}   (median/p99 over {a.repeats})",
+              flush=True)
     with tempfile.TemporaryDirectory() as tmp, System(tmp, rig_name="fcb", tolerant=not a.product) as s:
         for sc in chosen:
             rows = []
@@ -476,7 +505,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{sc.name:34s} {sm['as_designed']:>4d}/{sm['repeats']:<3d} {sm['detected']:>6d} {sm['safe']:>5d} "
                       f"{_fmt(sm['safe_s'], 1e3):>11s} {_fmt(sm['excursion_mm'], 1, 1):>13s} "
                       f"{_fmt(sm['base_mm'], 1, 1):>8s} "
-                      f"{rec:>9s}{err}", flush=True)
+                      f"{rec:>9s} {sm['settled']:>3d}/{sm['repeats']:<3d}{err}"
+                      + (f"  RMS error / normal {_fmt(sm['rms_ratio'], 1, 2)}" if sm["rms_ratio"] else ""), flush=True)
         results["nothing_lost"] = nothing_lost(s)
     if a.json:
         print(json.dumps(results, default=str))

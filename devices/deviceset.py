@@ -61,7 +61,7 @@ from devices.config import ConfigError, Device, RigConfig
 from devices.encoder import EncoderDriver
 from devices.node import DeviceDriver, DeviceError
 from devices.socketcand import SocketcandBus
-from devices.valve import STATE_HOLD, ValveDriver, ValveStatus
+from devices.valve import STATE_HOLD, SW_FAULT, ValveDriver, ValveStatus
 from hil.link.faults import Fault, FaultKind
 
 __all__ = ["AnotherMasterError", "BusOpenError", "BusStats", "CycleInputs", "DeviceSet", "FrameRecorder", "eds_path",
@@ -170,16 +170,19 @@ class _HeldWarnings(logging.Handler):
         self.texts.append(record.getMessage())
 
 
-def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, bytes]]) -> None:
+def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, bytes]],
+                timeout_s: float | None = None) -> None:
     """Send standard-id frames back to back. On socketcand they go out in one TCP write
     (the protocol allows several ``< send ... >`` in a row): one system call, and the
-    virtual bus and its other clients see them in one read. Elsewhere one send each."""
+    virtual bus and its other clients see them in one read. Elsewhere one send each,
+    each waiting at most ``timeout_s`` for room in the transmit queue (None: not at all,
+    python-can's default: a full queue raises at once)."""
     with lock:
         if isinstance(bus, SocketcandBus):
             bus.send_many(frames)
         else:
             for c, d in frames:
-                bus.send(can.Message(arbitration_id=c, data=d, is_extended_id=False))
+                bus.send(can.Message(arbitration_id=c, data=d, is_extended_id=False), timeout=timeout_s)
 
 
 def _word(raw: float) -> int:
@@ -744,16 +747,20 @@ class DeviceSet:
             values = dict(zip(self.signal_names, self.values))
             arrival = tuple(s.stamp if s.arrived else math.nan for s in self._slots.values())
             faults = [*self._voice_faults.values(), *self._faults] if self._voice_faults else list(self._faults)
+        hb_last, factor = self._hb_last, self._hb_factor
         for d in self.rig.devices:
-            last = self._hb_last.get(d.node_id)
-            limit = self._hb_factor * d.heartbeat_ms / 1000.0
-            if d.heartbeat_ms and (last is None or now - last > limit):
-                faults.append(Fault(d.name, FaultKind.HEARTBEAT_LOST,
-                                    f"heartbeat silent for more than {1e3 * limit:.0f} ms", time.time()))
+            ms = d.heartbeat_ms
+            if ms:
+                last = hb_last.get(d.node_id)
+                limit = factor * ms / 1000.0
+                if last is None or now - last > limit:
+                    faults.append(Fault(d.name, FaultKind.HEARTBEAT_LOST,
+                                        f"heartbeat silent for more than {1e3 * limit:.0f} ms", time.time()))
         for v in self.valves:
-            st = ValveStatus(_word(values[v.status_signal]))
-            if st.fault:
-                faults.append(Fault(v.dev.name, FaultKind.VALVE_FAULT, f"valve in {st.text}", time.time()))
+            word = _word(values[v.status_signal])
+            if word & SW_FAULT:                    # ValveStatus(word).fault, without building one each cycle
+                faults.append(Fault(v.dev.name, FaultKind.VALVE_FAULT, f"valve in {ValveStatus(word).text}",
+                                    time.time()))
         if self.lost is not None:
             faults.insert(0, Fault(self.rig.bus.channel, FaultKind.BUS_LOST, f"connection lost ({self.lost})",
                                    time.time()))

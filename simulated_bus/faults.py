@@ -10,6 +10,12 @@ Two run-time channels, loopback only, every command validated, one JSON answer e
     {"op": "drop",    "cob_id": 0x18B, "share": 1.0, "seed": 0}   drop that share of the id's frames
                                                                    (seeded; 1.0: the frames vanish)
     {"op": "delay",   "cob_id": 0x18B, "delay_ms": 5.0}            deliver them that much later
+    {"op": "delay",   "cob_id": 0x18B, "before_sync_ms": 0.15, "sync_cob_id": 0x080}
+                      hold each until that long before the SYNC after it is due (the bus
+                      predicts it from the SYNCs it has carried: the last one plus their
+                      period): a TPDO that misses its cycle's read yet is on the bus before
+                      the next SYNC, whatever the devices' answer time (delay_ms until two
+                      SYNCs have been seen)
     {"op": "dlc",     "cob_id": 0x18B, "dlc": 2}                   truncate / zero-pad them to this DLC
     {"op": "garbage", "cob_id": 0x18B, "count": 50, "rate_hz": 500, "dlc": "same", "seed": 0}
                       inject seeded random payloads on a known id; dlc "same" (default): the
@@ -44,6 +50,7 @@ when the rule took effect); a refused command ``{"ok": false, "error": "<field>:
 from __future__ import annotations
 
 import json
+import math
 import random
 import threading
 import time
@@ -102,6 +109,8 @@ class _Rule:
     drop_share: float = 0.0
     rng: random.Random = field(default_factory=lambda: random.Random(0))
     delay_s: float = 0.0
+    before_sync_s: float | None = None     # hold until this long before the predicted next SYNC
+    sync_cob_id: int = 0x080
     dlc: int | None = None
     matched: int = 0
     dropped: int = 0
@@ -110,6 +119,7 @@ class _Rule:
 
     def info(self) -> dict[str, Any]:
         return {"cob_id": self.cob_id, "drop_share": self.drop_share, "delay_ms": 1e3 * self.delay_s,
+                "before_sync_ms": None if self.before_sync_s is None else 1e3 * self.before_sync_s,
                 "dlc": self.dlc, "matched": self.matched, "dropped": self.dropped, "delayed": self.delayed,
                 "rewritten": self.rewritten}
 
@@ -154,9 +164,31 @@ class BusFaults:
         self.injected = 0
         self.dropped = 0
         self.delayed = 0
+        self._syncs: dict[tuple[str, int], list[float]] = {}   # (channel, SYNC id) -> [last, period] (monotonic s)
 
     def _update_active(self) -> None:
         self.active = bool(self.rules) or any(self.injections.values())
+        keep = {(c, r.sync_cob_id) for (c, _), r in self.rules.items() if r.before_sync_s is not None}
+        self._syncs = {k: v for k, v in self._syncs.items() if k in keep}
+        for k in keep:
+            self._syncs.setdefault(k, [math.nan, math.nan])
+
+    def _next_sync(self, channel: str, sync_cob_id: int) -> float:
+        """The predicted monotonic time of the next SYNC on ``channel`` (nan: not known yet)."""
+        last, period = self._syncs[(channel, sync_cob_id)]
+        return last + period
+
+    def _saw_sync(self, sy: list[float], now: float) -> None:
+        """A SYNC passed: its period is the median-like running estimate of the intervals
+        (an interval over 1.5 periods, a skipped cycle, does not count)."""
+        last, period = sy
+        dt = now - last
+        if dt == dt and dt > 0.0:
+            if period != period:
+                sy[1] = dt
+            elif dt < 1.5 * period:
+                sy[1] = period + 0.1 * (dt - period)
+        sy[0] = now
 
     # ---------------------------------------------------------------- commands
     def command(self, obj: Any, channels: tuple[str, ...], now: float,
@@ -205,8 +237,18 @@ class BusFaults:
                 rule.drop_share = _num(obj, "share", 0.0, 1.0, 1.0)
                 rule.rng = random.Random(_int(obj, "seed", 0, 2**63 - 1, 0))
             elif op == "delay":
-                _only(obj, common | {"cob_id", "delay_ms"})
-                rule.delay_s = _num(obj, "delay_ms", 0.0, MAX_DELAY_MS) / 1e3
+                _only(obj, common | {"cob_id", "delay_ms", "before_sync_ms", "sync_cob_id"})
+                if "before_sync_ms" in obj:
+                    rule.before_sync_s = _num(obj, "before_sync_ms", 0.0, MAX_DELAY_MS) / 1e3
+                    rule.sync_cob_id = _int(obj, "sync_cob_id", 0, 0x7FF, 0x080)
+                    if rule.sync_cob_id == cob:
+                        raise FaultError(f"sync_cob_id: {cob:#x} is the delayed id itself")
+                    rule.delay_s = _num(obj, "delay_ms", 0.0, MAX_DELAY_MS, 0.0) / 1e3
+                else:
+                    if "sync_cob_id" in obj:
+                        raise FaultError("sync_cob_id: only with before_sync_ms")
+                    rule.before_sync_s = None
+                    rule.delay_s = _num(obj, "delay_ms", 0.0, MAX_DELAY_MS) / 1e3
             else:
                 _only(obj, common | {"cob_id", "dlc"})
                 rule.dlc = _int(obj, "dlc", 0, 8)
@@ -251,6 +293,9 @@ class BusFaults:
         key = (channel, cob_id)
         if key in self.last_len:
             self.last_len[key] = len(hexdata) // 2
+        sy = self._syncs.get(key)
+        if sy is not None:
+            self._saw_sync(sy, now)
         rule = self.rules.get(key)
         if rule is None:
             return 0.0, hexdata
@@ -262,6 +307,15 @@ class BusFaults:
         if rule.dlc is not None and rule.dlc != len(hexdata) // 2:
             hexdata = (hexdata + b"00" * 8)[:2 * rule.dlc]
             rule.rewritten += 1
+        if rule.before_sync_s is not None:
+            nxt = self._next_sync(channel, rule.sync_cob_id)
+            if nxt == nxt:
+                period = self._syncs[(channel, rule.sync_cob_id)][1]
+                while nxt - rule.before_sync_s <= now:      # that SYNC is (nearly) due: the one after it
+                    nxt += period
+                rule.delayed += 1
+                self.delayed += 1
+                return nxt - rule.before_sync_s, hexdata
         if rule.delay_s > 0.0:
             rule.delayed += 1
             self.delayed += 1

@@ -327,9 +327,16 @@ class SimulatedValve(SimulatedNode):
                            out)
 
 
+SYNC_SEND_TIMEOUT_S = 0.005
+"""How long one TPDO of a SYNC answer may wait for room in the transmit queue (s): a real
+node's CAN controller queues its frame in a mailbox rather than drop it at once."""
+
+
 class SyncResponder:
     """Answers each SYNC for every node at once: the nodes' synchronous TPDOs are packed
-    and sent back to back (one TCP write on socketcand: see devices.deviceset.send_frames)."""
+    and sent back to back (one TCP write on socketcand: see devices.deviceset.send_frames).
+    An answer the bus refuses is lost, as a real node's would be, and counted in the
+    ``send_errors`` of every node that had a frame in it."""
 
     def __init__(self, network: canopen.Network, nodes, sync_cob_id: int) -> None:
         self.network = network
@@ -338,10 +345,19 @@ class SyncResponder:
 
     def on_sync(self, can_id: int, data, timestamp: float) -> None:
         out: list[tuple[int, bytes]] = []
+        senders = []
         for n in self.nodes:
+            k = len(out)
             n.on_sync(out)
-        if out:
-            send_frames(self.network.bus, self.network.send_lock, out)
+            if len(out) > k:
+                senders.append(n)
+        if not out:
+            return
+        try:
+            send_frames(self.network.bus, self.network.send_lock, out, timeout_s=SYNC_SEND_TIMEOUT_S)
+        except Exception:  # noqa: BLE001 - the bus refused (full, down, reconnecting): counted, not raised
+            for n in senders:
+                n.send_errors += 1
 
 
 def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actual):

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -162,6 +163,50 @@ class Operator:
     def tracker_between(self, t0_s: float, t1_s: float) -> list[dict]:
         with self.lock:
             return [d for d in self.tracker if t0_s <= d["t_s"] <= t1_s]
+
+    def tool_errors_m(self, t0_s: float, t1_s: float, target: list[float] | None = None) -> list[float]:
+        """Distances (m) of the true tool point (the rig's tracker samples in [t0_s, t1_s],
+        earth frame) from ``target`` (default: the gateway's earth-frame target in its last
+        state received before ``t0_s``); empty without a target or tracker samples."""
+        if target is None:
+            with self.lock:
+                before = [d for d in self.states if d["_rx_s"] <= t0_s]
+            target = before[-1].get("target_earth_m") if before else None
+        tr = self.tracker_between(t0_s, t1_s)
+        if not target or None in target:
+            return []
+        return [math.hypot(d["tool_earth_m"][0] - target[0], d["tool_earth_m"][1] - target[1]) for d in tr]
+
+    def tool_error_m(self, t0_s: float, t1_s: float, target: list[float] | None = None) -> float | None:
+        """The largest of :meth:`tool_errors_m` (m), None without samples."""
+        e = self.tool_errors_m(t0_s, t1_s, target)
+        return max(e) if e else None
+
+    def tool_error_rms_m(self, t0_s: float, t1_s: float, target: list[float] | None = None) -> float | None:
+        """The RMS of :meth:`tool_errors_m` (m), None without samples."""
+        e = self.tool_errors_m(t0_s, t1_s, target)
+        return math.sqrt(sum(x * x for x in e) / len(e)) if e else None
+
+    def wait_settled(self, max_m: float = 1.0e-3, window_s: float = 0.5, hold_s: float = 1.0,
+                     timeout_s: float = 20.0) -> float | None:
+        """Wait until the tool error has stayed within ``max_m`` (m) for ``hold_s``: checked
+        every ``window_s`` on the last ``window_s`` of tracker samples. Returns the largest
+        error (m) over the held stretch, or None after ``timeout_s`` (s) without one: a fault
+        campaign injects from a settled arm, so that its excursion is the fault's and not a
+        transient's (after a reset the arm takes several seconds to converge)."""
+        end = time.time() + timeout_s
+        held: list[float] = []
+        while time.time() < end:
+            time.sleep(window_s)
+            t = time.time()
+            e = self.tool_error_m(t - window_s, t)
+            if e is None or e > max_m:
+                held = []
+                continue
+            held.append(e)
+            if len(held) * window_s >= hold_s:
+                return max(held)
+        return None
 
     def close(self) -> None:
         with contextlib.suppress(Exception):

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import time
 
 import can
@@ -70,6 +71,31 @@ def test_seeded_drops_delays_and_dlc_rewrites_are_deterministic():
     f.command({"op": "dlc", "cob_id": 0x18D, "dlc": 4}, ("vcan0",), 0.0)
     assert f.filter("vcan0", 0x18D, b"AB", 0.0) == (0.0, b"AB000000")
     assert f.command({"op": "clear"}, ("vcan0",), 0.0)["ok"] and not f.active
+
+
+def test_a_delay_before_the_next_sync_follows_the_sync_period():
+    """before_sync_ms: each frame is held until that long before the SYNC after it (predicted
+    from the SYNCs the bus carried), whenever in the cycle it came; plain delay_ms until two
+    SYNCs were seen; a skipped cycle (an interval over 1.5 periods) does not stretch the period."""
+    f = BusFaults()
+    ch = ("vcan0",)
+    assert not f.command({"op": "delay", "cob_id": POT3, "sync_cob_id": 0x80}, ch, 0.0)["ok"]      # only with before_sync_ms
+    assert not f.command({"op": "delay", "cob_id": 0x80, "before_sync_ms": 0.1}, ch, 0.0)["ok"]    # the SYNC itself
+    assert f.command({"op": "delay", "cob_id": POT3, "before_sync_ms": 0.15, "delay_ms": 1.0}, ch, 0.0)["ok"]
+    assert f.filter("vcan0", POT3, b"01", 5.0) == pytest.approx((5.001, b"01"))        # no SYNC seen yet
+    for k in range(5):
+        assert f.filter("vcan0", 0x080, b"", 10.0 + 0.002 * k) == (0.0, b"")            # SYNCs pass untouched
+    last = 10.008
+    for after_s in (0.0003, 0.0011, 0.0018):                    # early, mid-cycle, just before the SYNC is due
+        due, data = f.filter("vcan0", POT3, b"01", last + after_s)
+        assert data == b"01" and due == pytest.approx(last + 0.002 - 0.00015)
+    due, _ = f.filter("vcan0", POT3, b"01", last + 0.00190)     # inside the last 0.15 ms: before the one after
+    assert due == pytest.approx(last + 0.004 - 0.00015)
+    f.filter("vcan0", 0x080, b"", last + 0.006)                 # two cycles skipped: the period stays 2 ms
+    due, _ = f.filter("vcan0", POT3, b"01", last + 0.0065)
+    assert due == pytest.approx(last + 0.008 - 0.00015)
+    rule = f.command({"op": "list"}, ch, 0.0)["rules"][0]
+    assert rule["before_sync_ms"] == pytest.approx(0.15) and rule["delayed"] == 6
 
 
 def test_injections_through_a_running_server():
@@ -269,33 +295,38 @@ def test_a_share_of_dropped_tpdos_is_held_not_a_fault(system):
         assert mine == [], (own_share, mine)
 
 
-def test_late_tpdos_enter_the_safe_state(system):
-    """pot3's TPDO 3.2 ms late at 500 Hz: with its answer about 0.5 ms after SYNC (wire
-    time included) it lands about 1.7 ms after the next SYNC, after that cycle's 1.5 ms
-    read (loop.collect_frac 0.75), and is stamped before the SYNC of the cycle that
-    receives it -> missing at most reads -> the late-share fault. (A delay that lands inside a later cycle's
-    collect window looks like a slow answer to that cycle's SYNC: no PDO without a SYNC
-    counter tells them apart; bench/faults.py's tpdo_late_5ms.)"""
-    s = system
-    # The detectable window is only 0.5 ms wide (between the read, 1.5 ms after SYNC, and the
-    # next SYNC); a loaded machine shifts the answer by as much. So the delay is swept across
-    # the window, each try bounded: with late detection broken, none of them trips.
-    ev = None
-    for delay_ms in (3.2, 3.35, 3.05):
+def _at_rate(rate_hz: float):
+    """System(rig_edit=...): the rig file with the gateway at ``rate_hz``."""
+    def edit(text: str) -> str:
+        text, n = re.subn(r"(?m)^rate_hz = [0-9.]+", f"rate_hz = {rate_hz!r}", text, count=1)
+        assert n == 1, "rig.toml: no gateway.rate_hz"
+        return text
+    return edit
+
+
+def test_late_tpdos_enter_the_safe_state(tmp_path):
+    """pot3's TPDO held by the bus until 1.2 ms before the next SYNC: at 100 Hz (its own
+    system) 8.8 ms after its own, after that cycle's 7.5 ms read (loop.collect_frac 0.75) and
+    on the bus before the next SYNC, with a millisecond to spare on either side whatever the
+    devices' answer time and the loop's lateness on this machine: missing at every read ->
+    the missing-cycles (or late-share) fault. (At 500 Hz the window between the read and the
+    next SYNC is 0.5 ms, as wide as a loaded machine's jitter. A fixed delay lands wherever
+    the machine's answer time puts it: inside a later cycle's collect window it looks like a
+    slow answer to that cycle's SYNC; no PDO without a SYNC counter tells them apart;
+    bench/faults.py's tpdo_late_5ms.)"""
+    with System(tmp_path, "flate", tolerant=True, rig_edit=_at_rate(100.0)) as s:
         t0 = _compensating(s)
-        assert s.bus_fault({"op": "delay", "cob_id": POT3, "delay_ms": delay_ms})["ok"]
+        assert s.bus_fault({"op": "delay", "cob_id": POT3, "before_sync_ms": 1.2})["ok"]
         try:
-            if wait_for(lambda t0=t0: s.operator.health_since(t0, "safe_state"), 12.0):
-                ev = s.operator.health_since(t0, "safe_state")[0]
-                rule = s.bus_fault({"op": "list"})["rules"][0]
-                assert rule["delayed"] > 0 and rule["delayed"] == rule["matched"], rule     # every pot3 frame, late
+            assert wait_for(lambda: s.operator.health_since(t0, "safe_state"), 20.0), (
+                "late TPDOs never entered the safe state: " + repr(s.operator.health_since(t0)))
+            ev = s.operator.health_since(t0, "safe_state")[0]
+            rule = s.bus_fault({"op": "list"})["rules"][0]
+            assert rule["delayed"] > 0 and rule["delayed"] >= rule["matched"] - 2, rule     # every pot3 frame, late
         finally:
             assert s.bus_fault({"op": "clear"})["ok"]
-        if ev is not None:
-            break
-    assert ev is not None, "late TPDOs never entered the safe state: " + repr(s.operator.health_since(t0))
-    assert (ev["fault_kind"], ev["fault_source"]) in (("input_late", "pot3 TPDO1"), ("input_silent", "pot3 TPDO1")), ev
-    assert s.compensate(15.0), s.operator.last_state().get("faults")
+        assert (ev["fault_kind"], ev["fault_source"]) in (("input_late", "pot3 TPDO1"), ("input_silent", "pot3 TPDO1")), ev
+        assert s.compensate(15.0), s.operator.last_state().get("faults")      # cleared: back to compensating
 
 
 def test_wrong_dlc_frames_are_dropped_then_the_device_is_silent(system):

@@ -22,6 +22,7 @@ from vcan_support import (
     candump,
     guest_system,
     ip_link,
+    kernel_drops,
     per_sync_counts,
     read_candump_log,
     rig_edit,
@@ -69,6 +70,7 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
     log = tmp_path / "gateway.log"
     with candump(log):
         _compensating(s)
+        drops0 = kernel_drops()
         t_on = time.time()
         time.sleep(4.0)
         before = _bus_counters(s)
@@ -82,6 +84,7 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         assert st.get("mode") == "compensate" and not st.get("safe"), f"the flood stopped compensation: {st}"
         assert s.operator.command("stop").get("accepted")
         t_stop = time.time()
+        dropped = kernel_drops() - drops0
         assert s.wait_state(lambda d: d.get("stopped") and d.get("mode") == "idle", t_stop, 20.0)
         refused = s.operator.command("mode", mode="compensate")            # latched until reset
         assert not refused.get("accepted") and "latched" in refused.get("reason", ""), refused
@@ -100,12 +103,19 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
     # every TPDO (7 devices answer) and every RPDO of the rig file at the SYNC rate: as many of
     # each as there were SYNCs (within 10 %), and most of them in their own SYNC's window. The
     # share per window is bounded loosely: in the emulated guest, under load, a device's answer
-    # slips past the next SYNC now and then (66 % once per window was seen, with the count right)
+    # slips past the next SYNC now and then (66 % once per window was seen, with the count right).
+    # Frames the guest's kernel itself dropped (its receive backlog, overrun by the flood: lost
+    # for candump too, whoever sent them) are not the gateway's or the rig's: they are counted
+    # and allowed for; the rig counts the answers its bus refused
     counts = per_sync_counts(frames, rig.gateway.sync_cob_id, tpdos | rpdos, t_on, t_stop)
     assert len(counts) > 50
+    rig_refused = sum(n.get("send_errors", 0) for n in s.rig_fault({"op": "status"})["nodes"].values())
     for cob in sorted(tpdos | rpdos):
         total = sum(c[cob] for c in counts)
-        assert total == pytest.approx(len(counts), rel=0.1), f"0x{cob:03X}: {total} frames in {len(counts)} cycles"
+        assert len(counts) * 0.9 - dropped <= total <= len(counts) * 1.1, (
+            f"0x{cob:03X}: {total} frames in {len(counts)} cycles; the kernel dropped {dropped} frames, "
+            f"the rig's bus refused {rig_refused} node answers; per id: "
+            + " ".join(f"{c:03X}:{sum(x[c] for x in counts)}" for c in sorted(tpdos | rpdos)))
         once = sum(c[cob] == 1 for c in counts) / len(counts)
         assert once >= 0.5, f"0x{cob:03X} once per SYNC in only {100 * once:.0f} % of {len(counts)} cycles"
     # the master's heartbeat, never silent for as long as the valves tolerate

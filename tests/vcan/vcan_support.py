@@ -165,6 +165,14 @@ def read_candump_log(path: Path) -> list[Frame]:
             for m in can.LogReader(str(path)) if not m.is_error_frame]
 
 
+def kernel_drops() -> int:
+    """Frames this kernel's receive backlog dropped since boot (all CPUs: the second column
+    of /proc/net/softnet_stat). A vcan frame dropped there is lost for every socket, candump
+    included, whoever sent it: in the emulated guest a flood can overrun the backlog."""
+    with open("/proc/net/softnet_stat", encoding="ascii") as f:
+        return sum(int(line.split()[1], 16) for line in f if line.strip())
+
+
 def per_sync_counts(frames: list[Frame], sync_cob: int, ids: set[int], t0: float, t1: float) -> list[dict[int, int]]:
     """For each interval between two SYNCs inside [t0, t1]: how many frames of each id in ``ids``."""
     syncs = [f.t_s for f in frames if f.cob_id == sync_cob and t0 <= f.t_s <= t1]

@@ -1,0 +1,68 @@
+"""The simulated nodes' SYNC answer (simulated_bus.nodes.SyncResponder): sent frame by frame
+with a bounded wait for the transmit queue; an answer the bus refuses is counted per node
+that had a frame in it, never raised into the bus's notifier (where canopen would only log
+it and the loss would go unseen)."""
+
+from __future__ import annotations
+
+import threading
+
+import can
+
+from simulated_bus.nodes import SYNC_SEND_TIMEOUT_S, SyncResponder
+
+
+class _Bus(can.BusABC):
+    def __init__(self, refuse: bool) -> None:
+        self.refuse = refuse
+        self.sent: list[tuple[int, float | None]] = []
+        super().__init__(channel="fake")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.refuse:
+            raise can.CanOperationError("Transmit buffer full")
+        self.sent.append((msg.arbitration_id, timeout))
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+class _Network:
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.send_lock = threading.Lock()
+        self.subscribed: dict[int, object] = {}
+
+    def subscribe(self, cob_id: int, cb) -> None:
+        self.subscribed[cob_id] = cb
+
+
+class _Node:
+    def __init__(self, cobs: tuple[int, ...]) -> None:
+        self.cobs = cobs
+        self.send_errors = 0
+
+    def on_sync(self, out: list[tuple[int, bytes]]) -> None:
+        out.extend((c, b"\x01\x02") for c in self.cobs)
+
+
+def _answer(refuse: bool) -> tuple[_Bus, list[_Node]]:
+    bus = _Bus(refuse)
+    net = _Network(bus)
+    nodes = [_Node((0x18B,)), _Node(()), _Node((0x18E, 0x28E))]   # the middle one silent
+    SyncResponder(net, nodes, 0x080)
+    net.subscribed[0x080](0x080, b"", 0.0)
+    bus.shutdown()
+    return bus, nodes
+
+
+def test_every_frame_waits_at_most_the_bounded_time_for_the_queue():
+    bus, nodes = _answer(refuse=False)
+    assert bus.sent == [(0x18B, SYNC_SEND_TIMEOUT_S), (0x18E, SYNC_SEND_TIMEOUT_S), (0x28E, SYNC_SEND_TIMEOUT_S)]
+    assert [n.send_errors for n in nodes] == [0, 0, 0]
+
+
+def test_a_refused_answer_is_counted_per_node_that_had_a_frame_in_it_and_not_raised():
+    bus, nodes = _answer(refuse=True)
+    assert bus.sent == []
+    assert [n.send_errors for n in nodes] == [1, 0, 1]
