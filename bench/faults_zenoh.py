@@ -116,13 +116,7 @@ def valves_neutral_time(s: System, t_fault: float) -> float | None:
 def excursion_m(s: System, t0_s: float, t1_s: float, target: list[float] | None = None) -> float | None:
     """Largest distance (m) of the true tool point (the rig's tracker, earth frame) from
     ``target`` (default: the gateway's earth-frame target just before ``t0_s``) in [t0_s, t1_s]."""
-    if target is None:
-        b = _before(s, t0_s)
-        target = b.get("target_earth_m") if b else None
-    tr = s.operator.tracker_between(t0_s, t1_s)
-    if not target or None in target or not tr:
-        return None
-    return max(math.hypot(d["tool_earth_m"][0] - target[0], d["tool_earth_m"][1] - target[1]) for d in tr)
+    return s.operator.tool_error_m(t0_s, t1_s, target)
 
 
 def _loop_rates(s: System, t0_s: float, t1_s: float) -> dict[str, float | None]:
@@ -400,7 +394,11 @@ def run_scenario(s: System, sc: Scenario) -> dict[str, Any]:
 
 
 def _run_fault(s: System, sc: Scenario) -> dict[str, Any]:
+    from bench.faults import settle
+
+    settled = settle(s) if s.operator.last_state().get("mode") == "compensate" else {}
     t_fault, t_end, row = observe_fault(s, sc)
+    row.update(settled)
     w = min(sc.observe_s, 2.0)
     earth = s.operator.last_state().get("mode") == "compensate" or sc.expect_safe
     # like the CAN side: from the fault to the safe state (the error the gateway is
