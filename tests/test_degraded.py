@@ -126,6 +126,36 @@ def test_a_predicted_joint_follows_the_truth_better_than_its_last_value():
     assert pred_err < 0.2 * held_err, (pred_err, held_err)
 
 
+def test_a_predicted_joint_advances_by_the_time_that_passed_when_deadlines_are_skipped():
+    """A loaded machine skips deadlines (overruns): each cycle then stands for more than a
+    period, and the valves moved the joint all that time. The prediction steps by the loop
+    clock's time since the previous cycle, not by one period: exactly, and it follows the
+    truth as closely as at the full rate."""
+    def gap_error(skip: bool) -> tuple[float, list[tuple[float, float]]]:
+        r = Rig()
+        if skip:                                  # from here on every cycle covers two periods
+            write = r.hw.write
+            r.hw.write = lambda u, active: (write(u, active), write(u, active))
+            r.cycles(1)
+        steps, err = [], 0.0
+        r.hw.silent = {JOINT_FRAMES["q1_rad"]}
+        r.cycles(1)                                # the first degraded cycle
+        for _ in range(40):
+            q_before, rate = r.loop.q_used[0], r.loop.law.qd_ref[0]
+            t_before = r.hw.t_s
+            r.cycles(1)
+            steps.append((r.loop.q_used[0] - q_before, rate * (r.hw.t_s - t_before)))   # this write: as long as the last
+            err = max(err, abs(r.loop.q_used[0] - r.hw.x[0]))
+        return err, steps
+
+    err_full, _ = gap_error(skip=False)
+    err_skip, steps = gap_error(skip=True)
+    for got, want in steps:                        # dt = 2 periods: the clock between the two cycles
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-15)
+    assert any(abs(want) > 0 for _, want in steps)
+    assert err_skip < 3.0 * err_full + 1e-5, (err_skip, err_full)
+
+
 def test_a_missing_pressure_frame_is_held_and_told():
     r = Rig()
     seen = []

@@ -212,3 +212,20 @@ def test_velocity_estimator_skips_a_nonfinite_joint_and_bridges_the_gap():
     est.update((1.004, 0.008, -math.inf))       # joint 2 back: difference over the two periods
     assert est.qd[1] == pytest.approx(1.5) and est.qd[2] == 0.0
     assert est.skipped == [1, 1, 1]
+
+
+def test_velocity_estimator_takes_the_time_each_update_stands_for():
+    """A loop that skipped deadlines updates less often: the difference is over the time that
+    passed (dt_s), not the nominal period, and a gap is bridged over its time."""
+    est = VelocityEstimator(0.002, 1e9)         # no filtering: the estimate is the backward difference
+    est.update((0.0, 0.0, 0.0))
+    est.update((0.004, 0.0, 0.0), dt_s=0.004)   # one deadline skipped: 4 ms, 1 rad/s
+    assert est.qd == pytest.approx([1.0, 0.0, 0.0])
+    est.update((math.nan, 0.0, 0.0), dt_s=0.006)
+    est.update((0.024, 0.0, 0.0), dt_s=0.010)   # back after 16 ms in all: 20 mrad over 16 ms
+    assert est.qd[0] == pytest.approx(0.020 / 0.016)
+    filtered = VelocityEstimator(0.002, 10.0)   # the filter's step follows dt too: alpha = dt / (tau + dt)
+    filtered.update((0.0, 0.0, 0.0))
+    filtered.update((0.004, 0.0, 0.0), dt_s=0.004)
+    tau = 1.0 / (2.0 * math.pi * 10.0)
+    assert filtered.qd[0] == pytest.approx(0.004 / (tau + 0.004) * 1.0)

@@ -87,6 +87,7 @@ fresh (the behaviour before issue 17)."""
 MODES = (IDLE, HOLD, COMPENSATE)
 _COMMAND_FIELDS: dict[str, tuple[str, ...]] = {"mode": ("mode",), "reset": ()}
 RESET_WAIT_S = 5.0          # a reset waits this long for a fault-free cycle (valve fault reset, node re-init)
+MAX_PREDICT_STEP_S = 0.1    # a degraded joint's prediction step: the time since the previous cycle, up to this
 
 
 @dataclass(slots=True)
@@ -256,6 +257,7 @@ class ControlLoop:
         self._deg_run = [0] * len(INPUTS)          # consecutive cycles missing or non-finite
         self.nonfinite_inputs = [0] * len(INPUTS)  # non-finite values skipped, total
         self._qpred = [math.nan] * 3               # predicted joint positions while degraded
+        self._t_prev_s = math.nan                  # the loop clock at the previous cycle (s)
         self.q_used = (math.nan, math.nan, math.nan)   # the joint positions the cycle used
         self._mru_deg = 0                          # consecutive compensate cycles, MRU older than max_predict_s
 
@@ -466,6 +468,10 @@ class ControlLoop:
         if m.missing:
             self.stats.incomplete += 1
         now, now_mono = self.clock(), time.monotonic()
+        dt_s = now - self._t_prev_s                # the time this cycle stands for: more than a
+        self._t_prev_s = now                       # period after skipped deadlines
+        if not 0.0 < dt_s <= MAX_PREDICT_STEP_S:
+            dt_s = self.period_s                   # the first cycle, or the clock jumped
         mru4 = self.mru.predict(now, now_mono)
         self._k += 1
         v, deg, nonfinite = self._condition(m, now)
@@ -474,10 +480,10 @@ class ControlLoop:
             q_est = [v[0], v[1], v[2]]
             for j in q_deg:
                 q_est[j] = math.nan
-            qd = self.est.update(q_est)
+            qd = self.est.update(q_est, dt_s)
         else:
-            qd = self.est.update(m.q)              # every joint this cycle's and finite
-        q = self._joints(v, q_deg, qd)
+            qd = self.est.update(m.q, dt_s)        # every joint this cycle's and finite
+        q = self._joints(v, q_deg, qd, dt_s)
         self.q_used = q
         if deg:
             self.stats.degraded += 1
@@ -529,11 +535,13 @@ class ControlLoop:
         ts[6] = time.perf_counter()
         return t_c0, now, mru4
 
-    def _joints(self, v: list[float], q_deg: list[int], qd) -> tuple[float, float, float]:
+    def _joints(self, v: list[float], q_deg: list[int], qd, dt_s: float) -> tuple[float, float, float]:
         """The joint positions the cycle uses: this cycle's where good; for a degraded
         joint under ``predict_ref`` its last good position advanced each cycle by the law's
         joint velocity reference (``predict_est``: by the velocity estimate, held since
-        the last good cycle) while the law runs, else the last good position."""
+        the last good cycle) times ``dt_s``, the loop clock's time since the previous
+        cycle (s; more than a period after skipped deadlines: the valves kept moving the
+        joint meanwhile), while the law runs, else the last good position."""
         if not q_deg:
             return v[0], v[1], v[2]
         q = [v[0], v[1], v[2]]
@@ -545,7 +553,7 @@ class ControlLoop:
             for j in q_deg:
                 if self._deg_run[j] == 1 or qp[j] != qp[j]:
                     qp[j] = v[j]                   # the last good position
-                qp[j] += rate[j] * self.period_s
+                qp[j] += rate[j] * dt_s
                 q[j] = qp[j]
         return q[0], q[1], q[2]
 
