@@ -179,8 +179,8 @@ class BusFaults:
         return last + period
 
     def _saw_sync(self, sy: list[float], now: float) -> None:
-        """A SYNC passed: its period is the median-like running estimate of the intervals
-        (an interval over 1.5 periods, a skipped cycle, does not count)."""
+        """A SYNC passed: the period is a running average of the intervals (weight 0.1 for
+        the newest; an interval over 1.5 periods, a skipped cycle, does not count)."""
         last, period = sy
         dt = now - last
         if dt == dt and dt > 0.0:

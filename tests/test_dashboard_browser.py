@@ -94,9 +94,16 @@ def _attr(pg, sel: str, name: str) -> str:
     return pg.get_attribute(sel, name) or ""
 
 
-def _state_at(op, t_s: float) -> dict | None:
-    with op.lock:
-        return next((d for d in reversed(op.states) if d.get("t_s") == t_s), None)
+def _state_at(op, t_s: float, timeout_s: float = 3.0) -> dict | None:
+    """The operator's state sample with this ``t_s``. The page and the operator are two
+    Zenoh subscribers: the page may show a sample a moment before the operator has it, so
+    wait for it (bounded); None if it never comes."""
+    def find() -> dict | None:
+        with op.lock:
+            return next((d for d in reversed(op.states) if d.get("t_s") == t_s), None)
+
+    wait_for(lambda: find() is not None, timeout_s)
+    return find()
 
 
 def test_page_shows_live_telemetry_that_matches_zenoh(system, page, tmp_path):
