@@ -102,8 +102,7 @@ def rms_against_normal(s: System, t_fault: float, t_end: float) -> dict[str, Any
     before the fault (ending 0.2 s before it, the target of the same state), and their
     ratio (the "no worse than twice the normal error" of a fault without a safe state)."""
     w = t_end - t_fault
-    before = _states(s, t1_s=t_fault)
-    target = before[-1].get("target_earth_m") if before else None
+    target = s.operator.target_before(t_fault)
     rms = s.operator.tool_error_rms_m(t_fault, t_end, target)
     normal = s.operator.tool_error_rms_m(t_fault - 0.2 - w, t_fault - 0.2, target)
     return {"rms_mm": None if rms is None else 1e3 * rms, "normal_rms_mm": None if normal is None else 1e3 * normal,

@@ -38,7 +38,7 @@ from simulated_bus.mru_faults import fault_key
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import VALVE_TPDO_IDS, Scenario, System, event_time, observe_fault, wait_for
 
-__all__ = ["MEASURES", "SCENARIOS", "excursion_m", "run_scenario", "valves_neutral_time"]
+__all__ = ["MEASURES", "SCENARIOS", "run_scenario", "valves_neutral_time"]
 
 _STATE: dict[tuple[int, str], Any] = {}      # per (system, scenario): what inject left for clear/measure
 _CHILDREN: list[contextlib.AbstractContextManager] = []
@@ -111,12 +111,6 @@ def valves_neutral_time(s: System, t_fault: float) -> float | None:
         if len(neutral) == len(VALVE_TPDO_IDS) and all(neutral.values()):
             return fr.t_s
     return None
-
-
-def excursion_m(s: System, t0_s: float, t1_s: float, target: list[float] | None = None) -> float | None:
-    """Largest distance (m) of the true tool point (the rig's tracker, earth frame) from
-    ``target`` (default: the gateway's earth-frame target just before ``t0_s``) in [t0_s, t1_s]."""
-    return s.operator.tool_error_m(t0_s, t1_s, target)
 
 
 def _loop_rates(s: System, t0_s: float, t1_s: float) -> dict[str, float | None]:
@@ -404,10 +398,10 @@ def _run_fault(s: System, sc: Scenario) -> dict[str, Any]:
     # like the CAN side: from the fault to the safe state (the error the gateway is
     # answerable for; after it the valves are neutral and the tool rides with the base)
     safe_at = t_fault + row["safe_s"] if row.get("safe_s") is not None else t_end
-    ex = excursion_m(s, t_fault, safe_at) if "hold" not in sc.name else None     # hold: earth target is moot
-    base = excursion_m(s, t_fault - 0.2 - min(w, 0.5), t_fault - 0.2) if earth else None
+    ex = s.operator.tool_error_m(t_fault, safe_at) if "hold" not in sc.name else None     # hold: earth target is moot
+    base = s.operator.tool_error_m(t_fault - 0.2 - min(w, 0.5), t_fault - 0.2) if earth else None
     row["excursion_mm"] = None if ex is None else 1e3 * ex
-    whole = excursion_m(s, t_fault, t_end) if "hold" not in sc.name else None
+    whole = s.operator.tool_error_m(t_fault, t_end) if "hold" not in sc.name else None
     row["window_mm"] = None if whole is None else 1e3 * whole          # over the whole observation window
     row["baseline_mm"] = None if base is None else 1e3 * base
     if sc.name in MEASURES:

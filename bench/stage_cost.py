@@ -50,6 +50,7 @@ import time
 import can
 
 from bench.law_cost import inputs as law_inputs
+from bench.wire_time import pct
 from devices.cia301 import HB_OPERATIONAL, cob_heartbeat
 from devices.config import default_rig_config
 from devices.deviceset import DeviceSet, make_driver, send_frames
@@ -222,11 +223,6 @@ def wait_readable(sock: socket.socket, timeout_s: float = 1.0) -> None:
 
 # ---------------------------------------------------------------------- statistics
 
-def pct(sorted_us: list[float], p: float) -> float:
-    """The p-th percentile (nearest rank) of sorted per-call times (us)."""
-    return sorted_us[min(len(sorted_us) - 1, max(0, math.ceil(p / 100.0 * len(sorted_us)) - 1))]
-
-
 class Figures:
     """Per-call times (us) of every named stage or part, repeat by repeat."""
 
@@ -235,11 +231,10 @@ class Figures:
         self.order: list[str] = []
 
     def add(self, name: str, calls_us: list[float]) -> None:
-        s = sorted(calls_us)
         if name not in self.runs:
             self.runs[name] = []
             self.order.append(name)
-        self.runs[name].append((pct(s, 50), pct(s, 99)))
+        self.runs[name].append((pct(calls_us, 0.50), pct(calls_us, 0.99)))
 
     def summary(self, name: str) -> tuple[float, float, float, float]:
         """(median_us, p99_us, min median_us, max median_us) over the repeats."""

@@ -173,11 +173,6 @@ class BusFaults:
         for k in keep:
             self._syncs.setdefault(k, [math.nan, math.nan])
 
-    def _next_sync(self, channel: str, sync_cob_id: int) -> float:
-        """The predicted monotonic time of the next SYNC on ``channel`` (nan: not known yet)."""
-        last, period = self._syncs[(channel, sync_cob_id)]
-        return last + period
-
     def _saw_sync(self, sy: list[float], now: float) -> None:
         """A SYNC passed: the period is a running average of the intervals (weight 0.1 for
         the newest; an interval over 1.5 periods, a skipped cycle, does not count)."""
@@ -308,9 +303,9 @@ class BusFaults:
             hexdata = (hexdata + b"00" * 8)[:2 * rule.dlc]
             rule.rewritten += 1
         if rule.before_sync_s is not None:
-            nxt = self._next_sync(channel, rule.sync_cob_id)
+            last, period = self._syncs[(channel, rule.sync_cob_id)]
+            nxt = last + period                            # the next SYNC (nan: fewer than two seen)
             if nxt == nxt:
-                period = self._syncs[(channel, rule.sync_cob_id)][1]
                 while nxt - rule.before_sync_s <= now:      # that SYNC is (nearly) due: the one after it
                     nxt += period
                 rule.delayed += 1

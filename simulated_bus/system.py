@@ -164,14 +164,18 @@ class Operator:
         with self.lock:
             return [d for d in self.tracker if t0_s <= d["t_s"] <= t1_s]
 
+    def target_before(self, t_s: float) -> list[float] | None:
+        """The gateway's earth-frame target (m) in its last state received before ``t_s``."""
+        with self.lock:
+            d = next((d for d in reversed(self.states) if d["_rx_s"] <= t_s), None)
+        return d.get("target_earth_m") if d else None
+
     def tool_errors_m(self, t0_s: float, t1_s: float, target: list[float] | None = None) -> list[float]:
         """Distances (m) of the true tool point (the rig's tracker samples in [t0_s, t1_s],
-        earth frame) from ``target`` (default: the gateway's earth-frame target in its last
-        state received before ``t0_s``); empty without a target or tracker samples."""
+        earth frame) from ``target`` (default: :meth:`target_before` ``t0_s``); empty
+        without a target or tracker samples."""
         if target is None:
-            with self.lock:
-                before = [d for d in self.states if d["_rx_s"] <= t0_s]
-            target = before[-1].get("target_earth_m") if before else None
+            target = self.target_before(t0_s)
         tr = self.tracker_between(t0_s, t1_s)
         if not target or None in target:
             return []

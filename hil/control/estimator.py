@@ -25,14 +25,11 @@ __all__ = ["VelocityEstimator"]
 class VelocityEstimator:
     """Filtered backward difference for three joints (rad/s, rad/s, m/s)."""
 
-    __slots__ = ("_alpha", "_dt", "_gap", "_inv_dt", "_q", "_tau", "qd", "skipped")
+    __slots__ = ("_dt", "_gap", "_q", "_tau", "qd", "skipped")
 
     def __init__(self, dt_s: float, cutoff_hz: float) -> None:
-        tau = 1.0 / (2.0 * pi * cutoff_hz)
-        self._tau = tau
-        self._dt = dt_s
-        self._alpha = dt_s / (tau + dt_s)
-        self._inv_dt = 1.0 / dt_s
+        self._tau = 1.0 / (2.0 * pi * cutoff_hz)
+        self._dt = dt_s                    # the nominal period (s)
         self._q = [nan, nan, nan]          # last good position per joint (nan: none yet)
         self._gap = [0.0, 0.0, 0.0]        # time (s) of the skipped updates since it
         self.qd = [0.0, 0.0, 0.0]
@@ -45,10 +42,7 @@ class VelocityEstimator:
         (a loop that skipped deadlines): the difference and the filter use it."""
         prev, gap, qd = self._q, self._gap, self.qd
         dt = self._dt if dt_s is None else dt_s
-        if dt == self._dt:
-            a, k = self._alpha, self._inv_dt
-        else:
-            a, k = dt / (self._tau + dt), 1.0 / dt
+        a, k = dt / (self._tau + dt), 1.0 / dt
         for i in range(3):
             qi = q[i]
             if qi - qi != 0.0:             # NaN or +-inf: skipped, estimate and position held

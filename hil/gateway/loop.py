@@ -87,7 +87,8 @@ fresh (the behaviour before issue 17)."""
 MODES = (IDLE, HOLD, COMPENSATE)
 _COMMAND_FIELDS: dict[str, tuple[str, ...]] = {"mode": ("mode",), "reset": ()}
 RESET_WAIT_S = 5.0          # a reset waits this long for a fault-free cycle (valve fault reset, node re-init)
-MAX_PREDICT_STEP_S = 0.1    # a degraded joint's prediction step: the time since the previous cycle, up to this
+MAX_PREDICT_STEP_S = 0.1    # the time a cycle may stand for (s): the step of a degraded joint's prediction and
+                            # of the velocity estimate; longer (a clock jump) counts as one period
 
 
 @dataclass(slots=True)

@@ -42,6 +42,7 @@ __all__ = ["DeviceSetHardware", "GatewayProcess", "live_config", "refuse_if_gate
 
 _log = logging.getLogger(__name__)
 
+
 class DeviceSetHardware:
     """The loop's Hardware protocol over a started :class:`DeviceSet`.
 
