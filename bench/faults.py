@@ -109,11 +109,11 @@ def rms_against_normal(s: System, t_fault: float, t_end: float) -> dict[str, Any
             "rms_ratio": rms / normal if rms is not None and normal else None}
 
 
-def settle(s: System) -> dict[str, Any]:
+def settle(s: System, hold_s: float = SETTLE_HOLD_S) -> dict[str, Any]:
     """Wait (at most SETTLE_TIMEOUT_S) until the tool error has stayed within SETTLE_MM for
-    SETTLE_HOLD_S: the row's ``settled`` and ``settle_s`` say whether and how long it took."""
+    ``hold_s``: the row's ``settled`` and ``settle_s`` say whether and how long it took."""
     t = time.time()
-    e = s.operator.wait_settled(SETTLE_MM * 1e-3, hold_s=SETTLE_HOLD_S, timeout_s=SETTLE_TIMEOUT_S)
+    e = s.operator.wait_settled(SETTLE_MM * 1e-3, hold_s=hold_s, timeout_s=SETTLE_TIMEOUT_S)
     return {"settled": e is not None, "settle_s": time.time() - t}
 
 
@@ -239,7 +239,9 @@ def run_scenario(s: System, sc: Scenario, measures: dict[str, Callable] | None =
                 return {"name": sc.name, "error": "could not enter compensate before the fault"}
     since = s.compensating_since() or time.time()
     time.sleep(max(0.5, since + RAMP_S + 1.0 - time.time()))     # past the ramp, then a baseline
-    settled = settle(s)
+    # a fault compensation rides through is judged against the normal error over as long a
+    # window before it (rms_against_normal): that whole window must be settled too
+    settled = settle(s, SETTLE_HOLD_S if sc.expect_safe else max(SETTLE_HOLD_S, sc.observe_s + 0.5))
     t_fault, t_end, row = observe_fault(s, sc)
     row.update(settled)
     safe_at = t_fault + row["safe_s"] if row["safe_s"] is not None else t_end
