@@ -11,16 +11,20 @@ Baseline: before the demos, a bare Python loop with the gateway's period, timing
 rule (sleep, spin, skip missed deadlines) and scheduling priority, doing nothing,
 alone on the machine for --baseline-s: its lateness p99 and overrun fraction are
 the floor of this machine, what no program could beat here. Each timing figure is printed
-with its ratio to that floor.
+with its ratio to that floor. The SYNC -> RPDO figures have a floor of their own,
+measured next: the demo's bus path with the same frames, processes and priorities and
+no application work in it (bench/sync_path_floor.py, --path-cycles SYNC cycles).
 
-    python bench/demo_targets.py [--duration 30] [--repeats 3] [--baseline-s 10]
+    python bench/demo_targets.py [--duration 30] [--repeats 3] [--baseline-s 10] [--path-cycles 3000]
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -28,10 +32,14 @@ from hil.link.rt import sched_fifo
 from hil.model.params import load_config
 from hil.tools.demo import run_demo
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))      # its sibling, run as a script or with -m
+from sync_path_floor import measure as sync_path_floor  # noqa: E402
+
 TARGETS = [  # key, label, scale, unit, limit (<=)
     ("loop_lateness_p99_us", "loop lateness p99", 1.0, "us", 300.0),
     ("overrun_frac", "overruns", 100.0, "%", 0.5),
     ("skipped_frac", "skipped deadlines", 100.0, "%", None),
+    ("incomplete_frac", "incomplete inputs", 100.0, "%", None),   # cycles whose TPDOs were not all in by collect_frac
     ("compute_p99_us", "compute p99", 1.0, "us", 200.0),
     ("error_ratio", "error / heave", 100.0, "%", 5.0),
     ("cpu_frac", "gateway CPU", 100.0, "% core", 40.0),
@@ -45,6 +53,8 @@ TARGETS = [  # key, label, scale, unit, limit (<=)
 def _derived(s: dict) -> dict:
     """The summary with the SYNC -> RPDO figures as excess over the wire floor."""
     s = dict(s)
+    if s.get("cycles"):
+        s["incomplete_frac"] = (s.get("incomplete") or 0) / s["cycles"]
     floor = s.get("wire_floor_us")
     for q in ("p50", "p99"):
         v = s.get(f"sync_to_rpdo_{q}_us")
@@ -122,6 +132,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--baseline-s", type=float, default=10.0)
+    ap.add_argument("--path-cycles", type=int, default=3000)
     a = ap.parse_args()
     cfg = load_config(None)
     b = baseline(a.baseline_s, 1.0 / 500.0, cfg.loop.spin_s, cfg.loop.rt_priority)
@@ -131,6 +142,10 @@ def main() -> None:
           f"skipped {100 * b['skipped_frac']:.2f} % of deadlines, "
           f"{b['gaps_10ms']} gaps > 10 ms, longest {b['max_gap_ms']:.1f} ms\n"
           f"  a fixed {b['work_p50_us']:.0f} us (median) of Python work each cycle: p99 {b['work_p99_us']:.0f} us")
+    path = sync_path_floor(a.path_cycles, 500.0)
+    print(f"path floor: the demo's bus path with no application work, {a.path_cycles} SYNC cycles: SYNC -> RPDO "
+          f"p50 {path['sync_to_rpdo_p50_over_floor_us']:.0f} us, p99 {path['sync_to_rpdo_p99_over_floor_us']:.0f} us "
+          f"above the wire floor of {path['wire_floor_us']:.0f} us")
     runs = []
     for i in range(a.repeats):
         s = _derived(run_demo(a.duration, None, progress=False))
@@ -140,7 +155,9 @@ def main() -> None:
         print(f"run {i + 1}: {vals}  faults {s.get('faults')}")
     print()
     floor = {"loop_lateness_p99_us": b["lateness_p99_us"], "overrun_frac": 100 * b["overrun_frac"],
-             "skipped_frac": 100 * b["skipped_frac"], "compute_p99_us": b["work_p99_us"]}
+             "skipped_frac": 100 * b["skipped_frac"], "compute_p99_us": b["work_p99_us"],
+             "sync_to_rpdo_p50_over_floor_us": path["sync_to_rpdo_p50_over_floor_us"],
+             "sync_to_rpdo_p99_over_floor_us": path["sync_to_rpdo_p99_over_floor_us"]}
     for k, lab, sc, u, lim in TARGETS:
         v = [r[k] * sc for r in runs if r.get(k) is not None]
         if not v:
@@ -148,8 +165,9 @@ def main() -> None:
             continue
         med = statistics.median(v)
         verdict = "no target" if lim is None else f"target <= {lim:g}: {'PASS' if med <= lim else 'FAIL'}"
-        base = (f"; the bare loop's floor here {floor[k]:.2f}, ratio {med / floor[k]:.2f}"
-                if k in floor and floor[k] > 0 else "")
+        what = "the path floor" if k.startswith("sync_to_rpdo") else "the bare loop's floor"
+        base = (f"; {what} here {floor[k]:.2f}, ratio {med / floor[k]:.2f}"
+                if floor.get(k) is not None and floor[k] > 0 else "")
         print(f"{lab:18}: median {med:8.2f} {u:6} (min {min(v):.2f}, max {max(v):.2f}); {verdict}{base}")
 
 if __name__ == "__main__":

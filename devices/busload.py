@@ -70,6 +70,14 @@ class BusBudget:
         rpdo_bits = next((f.bits for f in self.frames if f.kind == "rpdo"), 0)
         return (self.frames[0].bits + tpdo_bits + rpdo_bits) / self.bitrate
 
+    def latency_probe(self) -> SyncToRpdo:
+        """A :class:`SyncToRpdo` for this cycle's SYNC and valve RPDOs, measured as
+        :attr:`wire_floor_s` is defined."""
+        rpdo = [f for f in self.frames if f.kind == "rpdo"]
+        return SyncToRpdo(self.frames[0].cob_id, [f.cob_id for f in rpdo],
+                          sync_duration_s=self.frames[0].bits / self.bitrate,
+                          rpdo_duration_s=max((f.bits for f in rpdo), default=0) / self.bitrate)
+
     @property
     def ok(self) -> bool:
         return self.load_frac <= self.max_load_frac
@@ -123,38 +131,66 @@ class SyncToRpdo:
     :meth:`feed` every frame (COB-id, bus time) in bus order. Each SYNC starts a cycle; the
     first frame after it with one of ``rpdo_ids`` ends it; a cycle with no RPDO before the
     next SYNC counts as ``unanswered``. The last ``keep`` latencies are kept.
+
+    A late answer can reach the wire after the next SYNC: the RPDO waits for a busy wire
+    (the TPDOs of a slow cycle) while the next SYNC comes, and SYNC wins the arbitration.
+    An RPDO that is the very first frame after a SYNC and back to back with it (it ends at
+    most ``rpdo_duration_s``, the longest RPDO's time on the wire, after the SYNC), while the
+    cycle before is still unanswered, is that cycle's answer: its latency is taken from that cycle's SYNC (more
+    than a period), counted in ``late_answers`` and no longer as unanswered. (Taken as this
+    cycle's, it would read as SYNC + RPDO back to back, well under the wire floor.)
     """
 
-    __slots__ = ("_t_sync", "latencies_s", "rpdo_ids", "sync_duration_s", "sync_id", "syncs", "unanswered")
+    __slots__ = ("_first", "_t_prev", "_t_sync", "_t_sync_end", "late_answers", "latencies_s", "rpdo_duration_s",
+                 "rpdo_ids", "sync_duration_s", "sync_id", "syncs", "unanswered")
 
     def __init__(self, sync_id: int, rpdo_ids: tuple[int, ...] | frozenset[int], sync_duration_s: float = 0.0,
-                 keep: int = 200_000) -> None:
+                 keep: int = 200_000, rpdo_duration_s: float = 0.0) -> None:
         from collections import deque
 
         self.sync_id = sync_id
         self.sync_duration_s = sync_duration_s
+        self.rpdo_duration_s = rpdo_duration_s
         self.rpdo_ids = frozenset(rpdo_ids)
         self.latencies_s: deque[float] = deque(maxlen=keep)
         self.syncs = 0
         self.unanswered = 0
-        self._t_sync: float | None = None
+        self.late_answers = 0
+        self._t_sync: float | None = None      # start of this cycle's SYNC, until its RPDO
+        self._t_prev: float | None = None      # start of the SYNC before, if that cycle is unanswered
+        self._first = False                    # no frame yet since this cycle's SYNC
+        self._t_sync_end = 0.0
 
     def feed(self, cob_id: int, t_s: float) -> None:
         if cob_id == self.sync_id:
+            self._t_prev = self._t_sync
             if self._t_sync is not None:
                 self.unanswered += 1
             self.syncs += 1
             self._t_sync = t_s - self.sync_duration_s
-        elif self._t_sync is not None and cob_id in self.rpdo_ids:
+            self._t_sync_end = t_s
+            self._first = True
+            return
+        first, self._first = self._first, False
+        if cob_id not in self.rpdo_ids:
+            return
+        if first and self._t_prev is not None and t_s - self._t_sync_end <= self.rpdo_duration_s + 1e-6:
+            # the cycle before's answer, queued behind this SYNC
+            self.latencies_s.append(t_s - self._t_prev)
+            self.unanswered -= 1
+            self.late_answers += 1
+            self._t_prev = None
+        elif self._t_sync is not None:
             self.latencies_s.append(t_s - self._t_sync)
             self._t_sync = None
 
     def percentiles_us(self) -> dict[str, float | int | None]:
-        """``sync_to_rpdo_p50_us``, ``sync_to_rpdo_p99_us`` (None without data), and the counts."""
+        """``sync_to_rpdo_p50_us``, ``sync_to_rpdo_p99_us`` (None without data), and the counts
+        (cycles with a latency, unanswered SYNCs, answers that came after the next SYNC)."""
         xs = sorted(self.latencies_s)
 
         def q(f: float) -> float | None:
             return round(xs[min(len(xs) - 1, int(f * len(xs)))] * 1e6, 1) if xs else None
 
         return {"sync_to_rpdo_p50_us": q(0.5), "sync_to_rpdo_p99_us": q(0.99), "sync_to_rpdo_cycles": len(xs),
-                "sync_unanswered": self.unanswered}
+                "sync_unanswered": self.unanswered, "sync_late_answers": self.late_answers}

@@ -55,6 +55,12 @@ __all__ = ["RigRunner", "device_filters"]
 
 _NMT_RESETS = (0x81, 0x82)     # NMT reset node, reset communication
 
+BASE_TABLE_S = 0.05
+"""Span of one table of base motion (s). The table is computed while the model thread
+holds the interpreter, and a SYNC that arrives meanwhile waits for it: 51 samples take
+about 0.25 ms here, 201 samples (0.2 s) took 1.8 ms, longer than a 500 Hz cycle's
+answer window, for no saving (4.7 against 9.2 us a sample)."""
+
 
 def device_filters(rig: RigConfig) -> list[dict]:
     """The acceptance filters of the simulated devices together (python-can's
@@ -106,10 +112,11 @@ class RigRunner:
         self.error: BaseException | None = None
 
     def _base_at(self, t_s: float):
-        """Base motion at platform time t, from a table computed 0.2 s at a time (one numpy call)."""
+        """Base motion at platform time t, from a table of 1 ms samples computed
+        ``BASE_TABLE_S`` at a time (one numpy call)."""
         tab = self._base_table
-        if tab is None or not tab[0] <= t_s < tab[0] + 0.2 - 1e-3:
-            ts = t_s + np.arange(201) * 1e-3
+        if tab is None or not tab[0] <= t_s < tab[0] + BASE_TABLE_S - 1e-3:
+            ts = t_s + np.arange(round(BASE_TABLE_S * 1e3) + 1) * 1e-3
             p = self.platform.sample(ts)
             tab = (t_s, list(zip(p.pitch_rad.tolist(), p.pitch_rate_rad_s.tolist(), p.pitch_acc_rad_s2.tolist(),
                                  p.base_acc_x_m_s2.tolist(), p.base_acc_y_m_s2.tolist())))

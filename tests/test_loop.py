@@ -316,3 +316,63 @@ def test_a_running_loop_reports_every_stage_in_its_summary_and_telemetry():
     assert all(v["p99"] >= v["p50"] >= 0.0 for v in summary["stages_us"].values())
     assert summary["stages_us"]["telemetry"]["p99"] > 0.0       # some cycles published a sample
     assert samples and set(samples[-1]["loop"]["stages_us"]) == set(STAGES)
+
+
+def _cycling(h: Harness, on_cycle=None):
+    """The harness's loop cycling in a thread (1 ms of real time per cycle), as hil run's
+    loop does beside the thread that asks for the start mode; returns its stop function."""
+    import threading
+
+    stop = threading.Event()
+
+    def run() -> None:
+        k = 0
+        while not stop.is_set():
+            if k % 5 == 0:
+                h.offer_mru()
+            h.loop.cycle()
+            if on_cycle is not None:
+                on_cycle()
+            k += 1
+            time.sleep(0.001)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+
+    def halt() -> None:
+        stop.set()
+        th.join(5.0)
+    return halt
+
+
+def test_the_start_mode_is_asked_again_when_the_cycle_refuses_it_for_want_of_a_joint_reading():
+    from hil.gateway.process import enter_mode
+
+    h = Harness()
+    h.hw.silent = {"encoder1 TPDO1"}          # joint 1 not read yet: the first cycles have no q1
+    h.run(0.02)                               # MRU fresh, far from the silent-input fault (50 cycles)
+    assert not h.loop.safe
+
+    def first_reading_after_a_refusal() -> None:
+        if any(e.get("event") == "mode_refused" for e in h.health):
+            h.hw.silent = set()
+
+    halt = _cycling(h, first_reading_after_a_refusal)
+    try:
+        why = enter_mode(h.loop, COMPENSATE, timeout_s=20.0)
+    finally:
+        halt()
+    refused = [e for e in h.health if e.get("event") == "mode_refused"]
+    assert refused and refused[0]["mode"] == COMPENSATE      # the first request was accepted, then refused
+    assert why is None and h.loop.mode == COMPENSATE
+
+
+def test_the_start_mode_gives_up_at_once_on_a_latched_stop_and_says_why():
+    from hil.gateway.process import enter_mode
+
+    h = Harness()
+    h.run(0.2)
+    assert h.loop.command("stop", {})["accepted"]
+    h.run(0.1)
+    why = enter_mode(h.loop, COMPENSATE, timeout_s=20.0)
+    assert why == "stop is latched: send reset first" and h.loop.mode == IDLE

@@ -209,6 +209,35 @@ def test_sync_to_rpdo_takes_the_first_rpdo_of_each_cycle_from_the_start_of_sync(
     assert got["sync_to_rpdo_p50_us"] == pytest.approx(1255.0) and got["sync_to_rpdo_p99_us"] == pytest.approx(1255.0)
 
 
+def test_an_answer_queued_behind_the_next_sync_is_its_own_cycles_late_answer() -> None:
+    from devices.busload import SyncToRpdo
+
+    p = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, rpdo_duration_s=111e-6)
+    frames = [(0x080, 1.000), (0x18B, 1.0009), (0x215, 1.0012),                    # cycle 1: 1.255 ms
+              (0x080, 1.002), (0x18B, 1.0039),                                     # cycle 2: its RPDO waits...
+              (0x080, 1.004055), (0x215, 1.00415),                                 # ...behind SYNC 3: 2.205 ms
+              (0x18B, 1.0049), (0x215, 1.0051)]                                    # cycle 3: 1.1 ms
+    for cob, t in frames:
+        p.feed(cob, t)
+    assert list(p.latencies_s) == pytest.approx([1.255e-3, 2.205e-3, 1.1e-3])
+    got = p.percentiles_us()
+    assert got["sync_unanswered"] == 0 and got["sync_late_answers"] == 1 and got["sync_to_rpdo_cycles"] == 3
+
+
+def test_an_rpdo_first_after_sync_is_this_cycles_unless_back_to_back_behind_an_unanswered_cycle() -> None:
+    from devices.busload import SyncToRpdo
+
+    p = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, rpdo_duration_s=111e-6)
+    for cob, t in [(0x080, 1.000), (0x215, 1.0012), (0x080, 1.002), (0x215, 1.0035)]:   # a silent rig
+        p.feed(cob, t)
+    assert list(p.latencies_s) == pytest.approx([1.255e-3, 1.555e-3])
+    assert p.late_answers == 0 and p.unanswered == 0
+    q = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, rpdo_duration_s=111e-6)
+    for cob, t in [(0x080, 1.000), (0x080, 1.002), (0x215, 1.0032)]:    # cycle 1 unanswered, 2 answered late
+        q.feed(cob, t)
+    assert list(q.latencies_s) == pytest.approx([1.255e-3]) and q.late_answers == 0 and q.unanswered == 1
+
+
 def test_the_wire_floor_of_the_shipped_rig_is_sync_every_tpdo_and_one_rpdo() -> None:
     from devices.busload import cycle_budget
     from devices.config import load_rig_config

@@ -37,7 +37,7 @@ from hil.link.rt import IO_BELOW_LOOP, sched_fifo
 from hil.model.params import Config
 from hil.model.signals import JOINTS, PRESSURES_A, PRESSURES_B, SUPPLY
 
-__all__ = ["DeviceSetHardware", "GatewayProcess", "live_config", "refuse_if_gateway_alive"]
+__all__ = ["DeviceSetHardware", "GatewayProcess", "enter_mode", "live_config", "refuse_if_gateway_alive"]
 
 
 _log = logging.getLogger(__name__)
@@ -330,6 +330,36 @@ class GatewayProcess:
         self._closers.clear()
         for exc in errors:
             _log.warning("while closing: %s", exc)
+
+
+def enter_mode(loop: ControlLoop, mode: str, timeout_s: float = 10.0, settle_s: float = 0.2,
+               poll_s: float = 0.01) -> str | None:
+    """Ask the loop for ``mode`` until it is in it (``hil run --start-mode``); None once it
+    is, else why not, in one line.
+
+    An accepted ``mode`` command can still be refused by the cycle that applies it: no
+    finite reading of every joint yet (the first cycles' TPDOs not all in), published as
+    ``mode_refused``. So an acceptance is followed by up to ``settle_s`` of looking at
+    ``loop.mode``, and the request is made again while ``timeout_s`` lasts; likewise while
+    the MRU feed is not yet fresh. A latched stop or the safe state ends it at once: the
+    operator's reset, not this start-up request, decides what comes after them."""
+    end = time.monotonic() + timeout_s
+    why = "no answer"
+    while time.monotonic() < end:
+        r = loop.command("mode", {"mode": mode})
+        if r["accepted"]:
+            settled = min(end, time.monotonic() + settle_s)
+            while time.monotonic() < settled:
+                if loop.mode == mode:
+                    return None
+                time.sleep(poll_s)
+            why = "refused by the cycle (no finite reading of every joint yet)"
+        else:
+            why = r.get("reason", "refused")
+            if loop.stopped or loop.safe:
+                return why
+        time.sleep(poll_s)
+    return f"{why}, for {timeout_s:g} s"
 
 
 def realtime_tuning(switch_interval_s: float = 0.0005, rt_priority: int = 0) -> str | None:

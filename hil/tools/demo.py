@@ -191,12 +191,11 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     recording = out / "telemetry.jsonl"
     gw_lines: list[str] = []
     bus_stats: dict = {}
-    from devices.busload import SyncToRpdo, cycle_budget
+    from devices.busload import cycle_budget
     from devices.config import load_rig_config
 
     budget = cycle_budget(load_rig_config(rig_toml))
-    latency = SyncToRpdo(budget.frames[0].cob_id, [f.cob_id for f in budget.frames if f.kind == "rpdo"],
-                         sync_duration_s=budget.frames[0].bits / budget.bitrate)
+    latency = budget.latency_probe()
     with contextlib.ExitStack() as stack:
         stack.enter_context(run_process(python_cmd("-m", "hil", "router", *zargs, *rt), r"hil router:"))
         if socketcand:

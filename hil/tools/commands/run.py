@@ -44,12 +44,11 @@ def _print_nodes(nodes: list[dict]) -> None:
 
 def run(a: argparse.Namespace) -> int:
     import threading
-    import time
 
     from devices.config import load_rig_config
     from devices.deviceset import AnotherMasterError, BusOpenError
     from devices.node import DeviceError
-    from hil.gateway.process import GatewayProcess, install_signal_handlers
+    from hil.gateway.process import GatewayProcess, enter_mode, install_signal_handlers
     from hil.model.params import load_config
 
     rig = load_rig_config(a.rig)
@@ -70,11 +69,10 @@ def run(a: argparse.Namespace) -> int:
         install_signal_handlers(gw)
         if a.start_mode != "idle":
             def request() -> None:
-                end = time.monotonic() + 10.0
-                while time.monotonic() < end:
-                    if gw.loop.command("mode", {"mode": a.start_mode})["accepted"]:
-                        return
-                    time.sleep(0.05)
+                why = enter_mode(gw.loop, a.start_mode)
+                if why is not None:
+                    print(f"hil run: --start-mode {a.start_mode}: not entered ({why}); the loop is in {gw.loop.mode}",
+                          file=sys.stderr, flush=True)
             threading.Thread(target=request, daemon=True).start()
         print(f"hil run: {len(rig.devices)} devices up, loop at {gw.cfg.controller.rate_hz:g} Hz, "
               f"keys hil/{a.rig_name}/...", file=sys.stderr, flush=True)
