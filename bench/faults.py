@@ -17,7 +17,7 @@ scenario (median and p99 over the repeats):
 - excursion: the largest distance of the true tool point (the rig's tracker, earth
   frame) from the gateway's target while the fault lasted (fault -> safe, or the
   observation window), mm; ``base`` is the same over 0.5 s before the fault. Each fault
-  is injected from a settled arm: the error within SETTLE_MM for SETTLE_HOLD_S (waited
+  is injected from a settled arm (System.settle): the error within SETTLE_MM for SETTLE_HOLD_S (waited
   for at most SETTLE_TIMEOUT_S; ``settled`` in the rows, the count in the table). For a
   fault without a safe state also the RMS error over the window against the RMS over as
   long a window before the fault (``rms_ratio``: the normal error's multiple);
@@ -54,14 +54,13 @@ from typing import Any
 
 import numpy as np
 
-from simulated_bus.system import Scenario, System, observe_fault, wait_for
+from simulated_bus.system import SETTLE_HOLD_S, Scenario, System, observe_fault, wait_for
 
 __all__ = ["CAN_SCENARIOS", "nothing_lost", "run_scenario"]
 
 ENC1, ENC2, POT3, PRESS1, PRESS2 = 0x18B, 0x18C, 0x18D, 0x18E, 0x28E
 OWN_IDS = frozenset({0x000, 0x080, 0x701, 0x215, 0x216, 0x217, *range(0x600, 0x680)})   # sent by the gateway
 RAMP_S = 3.0
-SETTLE_MM, SETTLE_HOLD_S, SETTLE_TIMEOUT_S = 0.5, 1.0, 20.0   # each fault from a settled arm (settle())
 
 
 # --------------------------------------------------------------------------- observation
@@ -107,14 +106,6 @@ def rms_against_normal(s: System, t_fault: float, t_end: float) -> dict[str, Any
     normal = s.operator.tool_error_rms_m(t_fault - 0.2 - w, t_fault - 0.2, target)
     return {"rms_mm": None if rms is None else 1e3 * rms, "normal_rms_mm": None if normal is None else 1e3 * normal,
             "rms_ratio": rms / normal if rms is not None and normal else None}
-
-
-def settle(s: System, hold_s: float = SETTLE_HOLD_S) -> dict[str, Any]:
-    """Wait (at most SETTLE_TIMEOUT_S) until the tool error has stayed within SETTLE_MM for
-    ``hold_s``: the row's ``settled`` and ``settle_s`` say whether and how long it took."""
-    t = time.time()
-    e = s.operator.wait_settled(SETTLE_MM * 1e-3, hold_s=hold_s, timeout_s=SETTLE_TIMEOUT_S)
-    return {"settled": e is not None, "settle_s": time.time() - t}
 
 
 # --------------------------------------------------------------------------- CAN scenarios
@@ -241,7 +232,7 @@ def run_scenario(s: System, sc: Scenario, measures: dict[str, Callable] | None =
     time.sleep(max(0.5, since + RAMP_S + 1.0 - time.time()))     # past the ramp, then a baseline
     # a fault compensation rides through is judged against the normal error over as long a
     # window before it (rms_against_normal): that whole window must be settled too
-    settled = settle(s, SETTLE_HOLD_S if sc.expect_safe else max(SETTLE_HOLD_S, sc.observe_s + 0.5))
+    settled = s.settle(SETTLE_HOLD_S if sc.expect_safe else max(SETTLE_HOLD_S, sc.observe_s + 0.5))
     t_fault, t_end, row = observe_fault(s, sc)
     row.update(settled)
     safe_at = t_fault + row["safe_s"] if row["safe_s"] is not None else t_end

@@ -388,9 +388,7 @@ def run_scenario(s: System, sc: Scenario) -> dict[str, Any]:
 
 
 def _run_fault(s: System, sc: Scenario) -> dict[str, Any]:
-    from bench.faults import settle
-
-    settled = settle(s) if s.operator.last_state().get("mode") == "compensate" else {}
+    settled = s.settle() if s.operator.last_state().get("mode") == "compensate" else {}
     t_fault, t_end, row = observe_fault(s, sc)
     row.update(settled)
     w = min(sc.observe_s, 2.0)

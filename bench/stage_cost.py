@@ -57,7 +57,7 @@ from devices.deviceset import DeviceSet, make_driver, send_frames
 from devices.socketcand import SocketcandBus, format_send
 from devices.valve import STATE_ACTIVE, STATE_HOLD, status_word
 from hil.control.law import ToolPointLaw
-from hil.gateway.loop import COMPENSATE, STAGES, ControlLoop
+from hil.gateway.loop import COMPENSATE, COMPUTE_FROM, COMPUTE_TO, STAGES, ControlLoop
 from hil.gateway.mru import MruFilter
 from hil.gateway.process import DeviceSetHardware, live_config
 from hil.model.params import default_config
@@ -333,7 +333,7 @@ class Rig:
 
 def loop_stages(r: Rig, n: int, figs: Figures) -> None:
     """The loop's own stage stamps over ``n`` cycles (ControlLoop._ts)."""
-    names = STAGES[:-1]                          # telemetry: none published here
+    names = [x for x in STAGES if x != "telemetry"]    # telemetry: none published here
     per = {s: [0.0] * n for s in names}
     compute = [0.0] * n
     ts = r.loop._ts
@@ -345,9 +345,10 @@ def loop_stages(r: Rig, n: int, figs: Figures) -> None:
             r.loop_cycle()
             if r.compensating():                 # the law ran: a cycle of compensation (else again)
                 break
-        for i, s in enumerate(names):
+        for s in names:
+            i = STAGES.index(s)
             per[s][k] = (ts[i + 1] - ts[i]) * 1e6
-        compute[k] = (ts[6] - ts[2]) * 1e6
+        compute[k] = (ts[COMPUTE_TO] - ts[COMPUTE_FROM]) * 1e6
     for s in names:
         figs.add(f"loop {s}", per[s])
     figs.add("loop compute (read..write)", compute)

@@ -57,10 +57,11 @@ from simulated_bus.buswatch import BusWatch
 from simulated_bus.demo_config import demo_overrides, demo_rig_text, to_toml
 from simulated_bus.proc import ChildProcess, python_cmd, run_process
 
-__all__ = ["PROCESS_ORDER", "TOLERANT_CONTROL", "Operator", "Scenario", "System", "event_time", "local_ports",
-           "observe_fault", "wait_for"]
+__all__ = ["PROCESS_ORDER", "SETTLE_HOLD_S", "SETTLE_MM", "SETTLE_TIMEOUT_S", "TOLERANT_CONTROL", "Operator",
+           "Scenario", "System", "event_time", "local_ports", "observe_fault", "wait_for"]
 
 PROCESS_ORDER = ("router", "bus", "rig", "platform", "gateway")
+SETTLE_MM, SETTLE_HOLD_S, SETTLE_TIMEOUT_S = 0.5, 1.0, 20.0   # a settled arm (System.settle): mm, s, s
 VALVE_TPDO_IDS = (0x195, 0x196, 0x197)
 
 #: hil/data/demo.toml's tolerance of VM stalls (see its comment), as override tables.
@@ -465,6 +466,14 @@ class System:
         from simulated_bus.faults import rig_fault_key
 
         return self.operator.query(rig_fault_key(self.keys), command, timeout_s)
+
+    def settle(self, hold_s: float = SETTLE_HOLD_S) -> dict[str, Any]:
+        """Wait (at most SETTLE_TIMEOUT_S) until the tool error has stayed within SETTLE_MM
+        for ``hold_s`` (s): a fault campaign injects from a settled arm. Returns the row
+        fields ``settled`` (bool) and ``settle_s`` (how long it took, s)."""
+        t = time.time()
+        e = self.operator.wait_settled(SETTLE_MM * 1e-3, hold_s=hold_s, timeout_s=SETTLE_TIMEOUT_S)
+        return {"settled": e is not None, "settle_s": time.time() - t}
 
     def bus_stats(self, timeout_s: float = 5.0) -> dict[str, Any]:
         from simulated_bus.vbus_client import query_stats

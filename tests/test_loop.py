@@ -300,7 +300,8 @@ def test_stage_times_are_the_differences_of_the_cycle_boundaries():
         assert got[name]["p50"] == pytest.approx((j + 1) * (1 + 5.5), rel=1e-6)
         assert got[name]["p99"] == pytest.approx((j + 1) * 10, rel=0.02)
     last2 = st.stages_us(last=2)                  # the two most recent: k = 8, 9
-    assert last2["law"]["p50"] == pytest.approx(5 * 9.5, rel=1e-6)
+    j = STAGES.index("law")
+    assert last2["law"]["p50"] == pytest.approx((j + 1) * 9.5, rel=1e-6)
 
 
 def test_a_running_loop_reports_every_stage_in_its_summary_and_telemetry():
@@ -376,3 +377,40 @@ def test_the_start_mode_gives_up_at_once_on_a_latched_stop_and_says_why():
     h.run(0.1)
     why = enter_mode(h.loop, COMPENSATE, timeout_s=20.0)
     assert why == "stop is latched: send reset first" and h.loop.mode == IDLE
+
+
+def test_a_cycles_sample_goes_out_after_the_next_sync_before_its_wait_with_that_cycles_values():
+    """The state sample is built in the next cycle's wire time (between start_cycle and
+    wait_inputs), and carries the cycle it was marked for: its time and its commands."""
+    h = Harness()
+    calls: list[tuple] = []
+    hw = h.loop.hw
+
+    class Recording:
+        def __getattr__(self, name):
+            f = getattr(hw, name)
+            if name in ("start_cycle", "wait_inputs", "write"):
+                def rec(*a):
+                    calls.append((name, a[0] if name == "write" else None))
+                    return f(*a)
+                return rec
+            return f
+
+    h.run(0.2)
+    assert h.loop.command("mode", {"mode": "hold"})["accepted"]
+    h.run(0.5)                                     # holding: the commands change from cycle to cycle
+    h.loop.hw = Recording()
+    h.loop.publish = lambda sample: calls.append(("publish", sample))
+    h.offer_mru()
+    h.loop.run(duration_s=0.2)
+    us = [c[1] for c in calls if c[0] == "write"]
+    assert len(set(us)) > len(us) // 2 and any(u != (0.0, 0.0, 0.0) for u in us)
+    pubs = [i for i, c in enumerate(calls) if c[0] == "publish"]
+    assert len(pubs) >= 3
+    for i in pubs:
+        if i == len(calls) - 1:                    # the run's last cycle's sample, published as the loop ends
+            assert calls[i - 1][0] == "write"
+        else:
+            assert calls[i - 1][0] == "start_cycle" and calls[i + 1][0] == "wait_inputs"
+        writes = [c for c in calls[:i] if c[0] == "write"]
+        assert tuple(calls[i][1]["u_cmd"]) == tuple(writes[-1][1])     # the cycle before's command

@@ -3,7 +3,8 @@
 The loop owns time. Each cycle, at an absolute deadline (sleep until ``spin_s``
 before it, then spin):
     hardware.start_cycle()                 SYNC
-    hardware.wait_inputs(collect)          this cycle's sensor frames, by a deadline
+    publish(the cycle before's sample)     every 1 / telemetry_hz, while the TPDOs are on the wire
+    hardware.wait_inputs(collect)          this cycle's sensor frames, by a deadline (from SYNC)
     m = hardware.read()                    SI values, missing frames, device faults
     safety checks -> maybe the safe state  (latched until reset)
     u = law.step(q, q_dot, pA, pB, MRU predicted to now)
@@ -12,7 +13,8 @@ A cycle that ends after the next deadline is an overrun (counted, as
 ros2_control counts them); the deadlines it missed are skipped (counted too),
 never caught up in a burst: the next cycle starts at the next deadline still ahead. Statistics live in
 preallocated ring buffers (no allocation in the cycle); telemetry is handed to a
-non-blocking publisher every ``1 / telemetry_hz``.
+non-blocking publisher every ``1 / telemetry_hz``, the sample of one cycle at the
+start of the next, while the wire carries its TPDOs (:data:`STAGES`).
 
 The hardware is anything with the :class:`Hardware` methods: the CANopen device
 set (``hil.gateway.process``), or a mock. The law never sees it.
@@ -70,8 +72,8 @@ from hil.model.kinematics import tool_point_earth
 from hil.model.params import Config
 from hil.model.signals import INPUTS
 
-__all__ = ["COMPENSATE", "DEGRADED_POLICIES", "HOLD", "IDLE", "INPUTS", "MODES", "ControlLoop", "Hardware",
-           "LoopStats", "Measurement"]
+__all__ = ["COMPENSATE", "COMPUTE_FROM", "COMPUTE_TO", "DEGRADED_POLICIES", "HOLD", "IDLE", "INPUTS", "MODES",
+           "STAGES", "ControlLoop", "Hardware", "LoopStats", "Measurement"]
 
 IDLE = "idle"
 # INPUTS (hil.model.signals): the measurement's inputs by signal name (the rig configuration's
@@ -127,11 +129,19 @@ class Hardware(Protocol):
 
 
 #: the stages of one cycle, in order, each timed every cycle (LoopStats.stage):
-#: sync = start_cycle (SYNC and master heartbeat out), wait = waiting for the cycle's inputs,
-#: read = receive and decode, checks = conditioning, velocity estimate, commands and fault checks,
-#: law = the tool-point law, write = encode and send the valve commands, telemetry = the state
-#: sample built and handed to the publisher (every telemetry_hz-th cycle, 0 otherwise)
-STAGES = ("sync", "wait", "read", "checks", "law", "write", "telemetry")
+#: sync = start_cycle (SYNC and master heartbeat out), telemetry = the state sample of the
+#: cycle before built, encoded and handed to the publisher (every telemetry_hz-th cycle, 0
+#: otherwise), wait = waiting for the cycle's inputs, read = receive and decode, checks =
+#: conditioning, velocity estimate, commands and fault checks, law = the tool-point law,
+#: write = encode and send the valve commands.
+#: The sample goes out right after SYNC because the cycle's TPDOs need the wire for at least
+#: its floor (``hil busload``: 855 us for SYNC and the TPDOs of the shipped layout at 1 Mbit/s)
+#: before they can all be in: there it costs the cycle nothing, where after ``write`` it came
+#: on top of the cycle, and often past the next deadline.
+STAGES = ("sync", "telemetry", "wait", "read", "checks", "law", "write")
+COMPUTE_FROM, COMPUTE_TO = STAGES.index("read"), STAGES.index("write") + 1
+"""The cycle's compute is ``ts[COMPUTE_TO] - ts[COMPUTE_FROM]`` of its stage boundaries:
+read .. write, the work between the inputs and the valves."""
 
 
 class LoopStats:
@@ -248,6 +258,7 @@ class ControlLoop:
         self.safe_confirmed = False
         self._k = 0                                # cycles run by cycle()
         self._ts = [0.0] * (len(STAGES) + 1)       # this cycle's stage boundaries (perf_counter s)
+        self._sample_due: tuple | None = None      # (clock s, MRU used, MRU age s) of a cycle to publish
         self._stages_pub: dict = {}                # per-stage p50/p99 for telemetry, refreshed once a second
         self._stages_at = 0
         self._miss: dict[str, list] = {}           # input label -> [consecutive misses, last cycle missed, share]
@@ -462,10 +473,13 @@ class ControlLoop:
         ts[0] = time.perf_counter()
         hw.start_cycle()
         ts[1] = time.perf_counter()
-        hw.wait_inputs(self.cfg.loop.collect_frac * self.period_s)
-        t_c0 = ts[2] = time.perf_counter()
+        if self._sample_due is not None:           # the cycle before's sample, while the TPDOs are on the wire
+            self._publish_due()
+        ts[2] = time.perf_counter()
+        hw.wait_inputs(max(0.0, self.cfg.loop.collect_frac * self.period_s - (ts[2] - ts[1])))
+        t_c0 = ts[3] = time.perf_counter()
         m = hw.read()
-        ts[3] = time.perf_counter()
+        ts[4] = time.perf_counter()
         if m.missing:
             self.stats.incomplete += 1
         now, now_mono = self.clock(), time.monotonic()
@@ -506,7 +520,7 @@ class ControlLoop:
         policy = self.degraded_policy if q_deg else None
         if policy is None and self._mru_deg and self.degraded_policy in ("predict_ref", "predict_est"):
             policy = "predict_ref"                 # the joints are fresh: only the integration frozen
-        ts[5] = ts[4] = time.perf_counter()          # checks done; the law's stage starts
+        ts[6] = ts[5] = time.perf_counter()          # checks done; the law's stage starts
         if self.mode == IDLE or self.safe or self.stopped or not finite:
             u = (0.0, 0.0, 0.0)
             hw.write(u, False)
@@ -517,7 +531,7 @@ class ControlLoop:
                                          **(self.faults[-1].event_fields() if self.faults else {"fault": "stop"})})
         elif policy is None or policy == "last_value":
             u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4)
-            ts[5] = time.perf_counter()
+            ts[6] = time.perf_counter()
             hw.write(u, True)
         elif policy == "hold_command":
             u = self.last_u
@@ -530,11 +544,18 @@ class ControlLoop:
             held = (integ[0], integ[1], integ[2])
             u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4)
             integ[0], integ[1], integ[2] = held
-            ts[5] = time.perf_counter()
+            ts[6] = time.perf_counter()
             hw.write(u, True)
         self.last_u = u
-        ts[6] = time.perf_counter()
+        ts[7] = time.perf_counter()
         return t_c0, now, mru4
+
+    def _publish_due(self) -> None:
+        """Publish the state sample of the cycle marked by :meth:`run` (its fields are still
+        that cycle's: this one has only sent SYNC so far)."""
+        now, mru4, age = self._sample_due
+        self._sample_due = None
+        self.publish(self.telemetry(now, mru4, age))
 
     def _joints(self, v: list[float], q_deg: list[int], qd, dt_s: float) -> tuple[float, float, float]:
         """The joint positions the cycle uses: this cycle's where good; for a degraded
@@ -576,13 +597,13 @@ class ControlLoop:
             lateness = t0 - deadline
             t_c0, now, mru4 = self.cycle()
             ts = self._ts
-            compute = ts[6] - t_c0
+            compute = ts[COMPUTE_TO] - t_c0
             k += 1
+            age = self.mru.age(now, time.monotonic())
             if self.publish is not None and k % self._decim == 0:
-                self.publish(self.telemetry(now, mru4))
-            ts[7] = time.perf_counter()
+                self._sample_due = (now, mru4, age)    # published by the next cycle, after its SYNC
             self.stats.record_stages(ts)
-            self.stats.record(lateness, compute, self.mru.age(now, time.monotonic()))
+            self.stats.record(lateness, compute, age)
             deadline += period
             behind = time.monotonic() - deadline
             if behind > 0.0:                       # overrun: skip the missed deadlines
@@ -592,6 +613,8 @@ class ControlLoop:
                 deadline += skipped * period
             if duration_s is not None and time.monotonic() - t_start >= duration_s:
                 break
+        if self._sample_due is not None:           # the last cycle's sample
+            self._publish_due()
         return self.stats.summary()
 
     # ------------------------------------------------------------------ telemetry
@@ -606,12 +629,13 @@ class ControlLoop:
             self._stages_at = n
         return self._stages_pub
 
-    def telemetry(self, now: float, mru4) -> dict:
+    def telemetry(self, now: float, mru4, mru_age_s: float | None = None) -> dict:
         """The state sample published on hil/<rig>/state (field names carry units; a value
-        that is not available or not finite is null)."""
-        return _json_safe(self._telemetry(now, mru4))
+        that is not available or not finite is null); ``mru_age_s``: the MRU sample's age
+        at the cycle's time ``now`` (s; None: its age now)."""
+        return _json_safe(self._telemetry(now, mru4, mru_age_s))
 
-    def _telemetry(self, now: float, mru4) -> dict:
+    def _telemetry(self, now: float, mru4, mru_age_s: float | None = None) -> dict:
         m, law = self.last_m, self.law
         e = self.cfg.manipulator.base_offset_m
         x = law.tool_point(self.q_used) if m is not None else (math.nan, math.nan)
@@ -629,7 +653,7 @@ class ControlLoop:
             "x_ref_base_m": list(law.x_ref), "error_earth_m": list(err),
             "mru": {"heave_m": mru4[0], "heave_rate_m_s": mru4[1], "pitch_rad": mru4[2],
                     "pitch_rate_rad_s": mru4[3]},
-            "mru_age_s": self.mru.age(now, time.monotonic()),
+            "mru_age_s": self.mru.age(now, time.monotonic()) if mru_age_s is None else mru_age_s,
             "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "skipped": self.stats.skipped,
                      "incomplete": self.stats.incomplete,
                      "nonfinite": self.stats.nonfinite, "degraded": self.stats.degraded,
