@@ -73,10 +73,9 @@ class BusBudget:
     def latency_probe(self) -> SyncToRpdo:
         """A :class:`SyncToRpdo` for this cycle's SYNC and valve RPDOs, measured as
         :attr:`wire_floor_s` is defined."""
-        rpdo = [f for f in self.frames if f.kind == "rpdo"]
-        return SyncToRpdo(self.frames[0].cob_id, [f.cob_id for f in rpdo],
+        return SyncToRpdo(self.frames[0].cob_id, [f.cob_id for f in self.frames if f.kind == "rpdo"],
                           sync_duration_s=self.frames[0].bits / self.bitrate,
-                          rpdo_duration_s=max((f.bits for f in rpdo), default=0) / self.bitrate)
+                          durations_s={f.cob_id: f.bits / self.bitrate for f in self.frames[1:]})
 
     @property
     def ok(self) -> bool:
@@ -121,6 +120,12 @@ def cycle_budget(rig: RigConfig, rate_hz: float | None = None) -> BusBudget:
                      rig.bus.bitrate, rig.bus.max_load_frac)
 
 
+STAMP_SLACK_S = 10e-6
+"""How far two bus stamps of frames back to back on the wire may differ from the second's
+time on the wire (s): stamps are printed to 1 us, and the bus re-reads its wall-clock offset
+now and then. An answer to a SYNC cannot come within this of the SYNC's end."""
+
+
 class SyncToRpdo:
     """SYNC -> first RPDO of the same cycle, from bus timestamps (s).
 
@@ -132,25 +137,29 @@ class SyncToRpdo:
     first frame after it with one of ``rpdo_ids`` ends it; a cycle with no RPDO before the
     next SYNC counts as ``unanswered``. The last ``keep`` latencies are kept.
 
-    A late answer can reach the wire after the next SYNC: the RPDO waits for a busy wire
-    (the TPDOs of a slow cycle) while the next SYNC comes, and SYNC wins the arbitration.
-    An RPDO that is the very first frame after a SYNC and back to back with it (it ends at
-    most ``rpdo_duration_s``, the longest RPDO's time on the wire, after the SYNC), while the
-    cycle before is still unanswered, is that cycle's answer: its latency is taken from that cycle's SYNC (more
-    than a period), counted in ``late_answers`` and no longer as unanswered. (Taken as this
-    cycle's, it would read as SYNC + RPDO back to back, well under the wire floor.)
+    A cycle's frames can reach the wire after the next SYNC: its RPDOs, and in a slow cycle
+    its last TPDOs too, wait for a busy wire while the next SYNC comes, and SYNC wins the
+    arbitration. Frames back to back behind a SYNC (each starting where the frame before it
+    ended, give or take :data:`STAMP_SLACK_S`; ``durations_s`` gives each cycle frame's time
+    on the wire by COB-id) were waiting before that SYNC ended, and no answer to it can be
+    that early (the rig needs the SYNC first, the gateway the cycle's TPDOs or its collect
+    deadline): they are the cycle before's. If that cycle is unanswered, the first RPDO
+    among them is its late answer, with its latency from that cycle's SYNC (more than a
+    period), counted in ``late_answers`` and no longer as unanswered; if it was answered,
+    they are the rest of its answer, and not this cycle's. (Taken as this cycle's, they read
+    as SYNC + RPDO back to back, well under the wire floor.)
     """
 
-    __slots__ = ("_first", "_t_prev", "_t_sync", "_t_sync_end", "late_answers", "latencies_s", "rpdo_duration_s",
-                 "rpdo_ids", "sync_duration_s", "sync_id", "syncs", "unanswered")
+    __slots__ = ("_chain_end", "_t_prev", "_t_sync", "durations_s", "late_answers", "latencies_s", "rpdo_ids",
+                 "sync_duration_s", "sync_id", "syncs", "unanswered")
 
     def __init__(self, sync_id: int, rpdo_ids: tuple[int, ...] | frozenset[int], sync_duration_s: float = 0.0,
-                 keep: int = 200_000, rpdo_duration_s: float = 0.0) -> None:
+                 keep: int = 200_000, durations_s: dict[int, float] | None = None) -> None:
         from collections import deque
 
         self.sync_id = sync_id
         self.sync_duration_s = sync_duration_s
-        self.rpdo_duration_s = rpdo_duration_s
+        self.durations_s = dict(durations_s or {})
         self.rpdo_ids = frozenset(rpdo_ids)
         self.latencies_s: deque[float] = deque(maxlen=keep)
         self.syncs = 0
@@ -158,8 +167,7 @@ class SyncToRpdo:
         self.late_answers = 0
         self._t_sync: float | None = None      # start of this cycle's SYNC, until its RPDO
         self._t_prev: float | None = None      # start of the SYNC before, if that cycle is unanswered
-        self._first = False                    # no frame yet since this cycle's SYNC
-        self._t_sync_end = 0.0
+        self._chain_end: float | None = None   # end of the SYNC and of the frames back to back behind it
 
     def feed(self, cob_id: int, t_s: float) -> None:
         if cob_id == self.sync_id:
@@ -168,19 +176,19 @@ class SyncToRpdo:
                 self.unanswered += 1
             self.syncs += 1
             self._t_sync = t_s - self.sync_duration_s
-            self._t_sync_end = t_s
-            self._first = True
+            self._chain_end = t_s
             return
-        first, self._first = self._first, False
-        if cob_id not in self.rpdo_ids:
+        dur = self.durations_s.get(cob_id)
+        if self._chain_end is not None and dur is not None and t_s - dur - self._chain_end <= STAMP_SLACK_S:
+            self._chain_end = t_s                  # waiting before this SYNC ended: the cycle before's
+            if cob_id in self.rpdo_ids and self._t_prev is not None:
+                self.latencies_s.append(t_s - self._t_prev)
+                self.unanswered -= 1
+                self.late_answers += 1
+                self._t_prev = None
             return
-        if first and self._t_prev is not None and t_s - self._t_sync_end <= self.rpdo_duration_s + 1e-6:
-            # the cycle before's answer, queued behind this SYNC
-            self.latencies_s.append(t_s - self._t_prev)
-            self.unanswered -= 1
-            self.late_answers += 1
-            self._t_prev = None
-        elif self._t_sync is not None:
+        self._chain_end = None
+        if cob_id in self.rpdo_ids and self._t_sync is not None:
             self.latencies_s.append(t_s - self._t_sync)
             self._t_sync = None
 

@@ -212,7 +212,7 @@ def test_sync_to_rpdo_takes_the_first_rpdo_of_each_cycle_from_the_start_of_sync(
 def test_an_answer_queued_behind_the_next_sync_is_its_own_cycles_late_answer() -> None:
     from devices.busload import SyncToRpdo
 
-    p = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, rpdo_duration_s=111e-6)
+    p = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, durations_s={0x215: 95e-6, 0x18B: 135e-6})
     frames = [(0x080, 1.000), (0x18B, 1.0009), (0x215, 1.0012),                    # cycle 1: 1.255 ms
               (0x080, 1.002), (0x18B, 1.0039),                                     # cycle 2: its RPDO waits...
               (0x080, 1.004055), (0x215, 1.00415),                                 # ...behind SYNC 3: 2.205 ms
@@ -224,15 +224,29 @@ def test_an_answer_queued_behind_the_next_sync_is_its_own_cycles_late_answer() -
     assert got["sync_unanswered"] == 0 and got["sync_late_answers"] == 1 and got["sync_to_rpdo_cycles"] == 3
 
 
-def test_an_rpdo_first_after_sync_is_this_cycles_unless_back_to_back_behind_an_unanswered_cycle() -> None:
+def test_rpdos_back_to_back_behind_a_sync_are_the_cycle_befores_answer_or_its_rest() -> None:
     from devices.busload import SyncToRpdo
 
-    p = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, rpdo_duration_s=111e-6)
+    rig_frames = {0x18B: 135e-6, 0x197: 95e-6, 0x215: 95e-6, 0x216: 95e-6, 0x217: 95e-6}
+    p = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, durations_s=rig_frames)
     for cob, t in [(0x080, 1.000), (0x215, 1.0012), (0x080, 1.002), (0x215, 1.0035)]:   # a silent rig
         p.feed(cob, t)
     assert list(p.latencies_s) == pytest.approx([1.255e-3, 1.555e-3])
     assert p.late_answers == 0 and p.unanswered == 0
-    q = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, rpdo_duration_s=111e-6)
+    r = SyncToRpdo(0x080, (0x215, 0x216, 0x217), sync_duration_s=55e-6, durations_s=rig_frames)
+    for cob, t in [(0x080, 1.000), (0x18B, 1.0009), (0x215, 1.0019),        # cycle 1 answered by 0x215...
+                   (0x080, 1.002), (0x216, 1.002095), (0x217, 1.00219),      # ...its 0x216, 0x217 behind SYNC 2
+                   (0x18B, 1.0029), (0x215, 1.0035), (0x216, 1.0036)]:      # cycle 2's answer
+        r.feed(cob, t)
+    assert list(r.latencies_s) == pytest.approx([1.955e-3, 1.555e-3]) and r.late_answers == 0
+    assert r.unanswered == 0
+    r = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, durations_s=rig_frames)
+    for cob, t in [(0x080, 1.000), (0x18B, 1.0009),                           # a slow rig: cycle 1's...
+                   (0x080, 1.002), (0x197, 1.002095), (0x215, 1.00219),      # ...last TPDO and RPDO behind SYNC 2
+                   (0x18B, 1.0029), (0x215, 1.0035)]:
+        r.feed(cob, t)
+    assert list(r.latencies_s) == pytest.approx([2.245e-3, 1.555e-3]) and r.late_answers == 1
+    q = SyncToRpdo(0x080, (0x215,), sync_duration_s=55e-6, durations_s=rig_frames)
     for cob, t in [(0x080, 1.000), (0x080, 1.002), (0x215, 1.0032)]:    # cycle 1 unanswered, 2 answered late
         q.feed(cob, t)
     assert list(q.latencies_s) == pytest.approx([1.255e-3]) and q.late_answers == 0 and q.unanswered == 1
