@@ -341,9 +341,17 @@ class SyncResponder:
     def __init__(self, network: canopen.Network, nodes, sync_cob_id: int) -> None:
         self.network = network
         self.nodes = nodes
+        self.answering = False         # an answer is being packed and sent (the rig's model thread yields)
         network.subscribe(sync_cob_id, self.on_sync)
 
     def on_sync(self, can_id: int, data, timestamp: float) -> None:
+        self.answering = True
+        try:
+            self._answer()
+        finally:
+            self.answering = False
+
+    def _answer(self) -> None:
         out: list[tuple[int, bytes]] = []
         senders = []
         for n in self.nodes:
@@ -361,8 +369,8 @@ class SyncResponder:
 
 
 def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actual):
-    """Simulated nodes for every configured device: (sensors, valves in configuration order),
-    answering the configured SYNC together.
+    """Simulated nodes for every configured device: (sensors, valves in configuration order,
+    the :class:`SyncResponder` answering the configured SYNC for all of them).
 
     ``raw_source()`` gives the rig's flat raw reading tuple (see SENSOR_WIRING);
     ``spool_actual(i)`` the spool position fraction of valve i (0-based).
@@ -374,5 +382,4 @@ def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actu
             valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i)))
         else:
             sensors.append(SimulatedSensor(d, network, raw_source))
-    SyncResponder(network, [*sensors, *valves], rig.gateway.sync_cob_id)
-    return sensors, valves
+    return sensors, valves, SyncResponder(network, [*sensors, *valves], rig.gateway.sync_cob_id)

@@ -55,6 +55,16 @@ __all__ = ["RigRunner", "device_filters"]
 
 _NMT_RESETS = (0x81, 0x82)     # NMT reset node, reset communication
 
+MODEL_SLICE_S, MODEL_YIELD_S = 0.0005, 0.0002
+"""The model thread's turns (s): it steps for at most MODEL_SLICE_S, and while a SYNC
+answer is being packed and sent not at all, then sleeps MODEL_YIELD_S. Python runs one
+thread at a time, and the simulated devices answer SYNC from the bus thread: a model
+catching up (after a stall of the machine, or always on one too slow to keep real time,
+such as the emulated vcan guest) would otherwise hold the interpreter for its whole
+catch-up and take it back in the middle of an answer. Real devices answer SYNC from their
+own CAN controller, whatever their physics does. Here a tick of two steps takes about
+50 us, so only a catch-up longer than about 20 ms is interleaved."""
+
 BASE_TABLE_S = 0.05
 """Span of one table of base motion (s). The table is computed while the model thread
 holds the interpreter, and a SYNC that arrives meanwhile waits for it: 51 samples take
@@ -96,7 +106,7 @@ class RigRunner:
         self._own_bus = bus is None
         self.network = canopen.Network()
         self._raw = self._read_raw()
-        self.sensor_nodes, self.valve_nodes = build_nodes(rig, self.network, lambda: self._raw,
+        self.sensor_nodes, self.valve_nodes, self.responder = build_nodes(rig, self.network, lambda: self._raw,
                                                           lambda i: self.x[12 + i])
         self.sim_time_s = 0.0
         self.lag_drops = 0
@@ -245,9 +255,17 @@ class RigRunner:
                     base = self._base_at(done * dt if self.epoch_s is None else time.time() - self.epoch_s)
                 x = self.x
                 step = self.model.step
+                responder = self.responder
+                slice_end = time.monotonic() + MODEL_SLICE_S
                 while done < target:
                     step(x, u, base)
                     done += 1
+                    if responder.answering or time.monotonic() >= slice_end:
+                        while True:                # the bus thread's turn (a SYNC answer first)
+                            time.sleep(MODEL_YIELD_S)
+                            if not responder.answering:
+                                break
+                        slice_end = time.monotonic() + MODEL_SLICE_S
                 self.steps = done
                 self.sim_time_s = done * dt
                 self._raw = self._read_raw()

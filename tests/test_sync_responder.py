@@ -66,3 +66,55 @@ def test_a_refused_answer_is_counted_per_node_that_had_a_frame_in_it_and_not_rai
     bus, nodes = _answer(refuse=True)
     assert bus.sent == []
     assert [n.send_errors for n in nodes] == [1, 0, 1]
+
+
+def test_answering_is_flagged_while_the_answer_is_packed_and_sent_even_when_it_is_refused():
+    seen: list[bool] = []
+    for refuse in (False, True):
+        bus = _Bus(refuse)
+        net = _Network(bus)
+        responder = SyncResponder(net, [_Node((0x18B,))], 0x080)
+        bus.send = lambda msg, timeout=None, r=responder, b=bus: (seen.append(r.answering),     # noqa: E731
+                                                                  _Bus.send(b, msg, timeout))
+        assert responder.answering is False
+        net.subscribed[0x080](0x080, b"", 0.0)
+        assert responder.answering is False                  # cleared after, also after a refusal
+        bus.shutdown()
+    assert seen == [True, True]
+
+
+def test_the_rig_model_does_not_step_while_a_sync_answer_is_being_sent():
+    """RigRunner's model thread yields the interpreter to a SYNC answer (MODEL_SLICE_S): while
+    ``answering`` is set it takes no step; once it is cleared the model catches up."""
+    import dataclasses
+    import time
+
+    from devices.config import default_rig_config
+    from hil.model.params import default_config
+    from simulated_bus.rig_runner import RigRunner
+
+    rig = default_rig_config()
+    rig = dataclasses.replace(rig, bus=dataclasses.replace(rig.bus, interface="virtual", channel="yield-test",
+                                                           options={}))
+    bus = can.Bus(interface="virtual", channel="yield-test")
+    runner = RigRunner(rig, default_config(), bus=bus)
+    try:
+        runner.start()
+        deadline = time.monotonic() + 5.0
+        while runner.steps < 20 and time.monotonic() < deadline:     # running: bounded wait, no timing assertion
+            time.sleep(0.01)
+        assert runner.steps >= 20
+        runner.responder.answering = True
+        time.sleep(0.02)                                  # the step in progress, if any, ends
+        frozen = runner.steps
+        time.sleep(0.1)                                   # 200 steps of model time at 0.5 ms
+        held = runner.steps
+        runner.responder.answering = False
+        deadline = time.monotonic() + 5.0
+        while runner.steps <= held and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert held == frozen and runner.steps > held
+    finally:
+        runner.responder.answering = False
+        runner.stop()
+        bus.shutdown()

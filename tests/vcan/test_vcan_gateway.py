@@ -105,13 +105,13 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
     # neutral setpoints on). Frames the guest's kernel itself dropped (its receive backlog,
     # overrun by the flood: lost for candump too, whoever sent them) are counted and allowed for.
     # The simulated devices' TPDOs: every answer whole (each TPDO id as often as the others, all
-    # 7 devices answer one SYNC together) and most SYNCs answered. In the emulated guest the
-    # simulated rig's process cannot keep real time (its model drops its lag hundreds of times
-    # in this test): its answers come bunched and late, and 15-20 % of SYNCs went unanswered in
-    # 3 of 4 runs this evening (kernel drops 0, refused sends 0, every gateway RPDO there): that
-    # is the rig's capacity in a 20-30x slower guest, not the kernel path, so it is bounded at
-    # 30 % and printed. The share answered in their own SYNC's window is judged before the flood,
-    # loosely (at least a quarter: 42 % was seen while the rig was behind).
+    # 7 devices answer one SYNC together) and nearly every SYNC answered. In the emulated guest
+    # the simulated rig's model cannot keep real time (it drops its lag hundreds of times in this
+    # test). It used to hold the interpreter for its whole catch-up, and 8-43 % of SYNCs went
+    # unanswered (4 runs, kernel drops 0, refused sends 0). Since it steps in turns and yields to
+    # a SYNC answer (simulated_bus.rig_runner.MODEL_SLICE_S), 5 runs answered 94.6-100 %: bounded
+    # at 85 %. The share answered in their own SYNC's window is judged before the flood, loosely
+    # (at least a quarter: the answers still come bunched while the rig is behind).
     t_log_end = max(f.t_s for f in frames)
     counts = per_sync_counts(frames, rig.gateway.sync_cob_id, tpdos | rpdos, t_on, t_log_end)
     calm = per_sync_counts(frames, rig.gateway.sync_cob_id, tpdos | rpdos, t_on, t_flood)
@@ -127,7 +127,7 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         assert len(counts) * 0.9 - dropped <= totals[cob] <= len(counts) * 1.1, f"0x{cob:03X}: {why}"
     answered = [totals[cob] for cob in sorted(tpdos)]
     assert max(answered) - min(answered) <= 2 + dropped, f"answers not whole: {why}"
-    assert len(counts) * 0.7 - dropped <= min(answered) <= max(answered) <= len(counts) * 1.1, why
+    assert len(counts) * 0.85 - dropped <= min(answered) <= max(answered) <= len(counts) * 1.1, why
     for cob in sorted(tpdos | rpdos):
         once = sum(c[cob] == 1 for c in calm) / len(calm)
         assert once >= 0.25, f"0x{cob:03X} once per SYNC in only {100 * once:.0f} % of {len(calm)} cycles before the flood"
