@@ -621,7 +621,7 @@ class ControlLoop:
 
     def _stages_recent(self) -> dict:
         """Per-stage p50/p99 (us) over the last second of cycles, recomputed once a second
-        (in the idle part of the period, like the rest of the telemetry)."""
+        (with the rest of the state sample, in the next cycle's wire time: STAGES)."""
         n = self.stats.n
         per_s = max(1, int(round(1.0 / self.period_s)))
         if n and (not self._stages_pub or n - self._stages_at >= per_s):

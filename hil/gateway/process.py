@@ -246,7 +246,7 @@ class GatewayProcess:
         self.hw = DeviceSetHardware(self._ds0, reopen=self._open_devices, on_event=health_pub.put)
         def publish_state(sample: dict) -> None:
             try:
-                state_pub.put(zl.encode_json(sample))       # encoded here, in the loop's idle time
+                state_pub.put(zl.encode_json(sample))       # encoded here, in the next cycle's wire time
             except ValueError as exc:                        # counted like the publisher's own errors
                 state_pub.errors += 1
                 state_pub.last_error = str(exc)
