@@ -10,9 +10,10 @@ neutral unless ACTIVE) go in, a snapshot of raw sensor readings comes out for th
 nodes to send on the next SYNC. If the thread falls more than ``max_lag_s``
 behind (a stalled machine), the lag is dropped and counted, never caught up in a
 burst. It steps in turns (:data:`MODEL_SLICE_S`) and takes no step while a SYNC
-answer is being sent, so that the bus thread answers SYNC whatever the physics does. The platform motion, if given, drives the base: at the simulation time,
-or, with ``epoch_s``, at the wall-clock time since that epoch, the clock the
-Stewart platform simulator publishes its MRU samples on.
+answer is being sent, so that the bus thread answers SYNC whatever the physics does.
+The platform motion, if given, drives the base: at the simulation time, or, with
+``epoch_s``, at the wall-clock time since that epoch, the clock the Stewart platform
+simulator publishes its MRU samples on.
 
 The bus link is watched (every ``link_check_s``): when the bus goes away (the
 virtual bus server killed or restarted) the runner tears its side down and
