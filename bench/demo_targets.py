@@ -152,7 +152,8 @@ def main() -> None:
         runs.append(s)
         vals = "  ".join(f"{lab} {s.get(k, float('nan')) * sc:.2f} {u}" for k, lab, sc, u, _ in TARGETS
                          if s.get(k) is not None)
-        print(f"run {i + 1}: {vals}  faults {s.get('faults')}")
+        problem = f"  NOT MEASURED: {s['error']}" if s.get("error") else ""      # e.g. no stretch of compensation
+        print(f"run {i + 1}: {vals}  faults {s.get('faults')}{problem}")
     print()
     floor = {"loop_lateness_p99_us": b["lateness_p99_us"], "overrun_frac": 100 * b["overrun_frac"],
              "skipped_frac": 100 * b["skipped_frac"], "compute_p99_us": b["work_p99_us"],
