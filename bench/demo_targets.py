@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.link.rt import sched_fifo
+from hil.link.rt import missed_deadlines, sched_fifo, sleep_until
 from hil.model.params import load_config
 from hil.tools.demo import run_demo
 
@@ -101,20 +101,14 @@ def baseline(seconds: float, period_s: float = 0.002, spin_s: float = 0.0003,
     t = time.monotonic() + period_s
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        while True:
-            rem = t - time.monotonic()
-            if rem <= 0:
-                break
-            if rem > spin_s:
-                time.sleep(rem - spin_s)
+        sleep_until(t, spin_s)
         late.append(time.monotonic() - t)
         w0 = time.perf_counter()
         _work(n_work)
         work.append(time.perf_counter() - w0)
         t += period_s
-        behind = time.monotonic() - t
-        if behind > 0.0:
-            skipped = int(behind // period_s) + 1
+        skipped = missed_deadlines(t, period_s, time.monotonic())
+        if skipped:
             overruns += 1
             skipped_total += skipped
             t += skipped * period_s

@@ -24,15 +24,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import select
 import socket
 import statistics
 import sys
 import time
+import tomllib
 
 from devices.busload import BusBudget, cycle_budget
-from devices.config import load_rig_config
+from devices.config import parse_rig_config
 from devices.socketcand import format_send
-from hil.link.rt import SIM_PRIORITY, apply_rt_priority, sched_fifo
+from hil.link.rt import SIM_PRIORITY, apply_rt_priority, missed_deadlines, sched_fifo, sleep_until
 from hil.model.params import default_config
 from simulated_bus.buswatch import BusWatch
 from simulated_bus.demo_config import demo_rig_text
@@ -54,13 +56,8 @@ def _connect(port: int) -> socket.socket:
 
 
 def _budget(port: int) -> BusBudget:
-    import tempfile
-    from pathlib import Path
-
-    with tempfile.TemporaryDirectory() as tmp:
-        f = Path(tmp) / "rig.toml"
-        f.write_text(demo_rig_text(port, True, "socketcand", CHANNEL, None), encoding="utf-8")
-        return cycle_budget(load_rig_config(f))
+    """The cycle of the demo's rig file (hil demo's), its bus at ``port``."""
+    return cycle_budget(parse_rig_config(tomllib.loads(demo_rig_text(port, True, "socketcand", CHANNEL, None))))
 
 
 def _blob(budget: BusBudget, kind: str) -> bytes:
@@ -96,19 +93,12 @@ def master(port: int, cycles: int, rate_hz: float) -> None:
     last = b"frame %03X " % max(f.cob_id for f in budget.frames if f.kind == "tpdo")
     s = _connect(port)
     s.setblocking(False)
-    import select
-
     period, spin = 1.0 / rate_hz, default_config().loop.spin_s
     print("master: ready", flush=True)
     time.sleep(0.5)
     deadline = time.monotonic() + period
     for _ in range(cycles):
-        while True:
-            rem = deadline - time.monotonic()
-            if rem <= 0.0:
-                break
-            if rem > spin:
-                time.sleep(rem - spin)
+        sleep_until(deadline, spin)
         with contextlib.suppress(BlockingIOError):    # an earlier cycle's late frames are not this one's
             while s.recv(65536):
                 pass
@@ -127,9 +117,7 @@ def master(port: int, cycles: int, rate_hz: float) -> None:
                 s.sendall(rpdo)
                 break
         deadline += period
-        now = time.monotonic()
-        if now > deadline:
-            deadline += (int((now - deadline) // period) + 1) * period
+        deadline += missed_deadlines(deadline, period, time.monotonic()) * period
     print("master: done", flush=True)
 
 

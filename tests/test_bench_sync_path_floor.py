@@ -13,17 +13,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _demo_wire_floor_us(tmp: Path) -> float:
+def _demo_wire_floor_us() -> float:
+    import tomllib
+
     from devices.busload import cycle_budget
-    from devices.config import load_rig_config
+    from devices.config import parse_rig_config
     from simulated_bus.demo_config import demo_rig_text
 
-    f = tmp / "rig.toml"
-    f.write_text(demo_rig_text(29536, True, "socketcand", "vcan0", None), encoding="utf-8")
-    return cycle_budget(load_rig_config(f)).wire_floor_s * 1e6
+    rig = parse_rig_config(tomllib.loads(demo_rig_text(29536, True, "socketcand", "vcan0", None)))
+    return cycle_budget(rig).wire_floor_s * 1e6
 
 
-def test_the_path_floor_bench_measures_every_cycle_and_never_beats_the_wire_floor(tmp_path: Path) -> None:
+def test_the_path_floor_bench_measures_every_cycle_and_never_beats_the_wire_floor() -> None:
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "sync_path_floor.py"), "--cycles", "300",
                           "--repeats", "1", "--rate", "200"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
@@ -31,7 +32,7 @@ def test_the_path_floor_bench_measures_every_cycle_and_never_beats_the_wire_floo
                   r".*\); (\d+) cycles, (\d+) unanswered$", out.stdout, re.M)
     assert m, out.stdout
     p50, p99, floor, cycles, unanswered = (float(g) for g in m.groups())
-    assert floor == round(_demo_wire_floor_us(tmp_path), 1)          # the demo's rig file: SYNC, every TPDO, one RPDO
+    assert floor == round(_demo_wire_floor_us(), 1)          # the demo's rig file: SYNC, every TPDO, one RPDO
     assert floor <= p50 <= p99
     assert cycles + unanswered >= 290 and cycles >= 150      # the master's 300 SYNCs, nearly all answered
     assert "excess over the wire floor, p50: median" in out.stdout

@@ -414,3 +414,11 @@ def test_a_cycles_sample_goes_out_after_the_next_sync_before_its_wait_with_that_
             assert calls[i - 1][0] == "start_cycle" and calls[i + 1][0] == "wait_inputs"
         writes = [c for c in calls[:i] if c[0] == "write"]
         assert tuple(calls[i][1]["u_cmd"]) == tuple(writes[-1][1])     # the cycle before's command
+
+
+def test_missed_deadlines_counts_the_deadlines_passed_and_none_ahead():
+    from hil.link.rt import missed_deadlines
+
+    assert missed_deadlines(1.0, 0.002, 0.999) == 0 and missed_deadlines(1.0, 0.002, 1.0) == 0
+    assert missed_deadlines(1.0, 0.002, 1.0005) == 1          # the next deadline passed
+    assert missed_deadlines(1.0, 0.002, 1.0045) == 3          # 1.0, 1.002 and 1.004 passed

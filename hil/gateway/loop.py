@@ -68,6 +68,7 @@ from hil.control.estimator import VelocityEstimator
 from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
 from hil.gateway.mru import MruFilter
 from hil.link.faults import Fault, FaultKind
+from hil.link.rt import missed_deadlines, sleep_until
 from hil.model.kinematics import tool_point_earth
 from hil.model.params import Config
 from hil.model.signals import INPUTS
@@ -586,13 +587,7 @@ class ControlLoop:
         deadline = t_start + period
         k = 0
         while not self._stop.is_set():
-            # sleep to just before the deadline, then spin
-            while True:
-                rem = deadline - time.monotonic()
-                if rem <= 0.0:
-                    break
-                if rem > spin:
-                    time.sleep(rem - spin)
+            sleep_until(deadline, spin)            # sleep to just before the deadline, then spin
             t0 = time.monotonic()
             lateness = t0 - deadline
             t_c0, now, mru4 = self.cycle()
@@ -605,9 +600,8 @@ class ControlLoop:
             self.stats.record_stages(ts)
             self.stats.record(lateness, compute, age)
             deadline += period
-            behind = time.monotonic() - deadline
-            if behind > 0.0:                       # overrun: skip the missed deadlines
-                skipped = int(behind // period) + 1
+            skipped = missed_deadlines(deadline, period, time.monotonic())
+            if skipped:                            # overrun: skip the missed deadlines
                 self.stats.overruns += 1
                 self.stats.skipped += skipped
                 deadline += skipped * period

@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 
-__all__ = ["IO_BELOW_LOOP", "SIM_PRIORITY", "add_rt_argument", "apply_rt_priority", "sched_fifo"]
+__all__ = ["IO_BELOW_LOOP", "SIM_PRIORITY", "add_rt_argument", "apply_rt_priority", "missed_deadlines", "sched_fifo",
+           "sleep_until"]
 
 IO_BELOW_LOOP = 5        # the gateway's non-cycle threads run this far below loop.rt_priority
 SIM_PRIORITY = 40        # the simulated devices of hil demo
@@ -37,6 +39,26 @@ def sched_fifo(priority: int) -> str | None:
     except (OSError, AttributeError) as exc:
         return f"SCHED_FIFO {priority}: not permitted here ({exc})"
     return None
+
+
+def sleep_until(deadline_s: float, spin_s: float) -> None:
+    """The loop's timing rule, first half: sleep until ``spin_s`` before ``deadline_s``
+    (time.monotonic(), s), then spin to it (a wake-up from sleep is late by the timer's
+    slack and the scheduler; the spin is not)."""
+    while True:
+        rem = deadline_s - time.monotonic()
+        if rem <= 0.0:
+            return
+        if rem > spin_s:
+            time.sleep(rem - spin_s)
+
+
+def missed_deadlines(deadline_s: float, period_s: float, now_s: float) -> int:
+    """The loop's timing rule, second half: how many deadlines from ``deadline_s`` on, one
+    every ``period_s``, have passed by ``now_s`` (0 if ``deadline_s`` is still ahead). A
+    cycle that ends after its next deadline skips them, never catching up in a burst."""
+    behind = now_s - deadline_s
+    return int(behind // period_s) + 1 if behind > 0.0 else 0
 
 
 def _priority(text: str) -> int:
