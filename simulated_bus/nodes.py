@@ -25,6 +25,7 @@ from __future__ import annotations
 import struct
 import threading
 import time
+from typing import NamedTuple
 
 import canopen
 
@@ -332,26 +333,57 @@ SYNC_SEND_TIMEOUT_S = 0.005
 node's CAN controller queues its frame in a mailbox rather than drop it at once."""
 
 
+class SyncLedger(NamedTuple):
+    """What a :class:`SyncResponder` has done, replaced whole after each SYNC (so that a
+    reader in another thread always gets one consistent record).
+
+    ``syncs`` SYNCs handled; ``answers`` answers the bus took; ``refused`` answers it
+    refused (``syncs - answers - refused`` had nothing to send: every node silent or
+    not OPERATIONAL); ``last_sync_stamp_s`` the receive stamp of the last SYNC handled
+    (the bus's ``Message.timestamp``: the kernel's on SocketCAN, s since the epoch);
+    ``last_answer_s`` ``time.time()`` just after the last answer was sent (s); both None
+    before the first. On one host's clock a recording's frames stamped up to
+    ``last_answer_s`` hold exactly the ``answers`` counted so far (a SocketCAN frame is
+    stamped as it is sent, before ``send`` returns): tests/vcan/test_vcan_gateway.py counts
+    them in candump.
+    """
+
+    syncs: int = 0
+    answers: int = 0
+    refused: int = 0
+    last_sync_stamp_s: float | None = None
+    last_answer_s: float | None = None
+
+
 class SyncResponder:
     """Answers each SYNC for every node at once: the nodes' synchronous TPDOs are packed
     and sent back to back (one TCP write on socketcand: see devices.deviceset.send_frames).
     An answer the bus refuses is lost, as a real node's would be, and counted in the
-    ``send_errors`` of every node that had a frame in it."""
+    ``send_errors`` of every node that had a frame in it. :attr:`ledger` counts them all."""
 
     def __init__(self, network: canopen.Network, nodes, sync_cob_id: int) -> None:
         self.network = network
         self.nodes = nodes
         self.answering = False         # an answer is being packed and sent (the rig's model thread yields)
+        self.ledger = SyncLedger()
         network.subscribe(sync_cob_id, self.on_sync)
 
     def on_sync(self, can_id: int, data, timestamp: float) -> None:
         self.answering = True
         try:
-            self._answer()
+            sent = self._answer()
         finally:
             self.answering = False
+        led = self.ledger._replace(syncs=self.ledger.syncs + 1, last_sync_stamp_s=timestamp)
+        if sent:
+            led = led._replace(answers=led.answers + 1, last_answer_s=time.time())
+        elif sent is False:
+            led = led._replace(refused=led.refused + 1)
+        self.ledger = led
 
-    def _answer(self) -> None:
+    def _answer(self) -> bool | None:
+        """Send this SYNC's answer: True if the bus took it, False if it refused it, None if
+        there was nothing to send."""
         out: list[tuple[int, bytes]] = []
         senders = []
         for n in self.nodes:
@@ -360,12 +392,14 @@ class SyncResponder:
             if len(out) > k:
                 senders.append(n)
         if not out:
-            return
+            return None
         try:
             send_frames(self.network.bus, self.network.send_lock, out, timeout_s=SYNC_SEND_TIMEOUT_S)
         except Exception:  # noqa: BLE001 - the bus refused (full, down, reconnecting): counted, not raised
             for n in senders:
                 n.send_errors += 1
+            return False
+        return True
 
 
 def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actual):

@@ -227,7 +227,8 @@ class RigRunner:
                 self._stop.wait(self.reconnect_s)
 
     def fault_status(self) -> dict:
-        """Every node's NMT state (valves: state, status word, EMCYs sent), and the link counters."""
+        """Every node's NMT state (valves: state, status word, EMCYs sent), the link counters and
+        the SYNC answers' ledger (simulated_bus.nodes.SyncLedger)."""
         nodes = {}
         for n in self.nodes:
             d = {"nmt": n.node.nmt.state, "silent": n.silent, "silent_heartbeat": n.silent_heartbeat,
@@ -236,7 +237,8 @@ class RigRunner:
                 d.update(state=n.state, status=n.status, hb_lost=n.hb_lost, emcy_sent=list(n.emcy_sent[-8:]))
             nodes[n.dev.name] = d
         return {"nodes": nodes, "link_up": self.link_up, "link_losses": self.link_losses,
-                "reconnects": self.reconnects, "sim_time_s": self.sim_time_s, "lag_drops": self.lag_drops}
+                "reconnects": self.reconnects, "sim_time_s": self.sim_time_s, "lag_drops": self.lag_drops,
+                "sync": self.responder.ledger._asdict()}
 
     def _run(self) -> None:
         try:

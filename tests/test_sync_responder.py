@@ -118,3 +118,33 @@ def test_the_rig_model_does_not_step_while_a_sync_answer_is_being_sent():
         runner.responder.answering = False
         runner.stop()
         bus.shutdown()
+
+
+def test_the_ledger_counts_handled_answered_and_refused_syncs_with_their_stamps():
+    """SyncLedger: one record per SYNC, replaced whole; an answer the bus took sets
+    ``last_answer_s`` after its send; a refused one and an empty one (every node silent)
+    do not."""
+    import time
+
+    stamps: list[float] = []
+    bus = _Bus(refuse=False)
+    bus.send = lambda msg, timeout=None: stamps.append(time.time())              # noqa: E731
+    net = _Network(bus)
+    node = _Node((0x18B,))
+    responder = SyncResponder(net, [node], 0x080)
+    assert responder.ledger.syncs == 0 and responder.ledger.last_answer_s is None
+    net.subscribed[0x080](0x080, b"", 12.5)
+    first = responder.ledger
+    assert (first.syncs, first.answers, first.refused, first.last_sync_stamp_s) == (1, 1, 0, 12.5)
+    assert first.last_answer_s >= stamps[-1]
+    node.cobs = ()                                                              # nothing to send
+    net.subscribed[0x080](0x080, b"", 12.6)
+    bus.refuse = True
+    bus.send = lambda msg, timeout=None: _Bus.send(bus, msg, timeout)            # noqa: E731
+    node.cobs = (0x18B,)
+    net.subscribed[0x080](0x080, b"", 12.7)
+    last = responder.ledger
+    assert (last.syncs, last.answers, last.refused, last.last_sync_stamp_s) == (3, 1, 1, 12.7)
+    assert last.last_answer_s == first.last_answer_s
+    assert first.syncs == 1                                                     # a record is never changed in place
+    bus.shutdown()

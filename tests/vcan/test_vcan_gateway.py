@@ -56,6 +56,15 @@ def _bus_counters(s: System) -> dict:
     return dict(s.operator.last_state().get("bus") or {})
 
 
+def _ledger(s: System) -> dict:
+    """The rig's SYNC ledger (simulated_bus.nodes.SyncLedger) with its lag drops and the
+    time of the query (s)."""
+    st = s.rig_fault({"op": "status"})
+    led = dict(st["sync"], lag_drops=st["lag_drops"], queried_s=time.time())
+    assert led["last_answer_s"] is not None and led["last_sync_stamp_s"] is not None, f"the rig never answered: {st}"
+    return led
+
+
 def _safe_events(s: System, t0: float, event: str = "safe_state") -> list[dict]:
     return s.operator.health_since(t0, event)
 
@@ -72,6 +81,7 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         _compensating(s)
         drops0 = kernel_drops()
         t_on = time.time()
+        led0 = _ledger(s)
         time.sleep(4.0)
         before = _bus_counters(s)
         t_flood = time.time()
@@ -84,11 +94,13 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         assert st.get("mode") == "compensate" and not st.get("safe"), f"the flood stopped compensation: {st}"
         assert s.operator.command("stop").get("accepted")
         t_stop = time.time()
-        dropped = kernel_drops() - drops0
         assert s.wait_state(lambda d: d.get("stopped") and d.get("mode") == "idle", t_stop, 20.0)
         refused = s.operator.command("mode", mode="compensate")            # latched until reset
         assert not refused.get("accepted") and "latched" in refused.get("reason", ""), refused
         time.sleep(3.0)
+        led1 = _ledger(s)
+        dropped = kernel_drops() - drops0
+        time.sleep(1.0)                        # candump records past the last answer counted
     frames = read_candump_log(log)
     assert frames, "candump recorded nothing"
 
@@ -104,37 +116,40 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
     # counted from compensating to the end of the log (3 s after the stop: the valves get their
     # neutral setpoints on). Frames the guest's kernel itself dropped (its receive backlog,
     # overrun by the flood: lost for candump too, whoever sent them) are counted and allowed for.
-    # The simulated devices' TPDOs: every answer whole (each TPDO id as often as the others, all
-    # 7 devices answer one SYNC together) and nearly every SYNC answered. In the emulated guest
-    # the simulated rig's model cannot keep real time (it drops its lag hundreds of times in this
-    # test). It used to hold the interpreter for its whole catch-up, and 8-43 % of SYNCs went
-    # unanswered (4 runs, kernel drops 0, refused sends 0). Since it steps in turns and yields to
-    # a SYNC answer (simulated_bus.rig_runner.MODEL_SLICE_S), 7 runs answered 82-100 % (median
-    # 97 %): bounded at 75 %. A rig still working off SYNCs from before compensation answers them inside the
-    # window too (83 answers in 75 cycles once), so no more answers than the log's SYNCs, each
-    # answered at most once. The share answered in their own SYNC's window is judged before the
-    # flood, loosely (at least a quarter: the answers still come bunched while the rig is behind).
     t_log_end = max(f.t_s for f in frames)
-    counts = per_sync_counts(frames, rig.gateway.sync_cob_id, tpdos | rpdos, t_on, t_log_end)
-    calm = per_sync_counts(frames, rig.gateway.sync_cob_id, tpdos | rpdos, t_on, t_flood)
-    assert len(counts) > 50 and len(calm) > 10
-    rig_status = s.rig_fault({"op": "status"})
-    rig_refused = sum(n.get("send_errors", 0) for n in rig_status["nodes"].values())
-    totals = {cob: sum(c[cob] for c in counts) for cob in sorted(tpdos | rpdos)}
-    why = (f"{len(counts)} cycles; the kernel dropped {dropped} frames, the rig's bus refused {rig_refused} node "
-           f"answers, its link was lost {rig_status.get('link_losses')} times, its model dropped lag "
-           f"{rig_status.get('lag_drops')} times; per id: " + " ".join(f"{c:03X}:{n}" for c, n in totals.items())
-           + "; TPDOs per cycle: " + " ".join(str(sum(c[x] for x in tpdos)) for c in counts))
+    counts = per_sync_counts(frames, rig.gateway.sync_cob_id, rpdos, t_on, t_log_end)
+    assert len(counts) > 50
     for cob in sorted(rpdos):
-        assert len(counts) * 0.9 - dropped <= totals[cob] <= len(counts) * 1.1, f"0x{cob:03X}: {why}"
-    answered = [totals[cob] for cob in sorted(tpdos)]
-    assert max(answered) - min(answered) <= 2 + dropped, f"answers not whole: {why}"
-    all_syncs = sum(1 for f in frames if f.cob_id == rig.gateway.sync_cob_id)
-    assert len(counts) * 0.75 - dropped <= min(answered), why
-    assert max(answered) <= all_syncs, f"more answers than SYNCs in the whole log ({all_syncs}): {why}"
-    for cob in sorted(tpdos | rpdos):
-        once = sum(c[cob] == 1 for c in calm) / len(calm)
-        assert once >= 0.25, f"0x{cob:03X} once per SYNC in only {100 * once:.0f} % of {len(calm)} cycles before the flood"
+        n = sum(c[cob] for c in counts)
+        assert len(counts) * 0.9 - dropped <= n <= len(counts) * 1.1, f"0x{cob:03X}: {n} in {len(counts)} cycles"
+
+    # The simulated devices' TPDOs, frame for frame against the rig's own ledger
+    # (simulated_bus.nodes.SyncLedger, read before and after): every SYNC on the wire between
+    # the two readings reached the rig, each got one answer, and every frame of every answer is
+    # in candump's log, each TPDO id once per answer. The ledger's stamps bound the SYNCs it
+    # handled and the answers it sent on the guest's one clock, so the counts are exact whether
+    # or not the rig keeps up. In the emulated guest it does not keep real time (its model drops
+    # lag hundreds of times in this test) and its answers come late and bunched (1-3 answers
+    # between two SYNCs, seconds behind at times): when, after its SYNC, an answer comes is a
+    # property of the emulated CPU, not of the kernel path, and is not judged here (it is on
+    # the host: devices.busload.SyncToRpdo, bench/demo_targets.py). It is reported.
+    eps_s = 0.25 * period_s                      # stamps of one SYNC as candump and the rig print them
+    wire_syncs = [f.t_s for f in frames if f.cob_id == rig.gateway.sync_cob_id]
+    handled = led1["syncs"] - led0["syncs"]
+    answers = led1["answers"] - led0["answers"]
+    refused = led1["refused"] - led0["refused"]
+    wire = sum(led0["last_sync_stamp_s"] + eps_s < t <= led1["last_sync_stamp_s"] + eps_s for t in wire_syncs)
+    behind_s = led1["queried_s"] - led1["last_sync_stamp_s"]
+    why = (f"the rig handled {handled} SYNCs, answered {answers}, its bus refused {refused}; {wire} SYNCs on the wire "
+           f"in the same stamps; the kernel dropped {dropped} frames; the rig was {behind_s:.1f} s behind at the end, "
+           f"its model dropped lag {led1['lag_drops']} times")
+    assert handled > 30, why
+    assert abs(handled - wire) <= dropped, why
+    assert answers + refused == handled and refused == 0, why      # vcan has no transmit queue to fill
+    for cob in sorted(tpdos):
+        n = sum(led0["last_answer_s"] < f.t_s <= led1["last_answer_s"] for f in frames if f.cob_id == cob)
+        assert abs(n - answers) <= dropped, f"0x{cob:03X}: {n} frames in candump for {answers} answers; {why}"
+    print(why)
     # the master's heartbeat, never silent for as long as the valves tolerate
     hb = [f.t_s for f in frames if f.cob_id == master_hb and t_on <= f.t_s <= t_stop]
     assert len(hb) > 10
