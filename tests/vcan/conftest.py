@@ -3,7 +3,9 @@
 Every test under tests/vcan/ is marked ``vcan`` and skipped, with the reason, where
 the kernel has no ``vcan0`` (this development machine: no CONFIG_CAN) or can-utils
 is missing. CI runs them in a QEMU guest with real SocketCAN: ``.ci/vcan-tier``
-(``../shared/vcan-vm/run --setup -- python -m pytest -m vcan tests/vcan``).
+(``../shared/vcan-vm/run --setup -- env TMPDIR=/dev/shm python -m pytest -m vcan tests/vcan``:
+pytest's capture files must not be on the host's /tmp, which the guest shares over 9p and
+where truncating an unlinked file fails).
 
 The guest is emulated in software, 20-30x slower than the host: the gateway runs at
 20 Hz there and the thresholds are generous (tests/vcan/vcan_support.py).

@@ -132,7 +132,9 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
     # lag hundreds of times in this test) and its answers come late and bunched (1-3 answers
     # between two SYNCs, seconds behind at times): when, after its SYNC, an answer comes is a
     # property of the emulated CPU, not of the kernel path, and is not judged here (it is on
-    # the host: devices.busload.SyncToRpdo, bench/demo_targets.py). It is reported.
+    # the host: devices.busload.SyncToRpdo, bench/demo_targets.py); a failure message reports it.
+    # (Nothing is printed: pytest's capture file is unlinked on the guest's 9p /tmp, and its
+    # truncation after a test that wrote to it fails with ENOENT, for that test and every later one.)
     eps_s = 0.25 * period_s                      # stamps of one SYNC as candump and the rig print them
     wire_syncs = [f.t_s for f in frames if f.cob_id == rig.gateway.sync_cob_id]
     handled = led1["syncs"] - led0["syncs"]
@@ -149,7 +151,6 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
     for cob in sorted(tpdos):
         n = sum(led0["last_answer_s"] < f.t_s <= led1["last_answer_s"] for f in frames if f.cob_id == cob)
         assert abs(n - answers) <= dropped, f"0x{cob:03X}: {n} frames in candump for {answers} answers; {why}"
-    print(why)
     # the master's heartbeat, never silent for as long as the valves tolerate
     hb = [f.t_s for f in frames if f.cob_id == master_hb and t_on <= f.t_s <= t_stop]
     assert len(hb) > 10
