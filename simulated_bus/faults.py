@@ -44,7 +44,8 @@ when the rule took effect); a refused command ``{"ok": false, "error": "<field>:
     {"op": "emcy",   "device": "valve2", "code": 0x5000, "fault": true}
                                               send EMCY; a valve with fault=true (default) goes to
                                               FAULT_HOLD (neutral) first, as CiA 408 valves do
-    {"op": "status"}                          every node's NMT state, valve states, link counters
+    {"op": "status"}                          every node's NMT state, valve states, link counters,
+                                              the SYNC answers' ledger ("sync": nodes.SyncLedger)
 """
 
 from __future__ import annotations
