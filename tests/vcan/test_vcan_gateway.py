@@ -59,7 +59,7 @@ def _bus_counters(s: System) -> dict:
 def _ledger(s: System) -> dict:
     """The rig's SYNC ledger (simulated_bus.nodes.SyncLedger) with its lag drops and the
     time of the query (s)."""
-    st = s.rig_fault({"op": "status"})
+    st = s.rig_fault({"op": "status"}, timeout_s=30.0)     # the guest's rig answers from a busy interpreter
     led = dict(st["sync"], lag_drops=st["lag_drops"], queried_s=time.time())
     assert led["last_answer_s"] is not None and led["last_sync_stamp_s"] is not None, f"the rig never answered: {st}"
     return led
