@@ -305,20 +305,25 @@ def _at_rate(rate_hz: float):
 
 
 def test_late_tpdos_enter_the_safe_state(tmp_path):
-    """pot3's TPDO held by the bus until 1.2 ms before the next SYNC: at 100 Hz (its own
-    system) 8.8 ms after its own, after that cycle's 7.5 ms read (loop.collect_frac 0.75) and
-    on the bus before the next SYNC, with a millisecond to spare on either side whatever the
-    devices' answer time and the loop's lateness on this machine: missing at every read ->
-    the missing-cycles (or late-share) fault. (At 500 Hz the window between the read and the
-    next SYNC is 0.5 ms, as wide as a loaded machine's jitter. A fixed delay lands wherever
-    the machine's answer time puts it: inside a later cycle's collect window it looks like a
-    slow answer to that cycle's SYNC; no PDO without a SYNC counter tells them apart;
+    """pot3's TPDO held by the bus until 2.5 ms before the next SYNC: at 50 Hz (its own
+    system) 17.5 ms after its own, after that cycle's 15 ms read (loop.collect_frac 0.75) and
+    on the bus before the next SYNC, with 2.5 ms to spare on either side whatever the devices'
+    answer time and the loop's lateness on this machine: missing at every read -> the
+    missing-cycles (or late-share) fault. (At 100 Hz and 1.2 ms, the margin was one
+    millisecond: the bus predicts the next SYNC from when the last one reached it, and in a
+    slow phase that hop plus the bus's own wake-up passed it often enough that the held
+    frame landed after the next SYNC, as that cycle's input, in more than a quarter of the
+    cycles: no fault in 20 s, once in CI. At 500 Hz the window between the read and the next
+    SYNC is 0.5 ms, as wide as a loaded machine's jitter. A fixed delay lands wherever the
+    machine's answer time puts it: inside a later cycle's collect window it looks like a slow
+    answer to that cycle's SYNC; no PDO without a SYNC counter tells them apart;
     bench/faults.py's tpdo_late_5ms.)"""
-    with System(tmp_path, "flate", tolerant=True, rig_edit=_at_rate(100.0)) as s:
+    with System(tmp_path, "flate", tolerant=True, rig_edit=_at_rate(50.0),
+                control={"loop": {"telemetry_hz": 50.0}}) as s:     # at most the loop rate
         t0 = _compensating(s)
-        assert s.bus_fault({"op": "delay", "cob_id": POT3, "before_sync_ms": 1.2})["ok"]
+        assert s.bus_fault({"op": "delay", "cob_id": POT3, "before_sync_ms": 2.5})["ok"]
         try:
-            assert wait_for(lambda: s.operator.health_since(t0, "safe_state"), 20.0), (
+            assert wait_for(lambda: s.operator.health_since(t0, "safe_state"), 30.0), (
                 "late TPDOs never entered the safe state: " + repr(s.operator.health_since(t0)))
             ev = s.operator.health_since(t0, "safe_state")[0]
             rule = s.bus_fault({"op": "list"})["rules"][0]
