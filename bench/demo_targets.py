@@ -34,6 +34,7 @@ from hil.tools.demo import run_demo
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))      # its sibling, run as a script or with -m
 from sync_path_floor import measure as sync_path_floor  # noqa: E402
+from sync_path_floor import over_floor  # noqa: E402
 
 TARGETS = [  # key, label, scale, unit, limit (<=)
     ("loop_lateness_p99_us", "loop lateness p99", 1.0, "us", 300.0),
@@ -52,14 +53,9 @@ TARGETS = [  # key, label, scale, unit, limit (<=)
 
 def _derived(s: dict) -> dict:
     """The summary with the SYNC -> RPDO figures as excess over the wire floor."""
-    s = dict(s)
+    s = over_floor(s)
     if s.get("cycles"):
         s["incomplete_frac"] = (s.get("incomplete") or 0) / s["cycles"]
-    floor = s.get("wire_floor_us")
-    for q in ("p50", "p99"):
-        v = s.get(f"sync_to_rpdo_{q}_us")
-        if v is not None and floor is not None:
-            s[f"sync_to_rpdo_{q}_over_floor_us"] = v - floor
     return s
 
 

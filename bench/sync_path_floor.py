@@ -39,18 +39,13 @@ from hil.model.params import default_config
 from simulated_bus.buswatch import BusWatch
 from simulated_bus.demo_config import demo_rig_text
 from simulated_bus.proc import python_cmd, run_process
-from simulated_bus.vbus_client import run_server_process
+from simulated_bus.vbus_client import raw_session, run_server_process
 
 CHANNEL = "vcan0"
 
 
 def _connect(port: int) -> socket.socket:
-    s = socket.create_connection(("127.0.0.1", port), timeout=10.0)
-    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    for msg in (None, f"< open {CHANNEL} >".encode(), b"< rawmode >"):
-        if msg:
-            s.sendall(msg)
-        s.recv(256)
+    s = raw_session("127.0.0.1", port, CHANNEL, timeout_s=10.0)
     s.settimeout(None)
     return s
 
@@ -139,12 +134,18 @@ def measure(cycles: int, rate_hz: float) -> dict:
                                             r"master: ready"))
         m.proc.wait(timeout=30.0 + 2.0 * cycles / rate_hz)
         time.sleep(0.1)
-    out = latency.percentiles_us()
-    floor_us = budget.wire_floor_s * 1e6
-    out["wire_floor_us"] = round(floor_us, 1)
+    return over_floor({**latency.percentiles_us(), "wire_floor_us": round(budget.wire_floor_s * 1e6, 1)})
+
+
+def over_floor(summary: dict) -> dict:
+    """``summary`` (``sync_to_rpdo_p50_us``, ``sync_to_rpdo_p99_us``, ``wire_floor_us``, as
+    ``hil demo --json`` and :func:`measure` give them) with ``sync_to_rpdo_{p50,p99}_over_floor_us``,
+    the excess over the wire floor (us; None where either is missing)."""
+    out = dict(summary)
+    floor_us = out.get("wire_floor_us")
     for q in ("p50", "p99"):
-        v = out[f"sync_to_rpdo_{q}_us"]
-        out[f"sync_to_rpdo_{q}_over_floor_us"] = None if v is None else round(v - floor_us, 1)
+        v = out.get(f"sync_to_rpdo_{q}_us")
+        out[f"sync_to_rpdo_{q}_over_floor_us"] = None if v is None or floor_us is None else round(v - floor_us, 1)
     return out
 
 

@@ -23,16 +23,11 @@ import threading
 import time
 
 from simulated_bus.vbus import VirtualBusServer
+from simulated_bus.vbus_client import raw_session
 
 
 def _client(port: int) -> socket.socket:
-    s = socket.create_connection(("127.0.0.1", port), timeout=10)
-    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    for msg in (None, b"< open vcan0 >", b"< rawmode >"):
-        if msg:
-            s.sendall(msg)
-        s.recv(256)
-    return s
+    return raw_session("127.0.0.1", port, "vcan0", timeout_s=10.0)
 
 
 def measure(wire_time: bool, frames: int, rate_hz: float, bitrate: int) -> list[float]:

@@ -27,6 +27,8 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from simulated_bus.vbus_client import raw_session
+
 __all__ = ["BusFrame", "BusWatch"]
 
 
@@ -121,28 +123,11 @@ class BusWatch:
     # ------------------------------------------------------------------ the thread
     def _session(self) -> socket.socket | None:
         try:
-            s = socket.create_connection((self.host, self.port), timeout=1.0)
-        except OSError:
+            s = raw_session(self.host, self.port, self.channel, timeout_s=1.0)
+        except OSError:                        # ConnectionError included: tried again
             return None
-        try:
-            s.settimeout(1.0)
-            for send, expect in ((None, b"< hi >"), (f"< open {self.channel} >", b"< ok >"),
-                                 ("< rawmode >", b"< ok >")):
-                if send is not None:
-                    s.sendall(send.encode())
-                got = b""
-                while not got.endswith(b">"):
-                    chunk = s.recv(256)
-                    if not chunk:
-                        raise ConnectionError("closed during the handshake")
-                    got += chunk
-                if got.strip() != expect:
-                    raise ConnectionError(f"expected {expect!r}, got {got!r}")
-            s.settimeout(0.2)
-            return s
-        except (OSError, ConnectionError):
-            s.close()
-            return None
+        s.settimeout(0.2)
+        return s
 
     def _run(self) -> None:
         while not self._stop.is_set():

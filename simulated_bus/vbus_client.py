@@ -1,5 +1,6 @@
 """Clients of a running virtual bus (:mod:`simulated_bus.vbus`): one control command over its
-TCP port (``< stats >``, ``< fault {...} >``), its statistics, and the server as a child process
+TCP port (``< stats >``, ``< fault {...} >``), its statistics, a bare rawmode session (a socket
+for benches and passive listeners that read the frame lines themselves), and the server as a child process
 for tests and benches. The server's defaults and greeting live here, and the server imports them.
 """
 
@@ -15,13 +16,39 @@ from typing import Any
 from simulated_bus.proc import python_cmd, run_process
 
 __all__ = ["DEFAULT_BITRATE", "DEFAULT_HOST", "DEFAULT_PORT", "GREETING", "ServerProcess", "control_request",
-           "query_stats", "run_server_process"]
+           "query_stats", "raw_session", "run_server_process"]
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 29536
 DEFAULT_BITRATE = 1_000_000
 #: the socketcand server's greeting, the first thing a client reads
 GREETING = b"< hi >"
+
+
+def raw_session(host: str, port: int, channel: str, timeout_s: float = 1.0) -> socket.socket:
+    """A socket in rawmode on ``channel``: ``< hi >``, ``< open CH >`` / ``< ok >``,
+    ``< rawmode >`` / ``< ok >``, each reply checked (the server sends no frame before
+    its last ``< ok >``). TCP_NODELAY on; the socket keeps ``timeout_s`` (s), the bound of
+    the handshake, for the caller to change. Raises ConnectionError (or OSError) naming
+    the reply at fault; the socket is closed then."""
+    s = socket.create_connection((host, port), timeout=timeout_s)
+    try:
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        for send, expect in ((None, GREETING), (f"< open {channel} >", b"< ok >"), ("< rawmode >", b"< ok >")):
+            if send is not None:
+                s.sendall(send.encode())
+            got = b""
+            while not got.endswith(b">"):
+                chunk = s.recv(256)
+                if not chunk:
+                    raise ConnectionError(f"{host}:{port} {channel}: closed during the handshake")
+                got += chunk
+            if got.strip() != expect:
+                raise ConnectionError(f"{host}:{port} {channel}: expected {expect!r}, got {got!r}")
+        return s
+    except BaseException:
+        s.close()
+        raise
 
 
 def control_request(host: str, port: int, request: bytes, timeout: float = 5.0) -> bytes:

@@ -500,3 +500,25 @@ def test_server_process_command_line_and_python_can_tools(clients, tmp_path):
         rc = srv.stop()
         assert rc == 0
         assert any("stopped" in line for line in srv.lines), srv.lines
+
+
+def test_raw_session_is_in_rawmode_and_names_a_refused_reply(make_server):
+    """simulated_bus.vbus_client.raw_session (the benches' and BusWatch's handshake): a
+    session that receives the frames of its channel, and a ConnectionError naming the
+    server's reply when it refuses a step (an unknown channel here)."""
+    from simulated_bus.vbus_client import raw_session
+
+    srv = make_server(port=0, hold_s=0.0)
+    rx = raw_session("127.0.0.1", srv.port, "vcan0", timeout_s=5.0)
+    tx = raw_session("127.0.0.1", srv.port, "vcan0", timeout_s=5.0)
+    try:
+        tx.sendall(b"< send 123 2 AB CD >")
+        got = b""
+        while b">" not in got:
+            got += rx.recv(256)
+        assert got.startswith(b"< frame 123 ") and got.rstrip().endswith(b" ABCD >"), got
+        with pytest.raises(ConnectionError, match="unknown channel"):
+            raw_session("127.0.0.1", srv.port, "nosuch0", timeout_s=5.0)
+    finally:
+        rx.close()
+        tx.close()

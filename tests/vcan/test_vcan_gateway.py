@@ -177,7 +177,13 @@ def test_nmt_reset_by_cansend_safe_state_then_reset_and_compensate(system):
     pot = load_rig_config(s.rig_path).device("pot3")
     t = time.time()
     subprocess_run("cansend", CHANNEL, f"000#81{pot.node_id:02X}")
-    assert wait_for(lambda: _safe_events(s, t), 20.0), s.operator.health[-3:]
+    # the rig handles the NMT frame in turn after the SYNCs queued before it, and in the
+    # emulated guest it can be seconds behind (its ledger, test above): 60 s, not 20
+    if not wait_for(lambda: _safe_events(s, t), 60.0):
+        led = _ledger(s)
+        pytest.fail(f"no safe state in 60 s; pot3 on the rig: {s.rig_fault({'op': 'status'}, 30.0)['nodes']['pot3']}; "
+                    f"the rig {led['queried_s'] - led['last_sync_stamp_s']:.1f} s behind its SYNCs; "
+                    f"health: {s.operator.health[-3:]}")
     faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
     assert "pot3" in faults or f"node {pot.node_id}" in faults, faults
     assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), 20.0)
