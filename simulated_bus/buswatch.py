@@ -1,5 +1,8 @@
 """A passive listener on the virtual CAN bus: counts every frame, keeps the ones that
 tell what the devices do (EMCY, heartbeats, valve status words) with their bus times.
+It keeps the most recent ``keep_max`` of those (a ring: at 500 Hz the valve TPDOs alone
+are 1,500 frames/s, so a long-lived listener drops its oldest, never its newest);
+``evicted`` counts the frames the ring let go.
 
     with BusWatch("127.0.0.1", port, valve_tpdo_ids=(0x195, 0x196, 0x197)) as w:
         ...; w.frames; w.count(0x18B); w.emcy_since(t_s); w.local_port
@@ -23,7 +26,7 @@ from __future__ import annotations
 import contextlib
 import socket
 import threading
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -78,7 +81,8 @@ class BusWatch:
         self.connections = 0
         self.local_port: int | None = None
         self.by_id: Counter[int] = Counter()
-        self.kept: list[BusFrame] = []
+        self.kept: deque[BusFrame] = deque(maxlen=keep_max)
+        self.evicted = 0                   # kept frames pushed out of the ring by newer ones
         self._stop = threading.Event()
         self._connected = threading.Event()
         self._thread = threading.Thread(target=self._run, name="buswatch", daemon=True)
@@ -110,10 +114,12 @@ class BusWatch:
             return self.by_id[cob_id]
 
     def kept_since(self, t_s: float, cob_ids: tuple[int, ...] | None = None) -> list[BusFrame]:
-        """Kept frames with bus time >= ``t_s`` (optionally only these COB-ids)."""
+        """Kept frames with bus time >= ``t_s`` (optionally only these COB-ids), oldest first.
+
+        Only the ring's frames: a ``t_s`` older than its oldest (see ``evicted``) sees the rest."""
         with self.lock:
-            out = [f for f in self.kept if f.t_s >= t_s]
-        return out if cob_ids is None else [f for f in out if f.cob_id in cob_ids]
+            snap = list(self.kept)             # one C-level copy; the filtering outside the lock
+        return [f for f in snap if f.t_s >= t_s and (cob_ids is None or f.cob_id in cob_ids)]
 
     def emcy_since(self, t_s: float, code: int | None = None) -> list[BusFrame]:
         """EMCY frames since ``t_s``, optionally with this error code (CiA 301: bytes 0-1, LE)."""
@@ -150,6 +156,7 @@ class BusWatch:
     def _read(self, s: socket.socket) -> None:
         buf = b""
         valve_ids = self.valve_ids
+        keep = self.keep_max > 0
         while not self._stop.is_set():
             try:
                 chunk = s.recv(65536)
@@ -178,5 +185,7 @@ class BusWatch:
                     self.by_id[cob] += 1
                     if self.probe is not None:
                         self.probe(cob, t_s)
-                    if _is_kept(cob, valve_ids) and len(self.kept) < self.keep_max:
+                    if keep and _is_kept(cob, valve_ids):
+                        if len(self.kept) == self.keep_max:
+                            self.evicted += 1
                         self.kept.append(BusFrame(t_s, cob, data))

@@ -544,5 +544,5 @@ def test_a_valve_emcy_enters_the_safe_state(system):
     assert (ev["fault_kind"], ev["fault_source"]) == ("emcy", "valve2"), ev
     assert ev["fault"].startswith("devices.valve2: EMCY 0x5000"), ev
     assert _confirmed(s, t0)
-    assert s.watch.emcy_since(t0, 0x5000)
+    assert wait_for(lambda: s.watch.emcy_since(t0, 0x5000), 5.0)          # the passive listener, its own socket
     assert s.compensate(15.0), s.operator.last_state().get("faults")     # the fault-reset edge clears it

@@ -522,3 +522,28 @@ def test_raw_session_is_in_rawmode_and_names_a_refused_reply(make_server):
     finally:
         rx.close()
         tx.close()
+
+
+def test_buswatch_keeps_its_newest_frames_when_its_ring_is_full(make_server):
+    """simulated_bus.buswatch.BusWatch: a full ring lets its oldest kept frames go, never its
+    newest (a module-long listener at 500 Hz fills 200,000 frames in about 2 minutes), and
+    counts them; frames it does not keep (a PDO here) are counted but not kept."""
+    from simulated_bus.buswatch import BusWatch
+    from simulated_bus.vbus_client import raw_session
+
+    srv = make_server(port=0, hold_s=0.0)
+    tx = raw_session("127.0.0.1", srv.port, "vcan0", timeout_s=5.0)
+    with BusWatch("127.0.0.1", srv.port, "vcan0", keep_max=5) as w:
+        try:
+            for k in range(8):                                  # EMCY of node 1, error codes 0x1000 + k
+                tx.sendall(f"< send 81 8 {k:02X} 10 00 00 00 00 00 00 >".encode())
+            tx.sendall(b"< send 181 2 01 02 >")                 # a TPDO of no valve: not kept
+            deadline = time.monotonic() + 10.0
+            while w.count(0x181) == 0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+        finally:
+            tx.close()
+        assert w.count(0x81) == 8 and w.count(0x181) == 1
+        codes = [int.from_bytes(f.data[:2], "little") for f in w.emcy_since(0.0)]
+        assert codes == [0x1000 + k for k in range(3, 8)] and w.evicted == 3
+        assert w.emcy_since(0.0, 0x1007) and not w.emcy_since(0.0, 0x1000)
