@@ -92,3 +92,52 @@ def test_monitor_render_and_sparkline():
     assert "|e|  19.000 mm" in text and "health safe_state: mru: feed stale" in text
     assert sparkline([0.0, 0.5, 1.0]) == " ▄█"
     assert sparkline([float("nan"), 1.0]) == " █"
+
+
+def test_monitor_once_waits_for_the_gateway_token_that_comes_after_the_samples(monkeypatch):
+    """``hil monitor --once``: the token's history can arrive after the first state samples
+    on a loaded machine; one view waits for both (at most ONCE_WAIT_S), so a live gateway
+    is never printed as ``gateway unknown``. With no token at all it prints unknown when
+    the wait ends. Zenoh replaced by fakes that deliver in that order."""
+    import io
+    import threading
+
+    from hil.tools import monitor
+
+    class Sub:
+        def __init__(self, session, key, cb):
+            if key.endswith("/state"):
+                for k in range(5):
+                    cb(state(1000.0 + 0.1 * k, err=(0.001, 0.0)))
+
+        def close(self):
+            pass
+
+    class Watch:
+        def __init__(self, token_after_s):
+            self.timer = None
+            if token_after_s is not None:
+                self.timer = threading.Timer(token_after_s, lambda: on_alive[0](True))
+                self.timer.start()
+
+        def close(self):
+            if self.timer is not None:
+                self.timer.cancel()
+
+    on_alive: list = []
+    token_after_s: list = [0.3]
+
+    def watch_alive(session, keys, cb):
+        on_alive[:] = [cb]
+        return Watch(token_after_s[0])
+
+    monkeypatch.setattr(monitor.zl, "Subscriber", Sub)
+    monkeypatch.setattr(monitor.zl, "watch_alive", watch_alive)
+    monkeypatch.setattr(monitor, "ONCE_WAIT_S", 1.0)
+    out = io.StringIO()
+    assert monitor.run_monitor(None, "r", interval_s=0.0, once=True, out=out) == 0
+    assert "gateway ALIVE" in out.getvalue(), out.getvalue()
+    token_after_s[0] = None                                     # no gateway: unknown after the wait
+    out = io.StringIO()
+    assert monitor.run_monitor(None, "r", interval_s=0.0, once=True, out=out) == 0
+    assert "gateway unknown" in out.getvalue() and "mode compensate" in out.getvalue(), out.getvalue()

@@ -17,6 +17,7 @@ from hil.link import zenoh_link as zl
 
 __all__ = ["MonitorView", "render", "sparkline"]
 
+ONCE_WAIT_S = 3.0   # --once: the longest wait for 5 state samples and the gateway token's state (s)
 _BARS = " ▁▂▃▄▅▆▇█"
 
 
@@ -109,9 +110,9 @@ def run_monitor(session, rig: str, interval_s: float = 0.5, once: bool = False, 
     watch = zl.watch_alive(session, keys, view.on_alive)
     t0 = time.monotonic()
     try:
-        if once:
-            end = t0 + max(interval_s, 1.5)
-            while time.monotonic() < end and view.samples < 5:
+        if once:                       # 5 state samples and the token's state, or what came in ONCE_WAIT_S
+            end = t0 + max(interval_s, ONCE_WAIT_S)
+            while time.monotonic() < end and (view.samples < 5 or view.alive is None):
                 time.sleep(0.05)
             print(render(view, rig), file=out)
             return 0
