@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from hil.control.law import ToolPointLaw
 from hil.gateway.loop import COMPENSATE, DEGRADED_POLICIES, ControlLoop
 from hil.link.faults import FaultKind
 from hil.model.params import load_config
@@ -129,31 +130,51 @@ def test_a_predicted_joint_follows_the_truth_better_than_its_last_value():
 def test_a_predicted_joint_advances_by_the_time_that_passed_when_deadlines_are_skipped():
     """A loaded machine skips deadlines (overruns): each cycle then stands for more than a
     period, and the valves moved the joint all that time. The prediction steps by the loop
-    clock's time since the previous cycle, not by one period: exactly, and it follows the
-    truth as closely as at the full rate."""
-    def gap_error(skip: bool) -> tuple[float, list[tuple[float, float]]]:
-        r = Rig()
-        if skip:                                  # from here on every cycle covers two periods
-            write = r.hw.write
-            r.hw.write = lambda u, active: (write(u, active), write(u, active))
-            r.cycles(1)
-        steps, err = [], 0.0
-        r.hw.silent = {JOINT_FRAMES["q1_rad"]}
-        r.cycles(1)                                # the first degraded cycle
-        for _ in range(40):
-            q_before, rate = r.loop.q_used[0], r.loop.law.qd_ref[0]
-            t_before = r.hw.t_s
-            r.cycles(1)
-            steps.append((r.loop.q_used[0] - q_before, rate * (r.hw.t_s - t_before)))   # this write: as long as the last
-            err = max(err, abs(r.loop.q_used[0] - r.hw.x[0]))
-        return err, steps
-
-    err_full, _ = gap_error(skip=False)
-    err_skip, steps = gap_error(skip=True)
+    clock's time since the previous cycle, not by one period: exactly, and it stays far
+    closer to the truth (the joint at the cycle's own time) than the held last value."""
+    r = Rig()
+    write = r.hw.write                            # from here on every cycle covers two periods
+    r.hw.write = lambda u, active: (write(u, active), write(u, active))
+    r.cycles(1)
+    x_now: list[float] = []                       # the true q1 when each cycle reads (rad)
+    truth = lambda rig: x_now.append(rig.hw.x[0])  # noqa: E731
+    r.hw.silent = {JOINT_FRAMES["q1_rad"]}
+    r.cycles(1, each=truth)                       # the first degraded cycle
+    last_good = x_now[-1]
+    steps, err, held = [], 0.0, 0.0
+    for _ in range(40):
+        q_before, rate = r.loop.q_used[0], r.loop.law.qd_ref[0]
+        t_before = r.hw.t_s
+        r.cycles(1, each=truth)
+        steps.append((r.loop.q_used[0] - q_before, rate * (r.hw.t_s - t_before)))   # this write: as long as the last
+        err = max(err, abs(r.loop.q_used[0] - x_now[-1]))
+        held = max(held, abs(last_good - x_now[-1]))
     for got, want in steps:                        # dt = 2 periods: the clock between the two cycles
         assert got == pytest.approx(want, rel=1e-9, abs=1e-15)
     assert any(abs(want) > 0 for _, want in steps)
-    assert err_skip < 3.0 * err_full + 1e-5, (err_skip, err_full)
+    assert err < 0.1 * held, (err, held)           # stepping by one period would be about half of held
+
+
+def test_the_law_integrates_the_time_that_passed_when_deadlines_are_skipped(monkeypatch):
+    """With every cycle standing for two periods (the valves written twice, the mock rig
+    advanced twice), the loop hands the law its clock's time since the previous cycle, so
+    the PI integrators integrate 2 periods per cycle, as the valves acted (not 1)."""
+    r = Rig()
+    write, step = r.hw.write, ToolPointLaw.step
+    r.hw.write = lambda u, active: (write(u, active), write(u, active))
+    seen = []
+
+    def spy(law, q, qd, pa, pb, mru, dt_s=None):
+        seen.append((dt_s, r.hw.t_s))
+        return step(law, q, qd, pa, pb, mru, dt_s)
+
+    monkeypatch.setattr(ToolPointLaw, "step", spy)
+    r.cycles(20)
+    period = 1.0 / r.cfg.controller.rate_hz
+    assert len(seen) == 20
+    for (dt, t), (_, t_next) in zip(seen[1:], seen[2:]):
+        assert dt == pytest.approx(2.0 * period, rel=1e-9)
+        assert t_next - t == pytest.approx(dt, rel=1e-9)
 
 
 def test_a_missing_pressure_frame_is_held_and_told():

@@ -109,3 +109,24 @@ def test_hold_at_the_current_point_commands_zero_task_velocity():
 def test_capture_target_rejects_an_unknown_mode():
     with pytest.raises(ValueError):
         ToolPointLaw(M, C).capture_target(tuple(Q0), (0.0, 0.0, 0.0, 0.0), "drift")
+
+
+def test_the_integrators_and_the_blend_advance_by_the_time_the_cycle_stands_for():
+    """step(..., dt_s): a cycle that stands for two periods (deadlines skipped) integrates the
+    PI error and advances the compensate blend by two periods, not one; without dt_s, by
+    the nominal period. The output of the cycle itself is the same (the integral enters
+    it from the next cycle on)."""
+    rng = np.random.default_rng(3)
+    q, qd, pa, pb, mru = measurements(rng, 0.0005)
+    t_s = 1.0 / C.rate_hz
+    laws = {}
+    for dt in (None, t_s, 2.0 * t_s):
+        law = ToolPointLaw(M, C)
+        law.capture_target(Q_MID, mru, COMPENSATE, ramp_s=1.0)
+        u = law.step(q, qd, pa, pb, mru, dt)
+        laws[dt] = (u, list(law.integral), law.blend)
+    (u1, i1, b1), (u2, i2, b2) = laws[t_s], laws[2.0 * t_s]
+    assert laws[None] == laws[t_s]                                       # None: the nominal period
+    assert max(abs(x) for x in i1) > 0.0 and u2 != u1
+    assert i2 == pytest.approx([2.0 * x for x in i1], rel=1e-12)           # I += e dt, from I = 0
+    assert b1 == pytest.approx(t_s / 1.0) and b2 == pytest.approx(2.0 * t_s / 1.0)

@@ -127,11 +127,14 @@ class ToolPointLaw:
 
     def step(self, q: tuple[float, float, float], qd: tuple[float, float, float],
              pa: tuple[float, float, float], pb: tuple[float, float, float],
-             mru: tuple[float, float, float, float]) -> tuple[float, float, float]:
+             mru: tuple[float, float, float, float], dt_s: float | None = None) -> tuple[float, float, float]:
         """One control cycle: measurements in, spool fractions (u1, u2, u3) out.
 
         The reference is (29)-(33) from the MRU sample in compensate mode, the
-        captured base-frame point (zero velocity) in hold mode.
+        captured base-frame point (zero velocity) in hold mode. ``dt_s`` (s) is the
+        time this cycle stands for, by which the PI integrators and the blend advance:
+        the loop clock's time since the previous cycle, more than a period after
+        skipped deadlines; None: the nominal period 1 / rate_hz.
         """
         if self.mode == COMPENSATE:
             xr1, xr2, xdr1, xdr2 = compensation_reference(
@@ -144,7 +147,7 @@ class ToolPointLaw:
                 xdr2 = b * xdr2 + rate * (xr2 - h2)
                 xr1 = h1 + b * (xr1 - h1)
                 xr2 = h2 + b * (xr2 - h2)
-                b += rate * self.dt_s
+                b += rate * (self.dt_s if dt_s is None else dt_s)
                 self.blend = min(1.0, b)
         else:
             xr1, xr2 = self.target
@@ -153,6 +156,8 @@ class ToolPointLaw:
         qd1, qd2, qd3 = qd
         (l1, l2, kp, kd, winv, (a1, a2, a3), (n1, n2, n3), lev1, lev2, aa, ab, kv, ps, pt, dpmin, wff,
          dt, pkp, pki) = self._k
+        if dt_s is not None:
+            dt = dt_s
         x1, x2, j11, j12, j13, j21, j22, j23 = kinematics(q1, q2, q3, l1, l2)
         j = (j11, j12, j13, j21, j22, j23)
         xd1 = j11 * qd1 + j12 * qd2 + j13 * qd3

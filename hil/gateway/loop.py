@@ -7,7 +7,7 @@ before it, then spin):
     hardware.wait_inputs(collect)          this cycle's sensor frames, by a deadline (from SYNC)
     m = hardware.read()                    SI values, missing frames, device faults
     safety checks -> maybe the safe state  (latched until reset)
-    u = law.step(q, q_dot, pA, pB, MRU predicted to now)
+    u = law.step(q, q_dot, pA, pB, MRU predicted to now, dt since the last cycle)
     hardware.write(u, active)
 A cycle that ends after the next deadline is an overrun (counted, as
 ros2_control counts them); the deadlines it missed are skipped (counted too),
@@ -90,8 +90,9 @@ fresh (the behaviour before issue 17)."""
 MODES = (IDLE, HOLD, COMPENSATE)
 _COMMAND_FIELDS: dict[str, tuple[str, ...]] = {"mode": ("mode",), "reset": ()}
 RESET_WAIT_S = 5.0          # a reset waits this long for a fault-free cycle (valve fault reset, node re-init)
-MAX_PREDICT_STEP_S = 0.1    # the time a cycle may stand for (s): the step of a degraded joint's prediction and
-                            # of the velocity estimate; longer (a clock jump) counts as one period
+MAX_PREDICT_STEP_S = 0.1    # the time a cycle may stand for (s): the step of the PI integrators and the blend,
+                            # of a degraded joint's prediction and of the velocity estimate; longer (a clock
+                            # jump) counts as one period
 
 
 @dataclass(slots=True)
@@ -531,7 +532,7 @@ class ControlLoop:
                     self.publish_health({"t_s": now, "event": "safe_state_confirmed",
                                          **(self.faults[-1].event_fields() if self.faults else {"fault": "stop"})})
         elif policy is None or policy == "last_value":
-            u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4)
+            u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4, dt_s)
             ts[6] = time.perf_counter()
             hw.write(u, True)
         elif policy == "hold_command":
@@ -543,7 +544,7 @@ class ControlLoop:
         else:                                      # predict_ref, predict_est: feedback integration frozen
             integ = self.law.integral
             held = (integ[0], integ[1], integ[2])
-            u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4)
+            u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4, dt_s)
             integ[0], integ[1], integ[2] = held
             ts[6] = time.perf_counter()
             hw.write(u, True)
