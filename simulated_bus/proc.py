@@ -87,6 +87,6 @@ def run_process(cmd: Sequence[str], ready: str, start_timeout: float = 20.0,
         yield child
     finally:
         child.stop(stop_timeout)
-        reader.join(2.0)
+        reader.join(10.0)                  # the last lines (an exit summary): returns at EOF, bounded for a grandchild
         with contextlib.suppress(Exception):
             proc.stdout.close()

@@ -142,6 +142,14 @@ class Operator:
     def command(self, name: str, timeout_s: float = 5.0, **args: Any) -> dict:
         return send_command(self.session, self.keys, name, args, timeout_s=timeout_s)
 
+    def accepts(self, name: str, timeout_s: float = 5.0, **args: Any) -> bool:
+        """The command sent and accepted; False also when no reply came (no queryable yet:
+        right after a gateway or router restart), so that it can be polled with wait_for."""
+        try:
+            return self.command(name, timeout_s, **args).get("accepted") is True
+        except TimeoutError:
+            return False
+
     def query(self, key: str, payload: dict, timeout_s: float = 5.0) -> dict:
         """One JSON query on ``key`` (e.g. the rig's fault queryable); the first reply."""
         for reply in self.session.get(key, payload=zl.encode_json(payload), encoding=zl.JSON_ENCODING,

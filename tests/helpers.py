@@ -125,7 +125,7 @@ def ready_idle(s) -> float:
     # the reset is tried up to three times before the precondition is called failed
     for _attempt in range(3):
         t = time.time()
-        assert wait_for(lambda: op.command("reset")["accepted"] and op.command("mode", mode="idle")["accepted"],
+        assert wait_for(lambda: op.accepts("reset") and op.accepts("mode", mode="idle"),
                         10.0)
         if s.wait_state(lambda st: st.get("mode") == "idle" and not st.get("stopped") and not st.get("safe"), t):
             return time.time()

@@ -184,6 +184,7 @@ def test_events_stream_frames_with_the_published_values(served):
     th.start()
     events = []
     try:
+        assert wait_for(lambda: dash.hub.alive is True, 10)     # the token's history can come after samples
         with urllib.request.urlopen(dash.url + "events", timeout=10) as r:
             assert r.headers["Content-Type"] == "text/event-stream"
             name = None
@@ -201,7 +202,6 @@ def test_events_stream_frames_with_the_published_values(served):
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))                 # none skipped
     pts = [p for _, d in events[1:] for p in d["points"].get("err_x_mm", [])]
     assert pts and all(any(abs(v - k) < 1e-9 for k in range(7)) for _, v in pts)
-    assert wait_for(lambda: dash.hub.alive is True, 5)
     assert events[-1][1]["alive"] is True
 
 

@@ -602,6 +602,7 @@ def test_sys_a_second_platform_process_on_the_key_does_not_disturb_compensation(
     assert other_fault(s, t0) or (st["mode"] == "compensate" and not st["safe"]), st.get("faults")
     assert st["mru_filter"]["source"] == locked and locked.startswith("stewart-")
     assert mru_safe_events(s, t0) == []
+    assert wait_for(lambda: s.operator.health_since(t0, "mru_second_source"), 5.0)   # its own publisher
     ev = s.operator.health_since(t0, "mru_second_source")
     assert [(e["locked"], e["other"]) for e in ev] == [(locked, other)]
 
@@ -616,7 +617,7 @@ def test_sys_zenoh_router_restart_pauses_telemetry_not_the_loop(system: System) 
     s.kill("router")
     t_kill = time.time()
     time.sleep(1.0)                                      # Zenoh is gone: no telemetry, no MRU, no commands
-    gap = states_since(s, t_kill + 0.2)
+    gap = [d for d in states_since(s, t_kill) if d["t_s"] > t_kill]   # published after the router died
     s.start_process("router")
     t_back = time.time()
     assert wait_for(lambda: len(states_since(s, t_back)) > 5, 20.0), "telemetry did not resume"
@@ -630,7 +631,7 @@ def test_sys_zenoh_router_restart_pauses_telemetry_not_the_loop(system: System) 
     assert wait_for(lambda: (op.last_state().get("mru_age_s") or 1.0) < 0.1, 20.0)   # the MRU session is back
     assert wait_for(lambda: op.tracker and op.tracker[-1]["_rx_s"] > t_back, 20.0)   # the rig's too
     assert wait_for(lambda: op.alive and op.alive[-1] is True, 20.0)
-    assert wait_for(lambda: op.command("reset").get("accepted"), 20.0, 0.2)   # commands answered again
+    assert wait_for(lambda: op.accepts("reset"), 20.0, 0.2)   # commands answered again
     assert s.compensate()
 
 
@@ -639,6 +640,7 @@ def test_sys_a_command_flood_is_answered_and_the_loop_keeps_its_state(system: Sy
     op = s.operator
     ensure_compensating(s)
     t0 = time.time()
+    assert wait_for(lambda: op.last_state().get("t_s", 0.0) > t0 + 0.1, 10.0)   # counts after every earlier command
     c0 = op.last_state()["cmd"]
     n = 300
     pending = []
@@ -657,10 +659,13 @@ def test_sys_a_command_flood_is_answered_and_the_loop_keeps_its_state(system: Sy
     assert other_fault(s, t0) or (st["mode"] == "compensate" and not st["safe"]), st.get("faults")
     assert mru_safe_events(s, t0) == []
     busy = sum(r.get("reason") == "busy" for r in replies)
-    assert wait_for(lambda: op.last_state()["cmd"]["received"] - c0["received"] == n, 10.0)
-    c1 = op.last_state()["cmd"]
-    assert c1["busy"] - c0["busy"] == busy and c1["handled"] - c0["handled"] == n - busy
-    assert c1["reply_errors"] == c0["reply_errors"]
+
+    def counted() -> dict:
+        c = op.last_state()["cmd"]
+        return {k: c[k] - c0[k] for k in ("received", "busy", "handled", "reply_errors")}
+
+    want = {"received": n, "busy": busy, "handled": n - busy, "reply_errors": 0}
+    assert wait_for(lambda: counted() == want, 10.0), (counted(), want)   # one state sample holds them all
 
 
 @pytest.mark.parametrize("what, name, payload, encoding, reason", MALFORMED[:5] + MALFORMED[6:],

@@ -71,7 +71,9 @@ def test_a_killed_bus_is_a_fault_the_loop_survives_and_a_returned_bus_is_reopene
         assert not loop.safe, loop.faults
 
         bus.child.stop(5.0, sig=signal.SIGKILL)
-        assert wait_for(lambda: loop.safe, 10.0), "no safe state after the bus died"
+        assert wait_for(lambda: loop.safe and any(h["event"] == "safe_state" for h in health)
+                        and any(e["event"] == "bus_lost" for e in events), 10.0), \
+            "no safe state after the bus died"                   # the flag is set before the events are told
         assert (loop.faults[0].kind, loop.faults[0].source) == (FaultKind.BUS_LOST, "vcan0"), loop.faults
         assert any(e["event"] == "bus_lost" and e["fault_kind"] == "bus_lost" for e in events), events
         safe = [h for h in health if h["event"] == "safe_state"]

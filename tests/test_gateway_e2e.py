@@ -53,7 +53,7 @@ def test_compensation_within_a_loose_bound(system):
     s = system
     op = s.operator
     ready_idle(s)
-    assert wait_for(lambda: op.command("mode", mode="compensate")["accepted"], 10.0)
+    assert wait_for(lambda: op.accepts("mode", mode="compensate"), 10.0)
     t = time.time()
     assert s.wait_state(lambda st: st.get("mode") == "compensate", t)
     target = op.last_state()["target_earth_m"]
@@ -70,8 +70,8 @@ def test_compensation_within_a_loose_bound(system):
     assert max(heave) > 0.005                        # the platform moves
     rms = math.sqrt(sum(e * e for e in err) / len(err))
     assert rms < 5e-3, f"tool-point error RMS {1e3 * rms:.2f} mm"
-    mon = subprocess.run([sys.executable, "-m", "hil", "monitor", "--once", "--rig-name", RIG,
-                          "--zenoh-port", str(op.port)], capture_output=True, text=True, timeout=60)
+    mon = subprocess.run([sys.executable, "-m", "hil", "monitor", "--once", "--interval", "20", "--rig-name", RIG,
+                          "--zenoh-port", str(op.port)], capture_output=True, text=True, timeout=60)   # <= 20 s
     assert mon.returncode == 0, mon.stderr
     assert "gateway ALIVE" in mon.stdout and "mode compensate" in mon.stdout and "error earth" in mon.stdout
 

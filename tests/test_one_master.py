@@ -308,7 +308,7 @@ def _compensating(s: System) -> float:
         t = time.time()
         c0 = s.operator.last_state()["loop"]["cycles"]
         assert wait_for(lambda c0=c0: s.operator.last_state()["loop"]["cycles"] > c0 + 200, 20.0)
-        if not s.operator.health_since(t, "safe_state"):
+        if not s.operator.health_since(t, "safe_state") and not s.operator.last_state().get("safe"):
             return time.time()
     raise AssertionError(f"no stable compensation: {s.operator.health_since(t)}")
 

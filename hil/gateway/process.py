@@ -91,9 +91,9 @@ class DeviceSetHardware:
                 got.receive_inline()
                 old, self.ds = self.ds, got
                 self._announced = None
-                self.reopened += 1
                 old.close(stop_recorder=False)
                 self._event("bus_back", detail="devices up again; the safe state stays latched until reset")
+                self.reopened += 1           # last: whoever sees the count sees the event
                 return
             self._event("bus_reopen_failed", fault=str(got))
         now = time.monotonic()
@@ -207,6 +207,8 @@ class GatewayProcess:
         self.loop: ControlLoop | None = None
         self.mru_sub = None
         self.cmd = None
+        self.state_pub = None               # hil.link.zenoh_link.Publisher, from start()
+        self.health_pub = None
         self.rt_note: str | None = None     # what realtime_tuning() could not do, for the command to print
         self._closers: list = []
 
@@ -239,8 +241,8 @@ class GatewayProcess:
             ds.close(stop_recorder=False)
             raise
         self._ds0 = ds
-        state_pub = zl.Publisher(session, keys.state)
-        health_pub = zl.Publisher(session, keys.health)
+        self.state_pub = state_pub = zl.Publisher(session, keys.state)
+        self.health_pub = health_pub = zl.Publisher(session, keys.health)
         self._closers += [state_pub.close, health_pub.close]
         mru = MruFilter(self.cfg.mru, on_event=health_pub.put)
         self.hw = DeviceSetHardware(self._ds0, reopen=self._open_devices, on_event=health_pub.put)
@@ -265,9 +267,13 @@ class GatewayProcess:
     def link_counters(self) -> dict:
         """Counters of the Zenoh side and the bus, for telemetry and the exit summary:
         MRU samples refused before validation (wrong encoding, not JSON), commands
-        received / handled / malformed / refused busy, bus re-openings."""
+        received / handled / malformed / refused busy, bus re-openings, and the telemetry
+        samples the state and health publishers lost: dropped (a full queue) or not sent
+        (an error), as :class:`hil.link.zenoh_link.Publisher` counts every loss."""
         sub, cmd = self.mru_sub, self.cmd
+        pubs = {"state": self.state_pub, "health": self.health_pub}
         return {
+            "telemetry_lost": {k: {"dropped": p.dropped, "errors": p.errors} for k, p in pubs.items() if p is not None},
             "mru_undecodable": sub.rejected if sub else 0,
             "mru_undecodable_reason": sub.last_reject_reason if sub else None,
             "cmd": {"received": cmd.received, "handled": cmd.handled, "malformed": cmd.malformed,

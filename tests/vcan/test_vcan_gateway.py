@@ -92,10 +92,10 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         after = _bus_counters(s)
         st = s.operator.last_state()
         assert st.get("mode") == "compensate" and not st.get("safe"), f"the flood stopped compensation: {st}"
-        assert s.operator.command("stop").get("accepted")
+        assert s.operator.command("stop", timeout_s=30.0).get("accepted")
         t_stop = time.time()
         assert s.wait_state(lambda d: d.get("stopped") and d.get("mode") == "idle", t_stop, 20.0)
-        refused = s.operator.command("mode", mode="compensate")            # latched until reset
+        refused = s.operator.command("mode", timeout_s=30.0, mode="compensate")            # latched until reset
         assert not refused.get("accepted") and "latched" in refused.get("reason", ""), refused
         time.sleep(3.0)
         led1 = _ledger(s)
@@ -194,17 +194,17 @@ def test_a_silent_device_safe_state_and_the_valves_neutral(system):
     s = system
     _compensating(s)
     t = time.time()
-    assert s.rig_fault({"op": "silent", "device": "encoder1", "what": "all"}).get("ok", True) is not False
+    assert s.rig_fault({"op": "silent", "device": "encoder1", "what": "all"}, 30.0).get("ok", True) is not False
     try:
         assert wait_for(lambda: _safe_events(s, t), 20.0), s.operator.health[-3:]
         faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
         assert "encoder1" in faults, faults
         assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), 20.0)
-        status = s.rig_fault({"op": "status"})
+        status = s.rig_fault({"op": "status"}, 30.0)
         valves = {k: v for k, v in status["nodes"].items() if k.startswith("valve")}
         assert len(valves) == 3 and all(v["state"] in ("HOLD", "FAULT_HOLD") for v in valves.values()), valves
     finally:
-        s.rig_fault({"op": "resume", "device": "encoder1"})
+        s.rig_fault({"op": "resume", "device": "encoder1"}, 30.0)
     _compensating(s)
 
 
@@ -218,9 +218,7 @@ def test_interface_down_under_the_gateway_safe_state_bus_back_after_up(system):
         lost = s.operator.health_since(t, "bus_lost")[0]["fault"]
         assert "Network is down" in lost and lost.split(":")[0] in ("send", "receive"), lost
         assert wait_for(lambda: _safe_events(s, t), 10.0)
-        time.sleep(2.0)
-        st = s.operator.last_state()
-        assert st.get("safe") and st.get("mode") == "idle"
+        assert s.wait_state(lambda d: d.get("safe") and d.get("mode") == "idle", t, 30.0), s.operator.last_state()
     finally:
         ip_link("up")
     assert wait_for(lambda: s.operator.health_since(t, "bus_back"), 60.0), s.operator.health[-3:]

@@ -11,7 +11,9 @@ DESCRIPTION = None
 
 def add_arguments(mo: argparse.ArgumentParser) -> None:
     mo.add_argument("--interval", type=float, default=0.5, metavar="S", help="redraw period (default 0.5 s)")
-    mo.add_argument("--once", action="store_true", help="print one view and exit")
+    mo.add_argument("--once", action="store_true",
+                    help="print one view and exit: once 5 state samples and the gateway's liveliness are in, "
+                         "at most max(--interval, 3 s) after start")
     mo.add_argument("--duration", type=float, metavar="S")
     add_zenoh_args(mo)
 
