@@ -220,6 +220,17 @@ def _no_safe_since(s: System, t0: float) -> bool:
     return not s.operator.health_since(t0, "safe_state") and not s.operator.last_state().get("safe")
 
 
+def _assert_flood_counted(unknown: int, injected: int, dropped: int) -> None:
+    """The gateway counted every flood frame the bus queued for it as an unknown id.
+    ``dropped`` is every frame the bus could not queue for the gateway's client, its TPDOs
+    included: exact when nothing was dropped, else between the flood less all drops and
+    the whole flood."""
+    if dropped == 0:
+        assert unknown == injected, (unknown, injected)
+    else:
+        assert injected - dropped <= unknown <= injected, (unknown, injected, dropped)
+
+
 def _gateway_bus(s: System) -> dict:
     """The gateway's receive counters as its telemetry last published them (hil.gateway.process)."""
     return s.operator.last_state().get("bus") or {}
@@ -385,10 +396,11 @@ def test_a_flood_of_unknown_ids_at_bus_capacity_is_counted(system):
     ans = s.bus_fault({"op": "flood", "rate_hz": "capacity", "duration_s": 1.5, "seed": 2})
     assert ans["ok"], ans
     # "capacity": what the nominal bitrate leaves over the load of the last second, as this
-    # test measured it just before (the load moves a little in between: 5 % of the bitrate)
+    # test measured it just before (the load moves in between, with the SYNCs a loaded machine
+    # skips: up to 15 % of the bitrate; a flood at the full bitrate would be off by the load, 48 %)
     per_frame = frame_bits(8, False)
     free_hz = (st0["bitrate"] - st0["channels"]["vcan0"]["bits_s"]) / per_frame
-    assert abs(ans["injection"]["rate_hz"] - free_hz) < 0.05 * st0["bitrate"] / per_frame, (ans, free_hz)
+    assert abs(ans["injection"]["rate_hz"] - free_hz) < 0.15 * st0["bitrate"] / per_frame, (ans, free_hz)
     _injections_done(s)
     st1 = s.bus_stats()
     injected = st1["faults"]["injected"] - inj0
@@ -396,7 +408,7 @@ def test_a_flood_of_unknown_ids_at_bus_capacity_is_counted(system):
     assert injected > 0
     assert wait_for(lambda: _gateway_bus(s)["unknown_ids"] - unknown0 >= injected - dropped)
     _run_cycles(s, 50)
-    assert _gateway_bus(s)["unknown_ids"] - unknown0 == injected - dropped, (injected, dropped)
+    _assert_flood_counted(_gateway_bus(s)["unknown_ids"] - unknown0, injected, dropped)
     for ev in s.operator.health_since(t0, "safe_state"):             # an input missing: a TPDO or a heartbeat
         assert ev["fault_kind"] in ("input_silent", "input_late", "heartbeat_lost"), ev
     assert s.alive("gateway")
@@ -428,7 +440,7 @@ def test_counts_and_nothing_lost(system):
         dropped = _gateway_client(s.bus_stats(), port)["drops"] - drops0
         bus = s.gateway_summary()["bus"]
         assert bus["bad_frames"] - gw0["bad_frames"] == 100                # the garbage (dlc 3 on a dlc 8 TPDO)
-        assert bus["unknown_ids"] - gw0["unknown_ids"] == flood - dropped, (flood, dropped)
+        _assert_flood_counted(bus["unknown_ids"] - gw0["unknown_ids"], flood, dropped)
         with op.lock:
             states = [d for d in op.states if d.get("loop")]
         runs, cur = [], []

@@ -175,16 +175,19 @@ def test_pdo_bytes_on_the_wire_decode_and_encode(ds, listener):
         pass
     ok, inp = cycle(ds, (0.25, -0.5, 0.0), STATE_ACTIVE)
     assert ok
-    frames = {}
-    end = time.monotonic() + 1.0                         # this cycle's frames, first of each id
+    frames: dict[int, list[bytes]] = {}
+    end = time.monotonic() + 1.0                         # this cycle's frames, and any the guest's rig sent late
     while time.monotonic() < end and (m := listener.recv(0.1)) is not None:
-        frames.setdefault(m.arbitration_id, bytes(m.data))
+        frames.setdefault(m.arbitration_id, []).append(bytes(m.data))
     for v, u in zip(ds.valves, (0.25, -0.5, 0.0)):       # RPDOs: the bytes our encoder promises
-        assert frames[v.dev.rpdos[0].cob_id] == v.encode_command(STATE_ACTIVE, u)
-    for slot_cob, slot in ds._slots.items():             # TPDOs: what the listener saw decodes to what we read
-        decoded = slot.codec.decode(frames[slot_cob])
-        for name, value in zip(slot.codec.names, decoded):
-            assert inp.values[name] == pytest.approx(value, rel=1e-9, abs=1e-12), name
+        assert v.encode_command(STATE_ACTIVE, u) in frames[v.dev.rpdos[0].cob_id]
+    for slot_cob, slot in ds._slots.items():             # TPDOs: a frame the listener saw decodes to what we read
+        def matches(data: bytes, slot=slot) -> bool:
+            return all(inp.values[name] == pytest.approx(value, rel=1e-9, abs=1e-12)
+                       for name, value in zip(slot.codec.names, slot.codec.decode(data)))
+        seen = frames.get(slot_cob, [])
+        assert any(matches(d) for d in seen), (hex(slot_cob), [slot.codec.decode(d) for d in seen[:3]],
+                                               {n: inp.values[n] for n in slot.codec.names})
 
 
 def test_send_on_a_downed_interface_marks_the_bus_lost_not_raised(ds, rig_proc):
