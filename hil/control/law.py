@@ -80,7 +80,7 @@ class ToolPointLaw:
             (lv[1].radius_m, lv[1].pivot_distance_m, lv[1].psi0_rad),
             tuple(c.area_a_m2 for c in manip.cylinders), tuple(c.area_b_m2 for c in manip.cylinders),
             tuple(manip.valve_gain(i) for i in range(3)), manip.supply_pa, manip.tank_pa,
-            ctrl.dp_min_frac * manip.supply_pa, ctrl.ff_weight, 1.0 / ctrl.rate_hz,
+            ctrl.dp_min_frac * manip.supply_pa, ctrl.ff_weight,
             ctrl.pi_kp_1_m_s, ctrl.pi_ki_1_m,
         )
         self._e = manip.base_offset_m
@@ -136,6 +136,7 @@ class ToolPointLaw:
         the loop clock's time since the previous cycle, more than a period after
         skipped deadlines; None: the nominal period 1 / rate_hz.
         """
+        dt = self.dt_s if dt_s is None else dt_s
         if self.mode == COMPENSATE:
             xr1, xr2, xdr1, xdr2 = compensation_reference(
                 self.target[0], self.target[1], mru[0], mru[1], mru[2], mru[3], self._e)
@@ -147,7 +148,7 @@ class ToolPointLaw:
                 xdr2 = b * xdr2 + rate * (xr2 - h2)
                 xr1 = h1 + b * (xr1 - h1)
                 xr2 = h2 + b * (xr2 - h2)
-                b += rate * (self.dt_s if dt_s is None else dt_s)
+                b += rate * dt
                 self.blend = min(1.0, b)
         else:
             xr1, xr2 = self.target
@@ -155,9 +156,7 @@ class ToolPointLaw:
         q1, q2, q3 = q
         qd1, qd2, qd3 = qd
         (l1, l2, kp, kd, winv, (a1, a2, a3), (n1, n2, n3), lev1, lev2, aa, ab, kv, ps, pt, dpmin, wff,
-         dt, pkp, pki) = self._k
-        if dt_s is not None:
-            dt = dt_s
+         pkp, pki) = self._k
         x1, x2, j11, j12, j13, j21, j22, j23 = kinematics(q1, q2, q3, l1, l2)
         j = (j11, j12, j13, j21, j22, j23)
         xd1 = j11 * qd1 + j12 * qd2 + j13 * qd3

@@ -18,6 +18,7 @@ import pytest
 from vcan_support import (
     CHANNEL,
     GUEST_CONTROL,
+    GUEST_QUERY_TIMEOUT_S,
     RATE_HZ,
     candump,
     guest_system,
@@ -57,10 +58,10 @@ def _bus_counters(s: System) -> dict:
 
 
 def _ledger(s: System) -> dict:
-    """The rig's SYNC ledger (simulated_bus.nodes.SyncLedger) with its lag drops and the
-    time of the query (s)."""
-    st = s.rig_fault({"op": "status"}, timeout_s=30.0)     # the guest's rig answers from a busy interpreter
-    led = dict(st["sync"], lag_drops=st["lag_drops"], queried_s=time.time())
+    """The rig's SYNC ledger (simulated_bus.nodes.SyncLedger) with its lag drops, its nodes'
+    status and the time of the query (s)."""
+    st = s.rig_fault({"op": "status"}, GUEST_QUERY_TIMEOUT_S)
+    led = dict(st["sync"], lag_drops=st["lag_drops"], nodes=st["nodes"], queried_s=time.time())
     assert led["last_answer_s"] is not None and led["last_sync_stamp_s"] is not None, f"the rig never answered: {st}"
     return led
 
@@ -92,10 +93,10 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         after = _bus_counters(s)
         st = s.operator.last_state()
         assert st.get("mode") == "compensate" and not st.get("safe"), f"the flood stopped compensation: {st}"
-        assert s.operator.command("stop", timeout_s=30.0).get("accepted")
+        assert s.operator.command("stop", timeout_s=GUEST_QUERY_TIMEOUT_S).get("accepted")
         t_stop = time.time()
         assert s.wait_state(lambda d: d.get("stopped") and d.get("mode") == "idle", t_stop, 20.0)
-        refused = s.operator.command("mode", timeout_s=30.0, mode="compensate")            # latched until reset
+        refused = s.operator.command("mode", timeout_s=GUEST_QUERY_TIMEOUT_S, mode="compensate")   # latched until reset
         assert not refused.get("accepted") and "latched" in refused.get("reason", ""), refused
         time.sleep(3.0)
         led1 = _ledger(s)
@@ -181,7 +182,7 @@ def test_nmt_reset_by_cansend_safe_state_then_reset_and_compensate(system):
     # emulated guest it can be seconds behind (its ledger, test above): 60 s, not 20
     if not wait_for(lambda: _safe_events(s, t), 60.0):
         led = _ledger(s)
-        pytest.fail(f"no safe state in 60 s; pot3 on the rig: {s.rig_fault({'op': 'status'}, 30.0)['nodes']['pot3']}; "
+        pytest.fail(f"no safe state in 60 s; pot3 on the rig: {led['nodes']['pot3']}; "
                     f"the rig {led['queried_s'] - led['last_sync_stamp_s']:.1f} s behind its SYNCs; "
                     f"health: {s.operator.health[-3:]}")
     faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
@@ -194,17 +195,18 @@ def test_a_silent_device_safe_state_and_the_valves_neutral(system):
     s = system
     _compensating(s)
     t = time.time()
-    assert s.rig_fault({"op": "silent", "device": "encoder1", "what": "all"}, 30.0).get("ok", True) is not False
+    silenced = s.rig_fault({"op": "silent", "device": "encoder1", "what": "all"}, GUEST_QUERY_TIMEOUT_S)
+    assert silenced.get("ok", True) is not False
     try:
         assert wait_for(lambda: _safe_events(s, t), 20.0), s.operator.health[-3:]
         faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
         assert "encoder1" in faults, faults
         assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), 20.0)
-        status = s.rig_fault({"op": "status"}, 30.0)
+        status = s.rig_fault({"op": "status"}, GUEST_QUERY_TIMEOUT_S)
         valves = {k: v for k, v in status["nodes"].items() if k.startswith("valve")}
         assert len(valves) == 3 and all(v["state"] in ("HOLD", "FAULT_HOLD") for v in valves.values()), valves
     finally:
-        s.rig_fault({"op": "resume", "device": "encoder1"}, 30.0)
+        s.rig_fault({"op": "resume", "device": "encoder1"}, GUEST_QUERY_TIMEOUT_S)
     _compensating(s)
 
 

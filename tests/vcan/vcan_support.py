@@ -45,6 +45,9 @@ def vcan_skip_reason() -> str | None:
 #: SDO answer timeout in the guest (s): its rig process answers from a thread that shares the
 #: interpreter with the rig model, on an emulated CPU; 2 s (the demo's) was seen to pass
 GUEST_SDO_TIMEOUT_S = 10.0
+#: a Zenoh query to the guest's rig (fault status) or gateway (a command), s: both answer
+#: from a busy interpreter on the emulated CPU
+GUEST_QUERY_TIMEOUT_S = 30.0
 
 
 def _guest(text: str) -> str:
