@@ -12,10 +12,10 @@ Two run-time channels, loopback only, every command validated, one JSON answer e
     {"op": "delay",   "cob_id": 0x18B, "delay_ms": 5.0}            deliver them that much later
     {"op": "delay",   "cob_id": 0x18B, "before_sync_ms": 0.15, "sync_cob_id": 0x080}
                       hold each until that long before the SYNC after it is due (the bus
-                      predicts it from the SYNCs it has carried: the last one plus their
-                      period): a TPDO that misses its cycle's read yet is on the bus before
-                      the next SYNC, whatever the devices' answer time (delay_ms until two
-                      SYNCs have been seen)
+                      predicts it from the SYNCs it has carried: their deadline grid, which a
+                      late SYNC does not move, plus their period): a TPDO that misses its
+                      cycle's read yet is on the bus before the next SYNC, whatever the
+                      devices' answer time (delay_ms until two SYNCs have been seen)
     {"op": "dlc",     "cob_id": 0x18B, "dlc": 2}                   truncate / zero-pad them to this DLC
     {"op": "garbage", "cob_id": 0x18B, "count": 50, "rate_hz": 500, "dlc": "same", "seed": 0}
                       inject seeded random payloads on a known id; dlc "same" (default): the
@@ -165,19 +165,29 @@ class BusFaults:
         self.injected = 0
         self.dropped = 0
         self.delayed = 0
-        self._syncs: dict[tuple[str, int], list[float]] = {}   # (channel, SYNC id) -> [last, period] (monotonic s)
+        # (channel, SYNC id) -> [last, period, grid] (monotonic s): see _saw_sync
+        self._syncs: dict[tuple[str, int], list[float]] = {}
 
     def _update_active(self) -> None:
         self.active = bool(self.rules) or any(self.injections.values())
         keep = {(c, r.sync_cob_id) for (c, _), r in self.rules.items() if r.before_sync_s is not None}
         self._syncs = {k: v for k, v in self._syncs.items() if k in keep}
         for k in keep:
-            self._syncs.setdefault(k, [math.nan, math.nan])
+            self._syncs.setdefault(k, [math.nan, math.nan, math.nan])
 
     def _saw_sync(self, sy: list[float], now: float) -> None:
         """A SYNC passed: the period is a running average of the intervals (weight 0.1 for
-        the newest; an interval over 1.5 periods, a skipped cycle, does not count)."""
-        last, period = sy
+        the newest; an interval over 1.5 periods, a skipped cycle, does not count). ``grid``
+        is the master's deadline this SYNC stands for: a SYNC is never early, only late (the
+        loop's lateness, the hop to the bus), so a SYNC before the grid's next point moves the
+        grid to it at once, a later one by 1 % of its lateness (the clocks' drift). A late
+        SYNC therefore does not push the prediction of the next one late with it."""
+        last, period, grid = sy
+        if grid != grid or period != period:
+            sy[2] = now
+        else:                                    # by the period known before this SYNC
+            expected = grid + max(1, round((now - grid) / period)) * period
+            sy[2] = now if now <= expected else expected + 0.01 * (now - expected)
         dt = now - last
         if dt == dt and dt > 0.0:
             if period != period:
@@ -304,8 +314,8 @@ class BusFaults:
             hexdata = (hexdata + b"00" * 8)[:2 * rule.dlc]
             rule.rewritten += 1
         if rule.before_sync_s is not None:
-            last, period = self._syncs[(channel, rule.sync_cob_id)]
-            nxt = last + period                            # the next SYNC (nan: fewer than two seen)
+            _, period, grid = self._syncs[(channel, rule.sync_cob_id)]
+            nxt = grid + period                            # the next SYNC (nan: fewer than two seen)
             if nxt == nxt:
                 while nxt - rule.before_sync_s <= now:      # that SYNC is (nearly) due: the one after it
                     nxt += period

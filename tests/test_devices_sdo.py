@@ -299,11 +299,14 @@ class Wire:
     def __init__(self) -> None:
         self.channel = f"sdo-test-{uuid.uuid4().hex}"
         self.buses: list[can.BusABC] = []
+        # the capture first: python-can's virtual channel hands a frame to its receivers in the
+        # order they were created, so the capture has every frame before the master can answer it
+        # (created last, it once saw the master's next SDO request before the device's response)
+        self.capture = self._bus()
         self.master = canopen.Network(self._bus())
         self.device = canopen.Network(self._bus())
         for net in (self.master, self.device):
             net.NOTIFIER_CYCLE = 0.01           # notifier threads stop promptly at teardown
-        self.capture = self._bus()
         self.sims: list = []
         SyncResponder(self.device, self.sims, 0x080)   # answers SYNC for every node added below
         self.remotes: dict[int, canopen.RemoteNode] = {}

@@ -98,6 +98,21 @@ def test_a_delay_before_the_next_sync_follows_the_sync_period():
     assert rule["before_sync_ms"] == pytest.approx(0.15) and rule["delayed"] == 6
 
 
+
+def test_a_late_sync_does_not_push_the_held_frames_past_the_next_one():
+    """before_sync_ms predicts the next SYNC on the master's deadline grid: a SYNC that reached
+    the bus 0.8 ms late (a stalled loop or hop, 40 % of this 2 ms period) leaves the held frame
+    due 0.15 ms before the next grid point, not 0.15 ms before the late SYNC plus a period,
+    which would be after the next SYNC (the frame then that cycle's input: no fault)."""
+    f = BusFaults()
+    ch = ("vcan0",)
+    assert f.command({"op": "delay", "cob_id": POT3, "before_sync_ms": 0.15}, ch, 0.0)["ok"]
+    for k in range(20):
+        f.filter("vcan0", 0x080, b"", 10.0 + 0.002 * k)                  # on the grid, up to 10.038
+    f.filter("vcan0", 0x080, b"", 10.040 + 0.0008)                      # 0.8 ms late
+    due, _ = f.filter("vcan0", POT3, b"01", 10.040 + 0.0011)
+    assert due < 10.042 and due == pytest.approx(10.042 - 0.00015, abs=1e-4), due
+
 def test_injections_through_a_running_server():
     """Drop, delay, DLC, garbage and flood as a receiver on the real server sees them."""
     with VirtualBusServer(port=0) as srv:
