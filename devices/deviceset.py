@@ -30,7 +30,6 @@ import logging
 import math
 import queue
 import threading
-import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -62,6 +61,7 @@ from devices.encoder import EncoderDriver
 from devices.node import DeviceDriver, DeviceError
 from devices.socketcand import SocketcandBus
 from devices.valve import STATE_HOLD, SW_FAULT, ValveDriver, ValveStatus
+from hil.core.clock import WALL, Clock
 from hil.link.faults import Fault, FaultKind
 
 __all__ = ["AnotherMasterError", "BusOpenError", "BusStats", "CycleInputs", "DeviceSet", "FrameRecorder", "eds_path",
@@ -79,6 +79,20 @@ def eds_path(profile: str) -> str:
 
 def make_driver(dev: Device) -> DeviceDriver:
     return _DRIVERS[dev.profile](dev)
+
+
+class ClockedSdoClient(canopen.sdo.SdoClient):
+    """canopen's SDO client waiting for its answer on a simulated clock: the answer is an
+    event of the same thread, so the wait runs virtual time until it is there (or the
+    client's ``RESPONSE_TIMEOUT`` of virtual time has passed) instead of blocking."""
+
+    def __init__(self, rx_cobid: int, tx_cobid: int, od, clock: Clock) -> None:
+        super().__init__(rx_cobid, tx_cobid, od)
+        self._clock = clock
+
+    def read_response(self):
+        self._clock.wait_until(lambda: not self.responses.empty(), self.RESPONSE_TIMEOUT)
+        return super().read_response()      # an answer is there, or this raises at once
 
 
 class BusOpenError(can.CanInitializationError):
@@ -211,8 +225,7 @@ class FrameRecorder(can.Listener):
         self._q: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
         self.count = 0
         self._stopped = False
-        self._thread = threading.Thread(target=self._run, name="can-recorder", daemon=True)
-        self._thread.start()
+        self._thread = WALL.start_thread(self._run, "can-recorder")   # a file writer: always a real thread
 
     def on_message_received(self, msg: can.Message) -> None:
         self._q.put(msg)
@@ -291,8 +304,9 @@ class DeviceSet:
     """Every configured device behind one object: start-up, SYNC, read, write, safe state."""
 
     def __init__(self, rig: RigConfig, bus: can.BusABC | None = None, recorder: FrameRecorder | None = None,
-                 heartbeat_timeout_factor: float = 3.0) -> None:
+                 heartbeat_timeout_factor: float = 3.0, clock: Clock = WALL) -> None:
         self.rig = rig
+        self.clock = clock                  # every time and wait of the device set (hil.core.clock)
         self.drivers = tuple(make_driver(d) for d in rig.devices)
         self.valves = tuple(d for d in self.drivers if isinstance(d, ValveDriver))
         self.stats = BusStats()
@@ -317,7 +331,7 @@ class DeviceSet:
         self._lock = threading.Lock()
         self._event = threading.Event()
         self._sync_time = math.nan
-        self._sync_wall = -math.inf        # time.time() when the cycle's SYNC was sent
+        self._sync_wall = -math.inf        # clock.time() when the cycle's SYNC was sent
         self._reading_done = True
         # heartbeat and EMCY bookkeeping, by node id
         self._by_node = {d.node_id: d for d in rig.devices}
@@ -381,7 +395,7 @@ class DeviceSet:
             def send_and_record(can_id: int, data: bytes, remote: bool = False) -> None:
                 send_message(can_id, data, remote)
                 recorder.record_sent(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False,
-                                                 is_remote_frame=remote, timestamp=time.time()))
+                                                 is_remote_frame=remote, timestamp=self.clock.time()))
 
             self.network.send_message = send_and_record
         for cob in self._slots:
@@ -393,14 +407,14 @@ class DeviceSet:
             listen_s = self.rig.gateway.listen_before_start_s
         if listen_s > 0:
             self._listen(listen_s)
-        self.network.connect()
+        self.network.notifier = self.clock.listen(self._bus, self.network.listeners)   # canopen's connect()
 
     def send(self, cob_id: int, data: bytes) -> None:
         msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
         with self.network.send_lock:
             self._bus.send(msg)
         if self.recorder is not None:
-            msg.timestamp = time.time()
+            msg.timestamp = self.clock.time()
             self.recorder.record_sent(msg)
 
     # ------------------------------------------------------------------ one master per bus
@@ -410,14 +424,14 @@ class DeviceSet:
         already there (not left to a notifier thread's scheduling on a loaded machine:
         every frame that reached us by the deadline is judged); AnotherMasterError if one
         was on our own COB-ids. Sends nothing."""
-        bus, listeners = self._bus, self.network.listeners
-        end = time.monotonic() + duration_s
+        bus, listeners, clock = self._bus, self.network.listeners, self.clock
+        end = clock.monotonic() + duration_s
         drain_end = end + duration_s        # bounded: a starved process on a busy bus never catches up
         while True:
-            now = time.monotonic()
+            now = clock.monotonic()
             msg = bus.recv(max(end - now, 0.0)) if now < drain_end else None
             if msg is None:
-                if time.monotonic() >= end:
+                if clock.monotonic() >= end:
                     break
                 continue
             for listener in listeners:
@@ -449,7 +463,7 @@ class DeviceSet:
             target = "all nodes" if node == 0 else (f"{dev.name} (node {node})" if dev else f"node {node}")
             text = f"NMT {cmd} to {target}"
         key = f"0x{cob:03X}"
-        now = time.time()
+        now = self.clock.time()
         with self._lock:
             st = self.stats
             st.foreign_frames += 1
@@ -481,7 +495,7 @@ class DeviceSet:
         with self._lock:
             out, self._voice_events = self._voice_events, []
             for node in self._unknown_new:
-                out.append({"t_s": time.time(), "event": "unknown_node", "node_id": node,
+                out.append({"t_s": self.clock.time(), "event": "unknown_node", "node_id": node,
                             "state": self.stats.unknown_nodes[node],
                             "detail": f"node {node} produces a heartbeat but is not in the rig file"})
             self._unknown_new = []
@@ -508,10 +522,14 @@ class DeviceSet:
         heartbeat. Raises DeviceError naming the device at fault, AnotherMasterError if
         another master was heard meanwhile."""
         gw = self.rig.gateway
+        clock = self.clock
         self.send(0x000, nmt_frame(NMT_PRE_OPERATIONAL, 0))
-        time.sleep(0.02)
+        clock.sleep(0.02)
         for drv in self.drivers:
             node = canopen.RemoteNode(drv.dev.node_id, eds_path(drv.dev.profile))
+            if clock.simulated:                  # its answer comes as an event: wait in virtual time
+                node.sdo = node.sdo_channels[0] = ClockedSdoClient(node.sdo.rx_cobid, node.sdo.tx_cobid,
+                                                                   node.object_dictionary, clock)
             node.sdo.RESPONSE_TIMEOUT = gw.sdo_timeout_s
             node.sdo.MAX_RETRIES = 1
             self.network.add_node(node)
@@ -521,15 +539,15 @@ class DeviceSet:
         # three heartbeat periods, and never less than the answer time the rig file allows a
         # device (gateway.sdo_timeout_s: a rig file for a loaded machine raises both together)
         hb_s = 3.0 * max(d.heartbeat_ms for d in self.rig.devices) / 1000.0
-        deadline = time.monotonic() + max(hb_s, gw.sdo_timeout_s, 0.5)
+        deadline = clock.monotonic() + max(hb_s, gw.sdo_timeout_s, 0.5)
         while True:
             waiting = [d.name for d in self.rig.devices if self._hb_state.get(d.node_id) != HB_OPERATIONAL]
             if not waiting:
                 break
-            if time.monotonic() > deadline:
+            if clock.monotonic() > deadline:
                 raise DeviceError(f"devices.{waiting[0]}: no OPERATIONAL heartbeat after NMT start "
                                   f"({', '.join(waiting)} still waiting)")
-            time.sleep(0.005)
+            clock.sleep(0.005)
         # one SYNC so that every value holds a reading before the first control cycle
         self.sync()
         if not self.wait(1.0):
@@ -582,11 +600,11 @@ class DeviceSet:
                 self.stats.implausible += 1
                 self.stats.last_bad = f"{slot.label}: {name} = {vals[v]:.6g} outside its plausible [{lo:g}, {hi:g}]"
                 return
-        now = time.monotonic()
+        now = self.clock.monotonic()
         # stamped (by the bus: kernel or socketcand server, UNIX time) before this cycle's
         # SYNC went out: an answer to an earlier SYNC, however late it is received here.
         # Its values are the newest there are, but they are not this cycle's.
-        earlier = timestamp < self._sync_wall and abs(time.time() - timestamp) < 1.0
+        earlier = timestamp < self._sync_wall and abs(self.clock.time() - timestamp) < 1.0
         with self._lock:
             if self._reading_done or earlier:
                 self.stats.late_tpdos += 1
@@ -612,12 +630,12 @@ class DeviceSet:
             self.stats.last_bad = f"node {node} {exc}"
             return
         with self._lock:
-            self._hb_last[node] = time.monotonic()
+            self._hb_last[node] = self.clock.monotonic()
             self._hb_state[node] = state
             if self._running and state != HB_OPERATIONAL:
                 name = self._by_node[node].name
                 what = "reset (boot-up message) mid-run" if state == HB_BOOTUP else f"left OPERATIONAL: {HB_STATES[state]}"
-                self._faults.append(Fault(name, FaultKind.NMT_STATE, what, time.time()))
+                self._faults.append(Fault(name, FaultKind.NMT_STATE, what, self.clock.time()))
 
     def _on_emcy(self, cob_id: int, data: bytearray, timestamp: float) -> None:
         node = cob_id - 0x80
@@ -631,22 +649,22 @@ class DeviceSet:
         if e.code == 0x0000:  # error reset
             return
         with self._lock:
-            self._faults.append(Fault(self._by_node[node].name, FaultKind.EMCY, e.text, time.time()))
+            self._faults.append(Fault(self._by_node[node].name, FaultKind.EMCY, e.text, self.clock.time()))
 
     # ------------------------------------------------------------------ the cycle
 
     def sync(self) -> float:
         """Start a cycle: clear arrivals, send SYNC (and, once the cycle's thread owns the
         bus, the master heartbeat when it is due, in the same write); returns
-        time.monotonic() at SYNC."""
+        clock.monotonic() at SYNC."""
         with self._lock:
             for s in self._slots.values():
                 s.arrived = False
             self._got = 0
             self._event.clear()
             self._reading_done = False
-            self._sync_time = now = time.monotonic()
-            self._sync_wall = time.time()
+            self._sync_time = now = self.clock.monotonic()
+            self._sync_wall = self.clock.time()
         frames = [(self.rig.gateway.sync_cob_id, b"")]
         if now >= self._hb_next:
             gw = self.rig.gateway
@@ -668,7 +686,7 @@ class DeviceSet:
             self._lose(f"send: {exc}")
             return
         if self.recorder is not None:
-            now = time.time()
+            now = self.clock.time()
             for cob, data in frames:
                 self.recorder.record_sent(can.Message(arbitration_id=cob, data=data, is_extended_id=False,
                                                       timestamp=now))
@@ -701,20 +719,20 @@ class DeviceSet:
         if self._hb_task is not None:
             self._hb_task.stop()
             self._hb_task = None
-        self._hb_next = time.monotonic()
+        self._hb_next = self.clock.monotonic()
         self._inline = True
 
     def _pump(self, timeout_s: float) -> bool:
         """Receive and route frames until every TPDO of the cycle arrived or ``timeout_s``."""
         if self.lost is not None:
             return False
-        bus, listeners = self._bus, self.network.listeners
-        end = time.monotonic() + timeout_s
+        bus, listeners, clock = self._bus, self.network.listeners, self.clock
+        end = clock.monotonic() + timeout_s
         while True:
             if self._got == self._n_slots:
                 timeout = 0.0                      # complete: only drain what is already there
             else:
-                timeout = end - time.monotonic()
+                timeout = end - clock.monotonic()
                 timeout = max(timeout, 0.0)
             try:
                 msg = bus.recv(timeout)
@@ -732,13 +750,14 @@ class DeviceSet:
         """Wait until every TPDO of this cycle arrived, at most ``timeout_s``; True if all did."""
         if self._inline:
             return self._pump(timeout_s)
-        return self._event.wait(timeout_s)
+        return self.clock.wait(self._event, timeout_s)
 
     def read(self) -> CycleInputs:
         """This cycle's values (the last received where a TPDO is missing), and faults."""
         if self._inline:
             self._pump(0.0)
-        now = time.monotonic()
+        now = self.clock.monotonic()
+        wall = self.clock.time()
         with self._lock:
             self._reading_done = True
             missing = {s.label: (now - s.stamp if s.stamp == s.stamp else math.inf)
@@ -755,15 +774,15 @@ class DeviceSet:
                 limit = factor * ms / 1000.0
                 if last is None or now - last > limit:
                     faults.append(Fault(d.name, FaultKind.HEARTBEAT_LOST,
-                                        f"heartbeat silent for more than {1e3 * limit:.0f} ms", time.time()))
+                                        f"heartbeat silent for more than {1e3 * limit:.0f} ms", wall))
         for v in self.valves:
             word = _word(values[v.status_signal])
             if word & SW_FAULT:                    # ValveStatus(word).fault, without building one each cycle
                 faults.append(Fault(v.dev.name, FaultKind.VALVE_FAULT, f"valve in {ValveStatus(word).text}",
-                                    time.time()))
+                                    wall))
         if self.lost is not None:
             faults.insert(0, Fault(self.rig.bus.channel, FaultKind.BUS_LOST, f"connection lost ({self.lost})",
-                                   time.time()))
+                                   wall))
         return CycleInputs(values, missing, self._sync_time, arrival, tuple(faults))
 
     def write(self, spool_frac: tuple[float, ...], state: str) -> None:
@@ -808,28 +827,23 @@ class DeviceSet:
 
 
 class _Heartbeat:
-    """The master heartbeat during start-up, from a thread of its own (through
+    """The master heartbeat during start-up, on a timer of the device set's clock (through
     :meth:`DeviceSet.send`, so recorded like every frame sent); the control cycle
-    takes it over (:meth:`DeviceSet.receive_inline`). A failed send ends the thread:
-    the devices then see the master go silent, which is the truth."""
+    takes it over (:meth:`DeviceSet.receive_inline`). A failed send ends it: the
+    devices then see the master go silent, which is the truth."""
 
     def __init__(self, ds: DeviceSet, cob_id: int, period_s: float) -> None:
-        self._stop = threading.Event()
+        def beat() -> bool:
+            try:
+                ds.send(cob_id, bytes((HB_OPERATIONAL,)))
+            except (can.CanError, OSError):
+                return False
+            return True
 
-        def run() -> None:
-            while not self._stop.is_set():
-                try:
-                    ds.send(cob_id, bytes((HB_OPERATIONAL,)))
-                except (can.CanError, OSError):
-                    return
-                self._stop.wait(period_s)
-
-        self._thread = threading.Thread(target=run, name="master-heartbeat", daemon=True)
-        self._thread.start()
+        self._timer = ds.clock.call_every(period_s, beat, "master-heartbeat")
 
     def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
+        self._timer.cancel()
 
 
 class _Counter(can.Listener):

@@ -54,11 +54,12 @@ import json
 import math
 import random
 import threading
-import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
+
+from hil.core.clock import WALL, Clock
 
 __all__ = ["BusFaults", "FaultError", "RigFaultServer", "rig_fault_key", "send_bus_fault"]
 
@@ -155,7 +156,8 @@ class BusFaults:
     """The virtual bus's fault rules, per channel (pure bookkeeping: the server calls
     :meth:`filter` per frame while :attr:`active`, and :meth:`due` each loop turn)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Clock = WALL) -> None:
+        self.clock = clock                 # the answers' t_s (UNIX time); frame times are the caller's
         self.rules: dict[tuple[str, int], _Rule] = {}
         self.last_len: dict[tuple[str, int], int] = {}     # payload length of garbage targets' real frames
         self.injections: dict[str, list[_Injection]] = {}
@@ -207,7 +209,7 @@ class BusFaults:
             return {"ok": False, "error": str(exc)}
         self.commands += 1
         self._update_active()
-        ans.update(ok=True, t_s=time.time())
+        ans.update(ok=True, t_s=self.clock.time())
         return ans
 
     def _command(self, obj: Any, channels: tuple[str, ...], now: float, load_frac: Mapping[str, float],
@@ -397,7 +399,7 @@ def apply_rig_fault(runner, obj: Any) -> dict[str, Any]:
         return {"ok": False, "error": str(exc)}
     except Exception as exc:  # noqa: BLE001 - a bad command must never kill the rig
         return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-    ans.update(ok=True, t_s=time.time())
+    ans.update(ok=True, t_s=runner.clock.time())
     return ans
 
 

@@ -22,9 +22,10 @@ CiA 408 ones (devices.config.VALVE_STATUS_WORD, ...).
 
 from __future__ import annotations
 
+import random
 import struct
 import threading
-import time
+from collections.abc import Callable
 from typing import NamedTuple
 
 import canopen
@@ -43,9 +44,10 @@ from devices.valve import (
     STATE_HOLD,
     status_word,
 )
+from hil.core.clock import WALL, Clock
 from hil.model.signals import SENSOR_READINGS
 
-__all__ = ["SENSOR_WIRING", "SPOOL_FULL_SCALE", "SimulatedNode", "SimulatedSensor", "SimulatedValve", "build_nodes"]
+__all__ = ["ANSWER_TIME_S", "SENSOR_WIRING", "SPOOL_FULL_SCALE", "SimulatedNode", "answer_time", "SimulatedSensor", "SimulatedValve", "build_nodes"]
 
 SPOOL_FULL_SCALE = 16384  # CiA 408: 0x4000 = 100 %
 
@@ -58,9 +60,10 @@ _TYPE_CODE = {(8, True): "b", (8, False): "B", (16, True): "h", (16, False): "H"
 class SimulatedNode:
     """A LocalNode with its identity set from the configuration and PDO maps cached."""
 
-    def __init__(self, dev: Device, network: canopen.Network) -> None:
+    def __init__(self, dev: Device, network: canopen.Network, clock: Clock = WALL) -> None:
         self.dev = dev
         self.network = network
+        self.clock = clock
         self.node = canopen.LocalNode(dev.node_id, eds_path(dev.profile))
         ident = dev.identity
         for sub, val in ((1, ident.vendor_id), (2, ident.product_code), (3, ident.revision),
@@ -178,8 +181,8 @@ class SimulatedNode:
 class SimulatedSensor(SimulatedNode):
     """Encoder or measuring amplifier: raw readings from the rig, TPDOs on SYNC."""
 
-    def __init__(self, dev: Device, network: canopen.Network, raw_source) -> None:
-        super().__init__(dev, network)
+    def __init__(self, dev: Device, network: canopen.Network, raw_source, clock: Clock = WALL) -> None:
+        super().__init__(dev, network, clock)
         self._raw_source = raw_source      # () -> flat tuple of raw readings
         self._wiring: dict[tuple[int, int], int] = {}
         for p in dev.tpdos:
@@ -199,8 +202,8 @@ class SimulatedSensor(SimulatedNode):
 class SimulatedValve(SimulatedNode):
     """CiA 408 valve: state machine, neutral on lost master heartbeat or setpoints."""
 
-    def __init__(self, dev: Device, network: canopen.Network, spool_actual) -> None:
-        super().__init__(dev, network)
+    def __init__(self, dev: Device, network: canopen.Network, spool_actual, clock: Clock = WALL) -> None:
+        super().__init__(dev, network, clock)
         self._spool_actual = spool_actual  # () -> spool position fraction of the rig
         self.state = STATE_DISABLED
         self.hb_lost = False
@@ -208,8 +211,8 @@ class SimulatedValve(SimulatedNode):
         self.setpoint_frac = 0.0
         self._last_cw = 0
         self._rpdo = None
-        self._last_rpdo = time.monotonic()
-        self._master_last = time.monotonic()
+        self._last_rpdo = clock.monotonic()
+        self._master_last = clock.monotonic()
         self._lock = threading.Lock()
         self.emcy_sent: list[int] = []
         self._rpdo_cob = None
@@ -251,12 +254,12 @@ class SimulatedValve(SimulatedNode):
             self._master_cob = cob_heartbeat(self._master_id)
             self.network.subscribe(self._master_cob, self.on_master_heartbeat)
         self._setpoint_timeout_s = struct.unpack("<H", self.node.get_data(0x2000, 0))[0] / 1000.0
-        now = time.monotonic()
+        now = self.clock.monotonic()
         self._master_last = self._last_rpdo = now   # watchdogs start from the new configuration
 
     def on_master_heartbeat(self, can_id: int, data, timestamp: float) -> None:
         if len(data) == 1 and data[0] & 0x7F == HB_OPERATIONAL:
-            self._master_last = time.monotonic()
+            self._master_last = self.clock.monotonic()
 
     def on_rpdo(self, can_id: int, data, timestamp: float) -> None:
         m = self._rpdo
@@ -266,7 +269,7 @@ class SimulatedValve(SimulatedNode):
         cw = vals.get(VALVE_CONTROL_WORD, 0)
         sp = vals.get(VALVE_SETPOINT, 0)
         with self._lock:
-            self._last_rpdo = time.monotonic()
+            self._last_rpdo = self.clock.monotonic()
             self._apply_control_word(cw)
             self.setpoint_frac = sp / SPOOL_FULL_SCALE
             self._last_cw = cw
@@ -282,7 +285,7 @@ class SimulatedValve(SimulatedNode):
             self.state = STATE_DISABLED
         elif cw & (CW_HOLD | CW_ACTIVE) == (CW_HOLD | CW_ACTIVE):
             if self.state != STATE_ACTIVE:
-                self._last_rpdo = time.monotonic()
+                self._last_rpdo = self.clock.monotonic()
             self.state = STATE_ACTIVE
         else:
             self.state = STATE_HOLD
@@ -355,15 +358,37 @@ class SyncLedger(NamedTuple):
     last_answer_s: float | None = None
 
 
-class SyncResponder:
-    """Answers each SYNC for every node at once: the nodes' synchronous TPDOs are packed
-    and sent back to back (one TCP write on socketcand: see devices.deviceset.send_frames).
-    An answer the bus refuses is lost, as a real node's would be, and counted in the
-    ``send_errors`` of every node that had a frame in it. :attr:`ledger` counts them all."""
+ANSWER_TIME_S = (0.0001, 0.0005)
+"""The span (s) in which a simulated node answers a SYNC on a simulated clock: a CiA 406/404/408
+device's CAN controller sends its synchronous TPDO some 0.1-0.5 ms after the SYNC (its
+firmware's sampling and PDO build); each answer draws its own time, uniformly, from a seeded
+generator."""
 
-    def __init__(self, network: canopen.Network, nodes, sync_cob_id: int) -> None:
+
+def answer_time(seed: int, span_s: tuple[float, float] = ANSWER_TIME_S) -> Callable[[object], float]:
+    """A seeded draw of a node's SYNC answer time (s), uniform in ``span_s``."""
+    lo, hi = span_s
+    if not 0.0 <= lo <= hi:
+        raise ValueError(f"answer time span {span_s!r}: need 0 <= low <= high (s)")
+    rng = random.Random(seed)
+    return lambda node: lo + (hi - lo) * rng.random()
+
+
+class SyncResponder:
+    """Answers each SYNC for every node. On the machine's clock (``answer_delay_s`` None) the
+    nodes' synchronous TPDOs are packed and sent back to back at once (one TCP write on
+    socketcand: see devices.deviceset.send_frames); on a simulated clock each node's are
+    packed at the SYNC (its sampling instant) and sent ``answer_delay_s(node)`` later, as a
+    real device's controller does. An answer the bus refuses is lost, as a real node's
+    would be, and counted in the ``send_errors`` of every node that had a frame in it.
+    :attr:`ledger` counts them all."""
+
+    def __init__(self, network: canopen.Network, nodes, sync_cob_id: int, clock: Clock = WALL,
+                 answer_delay_s: Callable[[object], float] | None = None) -> None:
         self.network = network
         self.nodes = nodes
+        self.clock = clock
+        self.answer_delay_s = answer_delay_s
         self.answering = False         # an answer is being packed and sent (the rig's model thread yields)
         self.ledger = SyncLedger()
         network.subscribe(sync_cob_id, self.on_sync)
@@ -371,12 +396,12 @@ class SyncResponder:
     def on_sync(self, can_id: int, data, timestamp: float) -> None:
         self.answering = True
         try:
-            sent = self._answer()
+            sent = self._answer() if self.answer_delay_s is None else self._answer_later()
         finally:
             self.answering = False
         led = self.ledger._replace(syncs=self.ledger.syncs + 1, last_sync_stamp_s=timestamp)
         if sent:
-            led = led._replace(answers=led.answers + 1, last_answer_s=time.time())
+            led = led._replace(answers=led.answers + 1, last_answer_s=self.clock.time())
         elif sent is False:
             led = led._replace(refused=led.refused + 1)
         self.ledger = led
@@ -393,6 +418,9 @@ class SyncResponder:
                 senders.append(n)
         if not out:
             return None
+        return self._send(senders, out)
+
+    def _send(self, senders, out: list[tuple[int, bytes]]) -> bool:
         try:
             send_frames(self.network.bus, self.network.send_lock, out, timeout_s=SYNC_SEND_TIMEOUT_S)
         except Exception:  # noqa: BLE001 - the bus refused (full, down, reconnecting): counted, not raised
@@ -401,10 +429,24 @@ class SyncResponder:
             return False
         return True
 
+    def _answer_later(self) -> bool | None:
+        """Pack each node's answer now and send it at its own answer time (a simulated clock)."""
+        clock, now, delay = self.clock, self.clock.monotonic(), self.answer_delay_s
+        any_sent = None
+        for n in self.nodes:
+            out: list[tuple[int, bytes]] = []
+            n.on_sync(out)
+            if out:
+                any_sent = True
+                clock.call_at(now + delay(n), lambda n=n, out=out: self._send((n,), out))
+        return any_sent
 
-def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actual):
+
+def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actual, clock: Clock = WALL,
+                answer_delay_s: Callable[[object], float] | None = None):
     """Simulated nodes for every configured device: (sensors, valves in configuration order,
-    the :class:`SyncResponder` answering the configured SYNC for all of them).
+    the :class:`SyncResponder` answering the configured SYNC for all of them; on a simulated
+    clock each node answers ``answer_delay_s(node)`` after the SYNC).
 
     ``raw_source()`` gives the rig's flat raw reading tuple (see SENSOR_WIRING);
     ``spool_actual(i)`` the spool position fraction of valve i (0-based).
@@ -413,7 +455,8 @@ def build_nodes(rig: RigConfig, network: canopen.Network, raw_source, spool_actu
     for d in rig.devices:
         if d.profile == "cia408":
             i = len(valves)
-            valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i)))
+            valves.append(SimulatedValve(d, network, lambda i=i: spool_actual(i), clock))
         else:
-            sensors.append(SimulatedSensor(d, network, raw_source))
-    return sensors, valves, SyncResponder(network, [*sensors, *valves], rig.gateway.sync_cob_id)
+            sensors.append(SimulatedSensor(d, network, raw_source, clock))
+    return sensors, valves, SyncResponder(network, [*sensors, *valves], rig.gateway.sync_cob_id, clock,
+                                          answer_delay_s)

@@ -39,7 +39,7 @@ from __future__ import annotations
 import contextlib
 import socket
 import threading
-import time
+from collections.abc import Callable
 
 import can
 import canopen
@@ -47,6 +47,7 @@ import numpy as np
 
 from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
+from hil.core.clock import WALL, Clock
 from hil.model.params import Config
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
@@ -93,8 +94,10 @@ class RigRunner:
     def __init__(self, rig: RigConfig, params: Config, bus: can.BusABC | None = None,
                  platform: PlatformMotion | None = None, epoch_s: float | None = None,
                  tick_s: float = 0.001, max_lag_s: float = 0.05, link_check_s: float = 0.05,
-                 reconnect_s: float = 0.1) -> None:
+                 reconnect_s: float = 0.1, clock: Clock = WALL,
+                 answer_delay_s: Callable[[object], float] | None = None) -> None:
         self.rig = rig
+        self.clock = clock
         self.params = params
         self.model = RigModel(params.manipulator, params.sim.rig_step_s)
         self.x = self.model.equilibrium_state(params.sim.q0)
@@ -108,14 +111,15 @@ class RigRunner:
         self._own_bus = bus is None
         self.network = canopen.Network()
         self._raw = self._read_raw()
-        self.sensor_nodes, self.valve_nodes, self.responder = build_nodes(rig, self.network, lambda: self._raw,
-                                                          lambda i: self.x[12 + i])
+        self.sensor_nodes, self.valve_nodes, self.responder = build_nodes(
+            rig, self.network, lambda: self._raw, lambda i: self.x[12 + i], clock, answer_delay_s)
         self.sim_time_s = 0.0
         self.lag_drops = 0
         self.steps = 0
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._link_thread: threading.Thread | None = None
+        self._thread = None                # the model's thread (machine's clock) or timer (simulated)
+        self._link_thread = None
+        self._t0 = 0.0                     # clock time of model step 0 (s)
         self.link_check_s = link_check_s
         self.reconnect_s = reconnect_s
         self.link_up = False
@@ -149,16 +153,18 @@ class RigRunner:
             self._bus = open_bus(self.rig, can_filters=device_filters(self.rig))
         self.network.bus = self._bus
         self.network.subscribe(0x000, self._on_nmt)
-        self.network.connect()
+        self.network.notifier = self.clock.listen(self._bus, self.network.listeners)   # canopen's connect()
         for n in self.nodes:
             n.node.nmt.send_command(0x81)   # reset: boot-up message
             n.node.nmt.send_command(0x80)   # -> PRE-OPERATIONAL, heartbeat from 0x1017
         self.link_up = True
-        self._thread = threading.Thread(target=self._run, name="rig-runner", daemon=True)
-        self._thread.start()
+        self._t0 = self.clock.monotonic()
+        if self.clock.simulated:            # one tick an event: the model and the watchdogs in virtual time
+            self._thread = self.clock.call_every(self.tick_s, self._sim_tick, "rig-runner")
+            return
+        self._thread = self.clock.start_thread(self._run, "rig-runner")
         if self._own_bus:
-            self._link_thread = threading.Thread(target=self._watch_link, name="rig-link", daemon=True)
-            self._link_thread.start()
+            self._link_thread = self.clock.start_thread(self._watch_link, "rig-link")
 
     def _on_nmt(self, cob_id: int, data: bytearray, timestamp: float) -> None:
         """An NMT reset from the bus (canopen's NMT slave only changes the state): the
@@ -218,7 +224,7 @@ class RigRunner:
                     if bus is not None:
                         self._bus = bus
                         self.network.bus = bus
-                        self.network.connect()
+                        self.network.notifier = self.clock.listen(bus, self.network.listeners)
                         for n in self.nodes:
                             n.restart_heartbeat()
                         self.link_up = True
@@ -240,14 +246,40 @@ class RigRunner:
                 "reconnects": self.reconnects, "sim_time_s": self.sim_time_s, "lag_drops": self.lag_drops,
                 "sync": self.responder.ledger._asdict()}
 
+    def _base(self, t_s: float):
+        """The base motion for a model step at clock time ``t_s`` (REST without a platform)."""
+        if self.platform is None:
+            return REST
+        return self._base_at(t_s - self._t0 if self.epoch_s is None else self.clock.time() - self.epoch_s)
+
+    def _sim_tick(self) -> None:
+        """One tick in virtual time: the model up to now with the valves' commands held, a new
+        snapshot of the raw readings for the next SYNC, the valves' watchdogs."""
+        now = self.clock.monotonic()
+        dt = self.model.dt_s
+        target = int((now - self._t0) / dt + 1e-9)
+        done = self.steps
+        if target > done:
+            u = tuple(v.command for v in self.valve_nodes)
+            base = self._base(self._t0 + done * dt)
+            x, step = self.x, self.model.step
+            for _ in range(target - done):
+                step(x, u, base)
+            self.steps = target
+            self.sim_time_s = target * dt
+            self._raw = self._read_raw()
+        for v in self.valve_nodes:
+            v.tick(now)
+
     def _run(self) -> None:
+        clock = self.clock
         try:
             dt = self.model.dt_s
-            t0 = time.monotonic()
+            t0 = clock.monotonic()
             done = 0
             next_tick = t0
             while not self._stop.is_set():
-                now = time.monotonic()
+                now = clock.monotonic()
                 target = int((now - t0) / dt)
                 if (target - done) * dt > self.max_lag_s:
                     self.lag_drops += 1
@@ -256,38 +288,40 @@ class RigRunner:
                 u = tuple(v.command for v in self.valve_nodes)
                 base = REST
                 if self.platform is not None and target > done:
-                    base = self._base_at(done * dt if self.epoch_s is None else time.time() - self.epoch_s)
+                    base = self._base_at(done * dt if self.epoch_s is None else clock.time() - self.epoch_s)
                 x = self.x
                 step = self.model.step
                 responder = self.responder
-                slice_end = time.monotonic() + MODEL_SLICE_S
+                slice_end = clock.monotonic() + MODEL_SLICE_S
                 while done < target:
                     step(x, u, base)
                     done += 1
-                    if responder.answering or time.monotonic() >= slice_end:
+                    if responder.answering or clock.monotonic() >= slice_end:
                         while True:                # the bus thread's turn (a SYNC answer first)
-                            time.sleep(MODEL_YIELD_S)
+                            clock.sleep(MODEL_YIELD_S)
                             if not responder.answering:
                                 break
-                        slice_end = time.monotonic() + MODEL_SLICE_S
+                        slice_end = clock.monotonic() + MODEL_SLICE_S
                 self.steps = done
                 self.sim_time_s = done * dt
                 self._raw = self._read_raw()
                 for v in self.valve_nodes:
                     v.tick(now)
                 next_tick += self.tick_s
-                delay = next_tick - time.monotonic()
+                delay = next_tick - clock.monotonic()
                 if delay > 0:
                     self._stop.wait(delay)
                 else:
-                    next_tick = time.monotonic()
+                    next_tick = clock.monotonic()
         except BaseException as exc:  # pragma: no cover - surfaced by stop()
             self.error = exc
 
     def stop(self) -> None:
         """Stop the clock, the nodes' heartbeats and the bus (bounded in time)."""
         self._stop.set()
-        if self._thread is not None:
+        if self.clock.simulated and self._thread is not None:
+            self._thread.cancel()
+        elif self._thread is not None:
             self._thread.join(timeout=2.0)
         if self._link_thread is not None:
             self._link_thread.join(timeout=3.0)

@@ -20,18 +20,19 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("hil", "devices", "simulated_bus")
-EVERYTHING = frozenset({"hil", "hil.model", "hil.link", "hil.control", "hil.gateway", "devices", "simulated_bus",
+EVERYTHING = frozenset({"hil", "hil.core", "hil.model", "hil.link", "hil.control", "hil.gateway", "devices", "simulated_bus",
                         "hil.tools"})
 
 #: layer -> the layers its modules may import (a module may always import its own layer and the
 #: bare ``hil`` package, which holds only ``__version__``)
 ALLOWED: dict[str, frozenset[str]] = {
-    "hil.model": frozenset(),
-    "hil.link": frozenset({"hil.model"}),
-    "devices": frozenset({"hil.model", "hil.link"}),
-    "hil.control": frozenset({"hil.model"}),
-    "hil.gateway": frozenset({"hil.control", "hil.model", "hil.link", "devices"}),
-    "simulated_bus": frozenset({"hil.model", "hil.link", "devices"}),
+    "hil.core": frozenset(),
+    "hil.model": frozenset({"hil.core"}),
+    "hil.link": frozenset({"hil.core", "hil.model"}),
+    "devices": frozenset({"hil.core", "hil.model", "hil.link"}),
+    "hil.control": frozenset({"hil.core", "hil.model"}),
+    "hil.gateway": frozenset({"hil.core", "hil.control", "hil.model", "hil.link", "devices"}),
+    "simulated_bus": frozenset({"hil.core", "hil.model", "hil.link", "devices"}),
     "hil.tools": EVERYTHING,
     "hil": frozenset({"hil.tools"}),          # hil/__main__.py: python -m hil -> hil.tools.cli
 }

@@ -56,7 +56,6 @@ from __future__ import annotations
 import math
 import queue
 import threading
-import time
 from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -66,6 +65,7 @@ import numpy as np
 
 from hil.control.estimator import VelocityEstimator
 from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
+from hil.core.clock import WALL, Clock
 from hil.gateway.mru import MruFilter
 from hil.link.faults import Fault, FaultKind
 from hil.link.rt import missed_deadlines, sleep_until
@@ -230,7 +230,7 @@ class ControlLoop:
     def __init__(self, cfg: Config, hardware: Hardware, mru: MruFilter,
                  publish: Callable[[dict], None] | None = None,
                  publish_health: Callable[[dict], None] | None = None,
-                 clock: Callable[[], float] = time.time,
+                 clock: Clock = WALL,
                  extra_telemetry: Callable[[], dict] | None = None,
                  degraded_policy: str = "predict_ref") -> None:
         if degraded_policy not in DEGRADED_POLICIES:
@@ -244,7 +244,8 @@ class ControlLoop:
         self.est = VelocityEstimator(self.period_s, cfg.controller.velocity_filter_hz)
         self.publish = publish
         self.publish_health = publish_health
-        self.clock = clock
+        self.clock = clock                 # time, sleeping: the machine's, or virtual (hil.core.clock)
+        self._perf = clock.perf_counter
         self.extra_telemetry = extra_telemetry     # more counters for the state sample (the gateway's links)
         self.stats = LoopStats()
         self.mode = IDLE
@@ -309,8 +310,8 @@ class ControlLoop:
                     why = "; ".join(f.text for f in self.faults[-3:]) or "no fault text"
                     return {"accepted": False, "reason": f"in the safe state: send reset first ({why})"}
                 if mode == COMPENSATE:
-                    now = self.clock()
-                    if self.mru.stale(now, time.monotonic()):
+                    now = self.clock.time()
+                    if self.mru.stale(now, self.clock.monotonic()):
                         return {"accepted": False, "reason": "no fresh MRU sample: compensation needs the feed"}
                 self._commands.put(("mode", mode))
                 return {"accepted": True}
@@ -347,7 +348,7 @@ class ControlLoop:
             self.hw.write((0.0, 0.0, 0.0), False)
             if self.publish_health is not None:
                 seen = [fault, *(f for f in others if f is not fault)]
-                self.publish_health({"t_s": self.clock(), "event": "safe_state", **fault.event_fields(),
+                self.publish_health({"t_s": self.clock.time(), "event": "safe_state", **fault.event_fields(),
                                      "fault_records": [f.as_dict() for f in seen]})
 
     def _apply_commands(self, q: tuple[float, float, float], mru4) -> None:
@@ -367,13 +368,13 @@ class ControlLoop:
                     done = self.hw.reset_faults()
                     self._reset_cycles = max(1, round(RESET_WAIT_S / self.period_s))
                     if self.publish_health is not None:
-                        self.publish_health({"t_s": self.clock(), "event": "reset_requested", "devices": done})
+                        self.publish_health({"t_s": self.clock.time(), "event": "reset_requested", "devices": done})
             elif kind == "mode" and not self.stopped and not self.safe:
                 if arg == self.mode:
                     continue                       # already there: nothing re-captured, no new ramp
                 if arg != IDLE and not all(v - v == 0.0 for v in q):
                     if self.publish_health is not None:
-                        self.publish_health({"t_s": self.clock(), "event": "mode_refused", "mode": arg,
+                        self.publish_health({"t_s": self.clock.time(), "event": "mode_refused", "mode": arg,
                                              "detail": "no finite reading of every joint yet: nothing to capture"})
                     continue
                 if arg == COMPENSATE:
@@ -472,19 +473,19 @@ class ControlLoop:
         Returns (perf_counter at read, clock time, the MRU prediction used)."""
         hw = self.hw
         ts = self._ts
-        ts[0] = time.perf_counter()
+        ts[0] = self._perf()
         hw.start_cycle()
-        ts[1] = time.perf_counter()
+        ts[1] = self._perf()
         if self._sample_due is not None:           # the cycle before's sample, while the TPDOs are on the wire
             self._publish_due()
-        ts[2] = time.perf_counter()
+        ts[2] = self._perf()
         hw.wait_inputs(max(0.0, self.cfg.loop.collect_frac * self.period_s - (ts[2] - ts[1])))
-        t_c0 = ts[3] = time.perf_counter()
+        t_c0 = ts[3] = self._perf()
         m = hw.read()
-        ts[4] = time.perf_counter()
+        ts[4] = self._perf()
         if m.missing:
             self.stats.incomplete += 1
-        now, now_mono = self.clock(), time.monotonic()
+        now, now_mono = self.clock.time(), self.clock.monotonic()
         dt_s = now - self._t_prev_s                # the time this cycle stands for: more than a
         self._t_prev_s = now                       # period after skipped deadlines
         if not 0.0 < dt_s <= MAX_PREDICT_STEP_S:
@@ -522,7 +523,7 @@ class ControlLoop:
         policy = self.degraded_policy if q_deg else None
         if policy is None and self._mru_deg and self.degraded_policy in ("predict_ref", "predict_est"):
             policy = "predict_ref"                 # the joints are fresh: only the integration frozen
-        ts[6] = ts[5] = time.perf_counter()          # checks done; the law's stage starts
+        ts[6] = ts[5] = self._perf()          # checks done; the law's stage starts
         if self.mode == IDLE or self.safe or self.stopped or not finite:
             u = (0.0, 0.0, 0.0)
             hw.write(u, False)
@@ -533,7 +534,7 @@ class ControlLoop:
                                          **(self.faults[-1].event_fields() if self.faults else {"fault": "stop"})})
         elif policy is None or policy == "last_value":
             u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4, dt_s)
-            ts[6] = time.perf_counter()
+            ts[6] = self._perf()
             hw.write(u, True)
         elif policy == "hold_command":
             u = self.last_u
@@ -546,10 +547,10 @@ class ControlLoop:
             held = (integ[0], integ[1], integ[2])
             u = self.law.step(q, (qd[0], qd[1], qd[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8]), mru4, dt_s)
             integ[0], integ[1], integ[2] = held
-            ts[6] = time.perf_counter()
+            ts[6] = self._perf()
             hw.write(u, True)
         self.last_u = u
-        ts[7] = time.perf_counter()
+        ts[7] = self._perf()
         return t_c0, now, mru4
 
     def _publish_due(self) -> None:
@@ -584,29 +585,30 @@ class ControlLoop:
     def run(self, duration_s: float | None = None) -> dict:
         """Run cycles at absolute deadlines until stop() or duration; returns the stats summary."""
         period, spin = self.period_s, self.cfg.loop.spin_s
-        t_start = time.monotonic()
+        clock = self.clock
+        t_start = clock.monotonic()
         deadline = t_start + period
         k = 0
         while not self._stop.is_set():
-            sleep_until(deadline, spin)            # sleep to just before the deadline, then spin
-            t0 = time.monotonic()
+            sleep_until(deadline, spin, clock)     # sleep to just before the deadline, then spin
+            t0 = clock.monotonic()
             lateness = t0 - deadline
             t_c0, now, mru4 = self.cycle()
             ts = self._ts
             compute = ts[COMPUTE_TO] - t_c0
             k += 1
-            age = self.mru.age(now, time.monotonic())
+            age = self.mru.age(now, clock.monotonic())
             if self.publish is not None and k % self._decim == 0:
                 self._sample_due = (now, mru4, age)    # published by the next cycle, after its SYNC
             self.stats.record_stages(ts)
             self.stats.record(lateness, compute, age)
             deadline += period
-            skipped = missed_deadlines(deadline, period, time.monotonic())
+            skipped = missed_deadlines(deadline, period, clock.monotonic())
             if skipped:                            # overrun: skip the missed deadlines
                 self.stats.overruns += 1
                 self.stats.skipped += skipped
                 deadline += skipped * period
-            if duration_s is not None and time.monotonic() - t_start >= duration_s:
+            if duration_s is not None and clock.monotonic() - t_start >= duration_s - 1e-9:
                 break
         if self._sample_due is not None:           # the last cycle's sample
             self._publish_due()
@@ -648,7 +650,7 @@ class ControlLoop:
             "x_ref_base_m": list(law.x_ref), "error_earth_m": list(err),
             "mru": {"heave_m": mru4[0], "heave_rate_m_s": mru4[1], "pitch_rad": mru4[2],
                     "pitch_rate_rad_s": mru4[3]},
-            "mru_age_s": self.mru.age(now, time.monotonic()) if mru_age_s is None else mru_age_s,
+            "mru_age_s": self.mru.age(now, self.clock.monotonic()) if mru_age_s is None else mru_age_s,
             "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "skipped": self.stats.skipped,
                      "incomplete": self.stats.incomplete,
                      "nonfinite": self.stats.nonfinite, "degraded": self.stats.degraded,

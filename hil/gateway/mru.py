@@ -33,11 +33,11 @@ visible before it turns stale.
 from __future__ import annotations
 
 import math
-import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from hil.core.clock import WALL, Clock
 from hil.model.params import MruLimits
 
 _DEFAULT_LIMITS = MruLimits()
@@ -67,8 +67,9 @@ class MruFilter:
     """
 
     def __init__(self, limits: MruLimits = _DEFAULT_LIMITS,
-                 on_event: Callable[[dict], None] | None = None) -> None:
+                 on_event: Callable[[dict], None] | None = None, clock: Clock = WALL) -> None:
         self.limits = limits
+        self.clock = clock                # stamps the health events (t_s)
         self.last: MruSample | None = None
         self.source: str | None = None    # the locked-on source (None before the first accepted sample)
         self.accepted = 0
@@ -83,7 +84,7 @@ class MruFilter:
     def _event(self, event: str, **kw) -> None:
         if self._on_event is not None:
             try:
-                self._on_event({"t_s": time.time(), "event": event, **kw})
+                self._on_event({"t_s": self.clock.time(), "event": event, **kw})
             except Exception:  # noqa: BLE001 - reporting never breaks the filter
                 pass
 

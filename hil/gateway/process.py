@@ -30,6 +30,7 @@ from pathlib import Path
 from devices.config import RigConfig
 from devices.deviceset import AnotherMasterError, DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus
+from hil.core.clock import WALL, Clock
 from hil.gateway.loop import ControlLoop, Measurement
 from hil.gateway.mru import MruFilter
 from hil.link.faults import FaultKind
@@ -56,8 +57,9 @@ class DeviceSetHardware:
     """
 
     def __init__(self, ds: DeviceSet, reopen: Callable[[], DeviceSet] | None = None, retry_s: float = 1.0,
-                 on_event: Callable[[dict], None] | None = None) -> None:
+                 on_event: Callable[[dict], None] | None = None, clock: Clock = WALL) -> None:
         self.ds = ds
+        self.clock = clock       # the events' times; the reopen attempt's thread (run at once in virtual time)
         self._status = tuple(v.status_signal for v in ds.valves)      # by object (0x6041), see devices.valve
         self._spool = tuple(v.spool_signal for v in ds.valves)        # 0x6301:1
         self._valve_names = tuple(v.dev.name for v in ds.valves)
@@ -67,7 +69,7 @@ class DeviceSetHardware:
         self._reopen = reopen
         self.retry_s = retry_s
         self._on_event = on_event
-        self._attempt: threading.Thread | None = None
+        self._attempt = None                 # the reopen attempt's thread
         self._result: list = []              # [DeviceSet] or [Exception], from the attempt thread
         self._next_try = 0.0
         self._announced: str | None = None
@@ -75,7 +77,7 @@ class DeviceSetHardware:
 
     def _event(self, event: str, **kw) -> None:
         if self._on_event is not None:
-            self._on_event({"t_s": time.time(), "event": event, **kw})
+            self._on_event({"t_s": self.clock.time(), "event": event, **kw})
 
     def _recover(self) -> None:
         """Called each cycle while the bus is lost: start, or collect, one reopen attempt."""
@@ -96,7 +98,7 @@ class DeviceSetHardware:
                 self.reopened += 1           # last: whoever sees the count sees the event
                 return
             self._event("bus_reopen_failed", fault=str(got))
-        now = time.monotonic()
+        now = self.clock.monotonic()
         if now >= self._next_try:
             self._next_try = now + self.retry_s
 
@@ -107,8 +109,7 @@ class DeviceSetHardware:
                 except Exception as exc:  # any failure is reported and retried
                     self._result.append(exc)
 
-            self._attempt = threading.Thread(target=attempt, name="bus-reopen", daemon=True)
-            self._attempt.start()
+            self._attempt = self.clock.start_thread(attempt, "bus-reopen")
 
     def _announce(self) -> None:
         if self._announced != self.ds.lost:

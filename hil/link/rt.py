@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
+
+from hil.core.clock import WALL, Clock
 
 __all__ = ["IO_BELOW_LOOP", "SIM_PRIORITY", "add_rt_argument", "apply_rt_priority", "missed_deadlines", "sched_fifo",
            "sleep_until"]
@@ -41,16 +42,20 @@ def sched_fifo(priority: int) -> str | None:
     return None
 
 
-def sleep_until(deadline_s: float, spin_s: float) -> None:
+def sleep_until(deadline_s: float, spin_s: float, clock: Clock = WALL) -> None:
     """The loop's timing rule, first half: sleep until ``spin_s`` before ``deadline_s``
-    (time.monotonic(), s), then spin to it (a wake-up from sleep is late by the timer's
-    slack and the scheduler; the spin is not)."""
+    (``clock.monotonic()``, s), then spin to it (a wake-up from sleep is late by the timer's
+    slack and the scheduler; the spin is not). A simulated clock sleeps to the deadline at
+    once: virtual time has no slack to spin out."""
+    if clock.simulated:
+        clock.sleep(deadline_s - clock.monotonic())
+        return
     while True:
-        rem = deadline_s - time.monotonic()
+        rem = deadline_s - clock.monotonic()
         if rem <= 0.0:
             return
         if rem > spin_s:
-            time.sleep(rem - spin_s)
+            clock.sleep(rem - spin_s)
 
 
 def missed_deadlines(deadline_s: float, period_s: float, now_s: float) -> int:

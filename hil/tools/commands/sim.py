@@ -9,6 +9,10 @@ from typing import Any
 
 DESCRIPTION = ("Run the tool-point law against the simulated rig under the platform motion, "
                "as fast as the machine allows, and print the compensation summary. "
+               "With --can the whole product runs on one simulated clock: the gateway's control loop "
+               "and CANopen master, the simulated devices and rig, the CAN wire and the MRU feed, in "
+               "virtual time, deterministic by --seed (--json prints trace_sha256, a hash of every frame "
+               "and telemetry sample); --faults FILE applies a schedule of faults ([[event]] tables). "
                "Defaults: hil/data/manipulator.toml and hil/data/control.toml.")
 
 
@@ -42,6 +46,12 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--pi-ki", type=_floats3, metavar="A[,B,C]", help="actuator PI integral gains (1/m)")
     s.add_argument("--ff-weight", type=float, metavar="X", help="feed-forward weight (1 = model)")
     s.add_argument("--rate", type=float, metavar="HZ", help="control rate (Hz)")
+    s.add_argument("--can", action="store_true",
+                   help="the real control loop, device set, simulated CANopen devices and CAN wire between the "
+                        "law and the rig, all in virtual time (the rate is the rig file's gateway.rate_hz)")
+    s.add_argument("--rig", metavar="FILE", help="rig file for --can (default: the shipped devices/data/rig.toml)")
+    s.add_argument("--faults", metavar="FILE", help="with --can: a TOML schedule of [[event]] tables "
+                   "(t_s and one of bus, rig, mru, operator; see hil/tools/fault_schedule.py)")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("--out", metavar="DIR", help="write timeseries.csv, summary.json and PNG plots here")
     s.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -65,6 +75,27 @@ def _overrides(a: argparse.Namespace) -> dict[str, Any]:
     return {k: v for k, v in ov.items() if v}
 
 
+def _run_can(a: argparse.Namespace, cfg) -> int:
+    from devices.config import default_rig_config, load_rig_config
+    from hil.model.errors import ConfigError
+    from hil.tools.fault_schedule import load_schedule
+    from hil.tools.sim_system import SimSystem
+
+    rig = load_rig_config(a.rig) if a.rig else default_rig_config()
+    if a.rate is not None:
+        raise ConfigError("--rate: with --can the rate is the rig file's gateway.rate_hz")
+    schedule = load_schedule(a.faults, rig) if a.faults else []
+    summary = SimSystem(cfg, rig, schedule=schedule).run(cfg.sim.duration_s)
+    if a.json:
+        print(json.dumps(summary, default=str))
+    else:
+        keys = ("error_rms_mm", "error_ratio", "cycles", "incomplete", "faults", "health_events", "realtime_factor",
+                "trace_sha256")
+        for k in keys:
+            print(f"{k}: {summary.get(k)}")
+    return 0
+
+
 def run(a: argparse.Namespace) -> int:
     from hil.model.params import load_config
     from hil.tools.progress import ProgressBar
@@ -72,6 +103,12 @@ def run(a: argparse.Namespace) -> int:
     from hil.tools.sim import COLUMNS, run_sim
 
     cfg = load_config(a.config, _overrides(a))
+    if a.faults and not a.can:
+        from hil.model.errors import ConfigError
+
+        raise ConfigError("--faults: needs --can (the schedule acts on the bus, the devices and the feed)")
+    if a.can:
+        return _run_can(a, cfg)
     bar = ProgressBar(f"hil sim {cfg.sim.duration_s:g} s", enabled=not a.no_progress)
     try:
         result = run_sim(cfg, progress=bar)
