@@ -188,11 +188,12 @@ def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, b
                 timeout_s: float | None = None) -> None:
     """Send standard-id frames back to back. On socketcand they go out in one TCP write
     (the protocol allows several ``< send ... >`` in a row): one system call, and the
-    virtual bus and its other clients see them in one read. Elsewhere one send each,
+    virtual bus and its other clients see them in one read; a bus that says ``sends_many``
+    (the simulated one) takes them as raw pairs too. Elsewhere one send each,
     each waiting at most ``timeout_s`` for room in the transmit queue (None: not at all,
     python-can's default: a full queue raises at once)."""
     with lock:
-        if isinstance(bus, SocketcandBus):
+        if isinstance(bus, SocketcandBus) or getattr(bus, "sends_many", False):
             bus.send_many(frames)
         else:
             for c, d in frames:

@@ -261,10 +261,15 @@ class SimulatedValve(SimulatedNode):
         if len(data) == 1 and data[0] & 0x7F == HB_OPERATIONAL:
             self._master_last = self.clock.monotonic()
 
+    def before_command(self) -> None:
+        """Called before a new setpoint takes effect (the rig runner brings its model up to
+        this instant on a simulated clock, so the old command holds exactly until now)."""
+
     def on_rpdo(self, can_id: int, data, timestamp: float) -> None:
         m = self._rpdo
         if m is None or len(data) != m[1].size or not self.operational:
             return
+        self.before_command()
         vals = dict(zip(m[2], m[1].unpack(bytes(data))))
         cw = vals.get(VALVE_CONTROL_WORD, 0)
         sp = vals.get(VALVE_SETPOINT, 0)

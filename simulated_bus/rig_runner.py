@@ -111,8 +111,13 @@ class RigRunner:
         self._own_bus = bus is None
         self.network = canopen.Network()
         self._raw = self._read_raw()
+        raw = self._raw_now if clock.simulated else (lambda: self._raw)
         self.sensor_nodes, self.valve_nodes, self.responder = build_nodes(
-            rig, self.network, lambda: self._raw, lambda i: self.x[12 + i], clock, answer_delay_s)
+            rig, self.network, raw, lambda i: self.x[12 + i], clock, answer_delay_s)
+        self._raw_at = -1                  # model step of the snapshot in _raw (simulated clock)
+        if clock.simulated:
+            for v in self.valve_nodes:
+                v.before_command = lambda: self._advance_model(self.clock.monotonic())
         self.sim_time_s = 0.0
         self.lag_drops = 0
         self.steps = 0
@@ -138,6 +143,16 @@ class RigRunner:
                                  p.base_acc_x_m_s2.tolist(), p.base_acc_y_m_s2.tolist())))
             self._base_table = tab
         return tab[1][int((t_s - tab[0]) * 1e3)]
+
+    def _raw_now(self) -> tuple[int, ...]:
+        """The raw readings of the model as it stands (a simulated clock: read when a SYNC asks,
+        once per model step, instead of at every tick): the model is brought up to the SYNC's
+        instant first, as a real sensor samples at the SYNC."""
+        self._advance_model(self.clock.monotonic())
+        if self._raw_at != self.steps:
+            self._raw = self._read_raw()
+            self._raw_at = self.steps
+        return self._raw
 
     def _read_raw(self) -> tuple[int, ...]:
         e1, e2, pot, pres = self.sensors.raw(self.x)
@@ -253,9 +268,15 @@ class RigRunner:
         return self._base_at(t_s - self._t0 if self.epoch_s is None else self.clock.time() - self.epoch_s)
 
     def _sim_tick(self) -> None:
-        """One tick in virtual time: the model up to now with the valves' commands held, a new
-        snapshot of the raw readings for the next SYNC, the valves' watchdogs."""
+        """One tick in virtual time: the model up to now with the valves' commands held, the
+        valves' watchdogs."""
         now = self.clock.monotonic()
+        self._advance_model(now)
+        for v in self.valve_nodes:
+            v.tick(now)
+
+    def _advance_model(self, now: float) -> None:
+        """Whole model steps up to clock time ``now``, the valves' commands held."""
         dt = self.model.dt_s
         target = int((now - self._t0) / dt + 1e-9)
         done = self.steps
@@ -267,9 +288,6 @@ class RigRunner:
                 step(x, u, base)
             self.steps = target
             self.sim_time_s = target * dt
-            self._raw = self._read_raw()
-        for v in self.valve_nodes:
-            v.tick(now)
 
     def _run(self) -> None:
         clock = self.clock

@@ -56,6 +56,7 @@ class SimChannel:
         self.injected = 0
         self.delivered = 0
         self.dropped_by_rule = 0
+        self.delayed_pending = 0      # frames a delay rule holds, not yet on the wire
         self._wake_s: float | None = None
         self._inject_timer = None
         self._load_mark = (0.0, 0.0)  # (clock s, wire busy s) a second ago: the load for "capacity"
@@ -101,12 +102,14 @@ class SimChannel:
     # ------------------------------------------------------------------ the medium
     def offer(self, sender: SimBus | None, msg: can.Message) -> None:
         """A frame a bus sends now: through the fault rules, onto the wire."""
+        self.offer_raw(sender, msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+
+    def offer_raw(self, sender: SimBus | None, cob: int, ext: bool, data: bytes) -> None:
+        """:meth:`offer` for a frame given as its id, id kind and payload."""
         now = self.clock.now_s
         if now - self._load_mark[0] >= 1.0:
             self._load_mark = (now, self.wire.busy_s)
         self.sent += 1
-        data = bytes(msg.data)
-        cob, ext = msg.arbitration_id, msg.is_extended_id
         if self.faults.active and not ext:
             got = self.faults.filter(self.name, cob, data.hex().upper().encode(), now)
             if got is None:
@@ -115,9 +118,14 @@ class SimChannel:
             due, hexdata = got
             data = bytes.fromhex(hexdata.decode())
             if due > now:
-                self.clock.call_at(due, lambda: self._to_wire(self.clock.now_s, sender, cob, ext, data))
+                self.delayed_pending += 1
+                self.clock.call_at(due, lambda: self._release(sender, cob, ext, data))
                 return
         self._to_wire(now, sender, cob, ext, data)
+
+    def _release(self, sender: SimBus | None, cob: int, ext: bool, data: bytes) -> None:
+        self.delayed_pending -= 1
+        self._to_wire(self.clock.now_s, sender, cob, ext, data)
 
     def _to_wire(self, t_s: float, sender: SimBus | None, cob: int, ext: bool, data: bytes) -> None:
         if self.wire.offer(t_s, arbitration_key(cob, ext), frame_bits(len(data), ext), (sender, cob, ext, data)):
@@ -140,24 +148,33 @@ class SimChannel:
 
     def _deliver(self, t_end: float, sender: SimBus | None, cob: int, ext: bool, data: bytes) -> None:
         self.delivered += 1
-        self.trace.update(_FRAME.pack(round(t_end * 1e9), cob | (0x80000000 if ext else 0), len(data)))
-        self.trace.update(data)
-        stamp = self.clock.epoch_s + t_end
-        if self.taps:
-            msg = can.Message(timestamp=stamp, arbitration_id=cob, is_extended_id=ext, data=data,
-                              channel=self.name)
-            for tap in self.taps:
-                tap(t_end, msg)
+        self.trace.update(_FRAME.pack(round(t_end * 1e9), cob | (0x80000000 if ext else 0), len(data)) + data)
+        msg = _message(self.clock.epoch_s + t_end, cob, ext, data, self.name)   # one, shared: nobody edits it
+        for tap in self.taps:
+            tap(t_end, msg)
         for bus in self.buses:
             if bus is not sender:
-                bus._receive(can.Message(timestamp=stamp, arbitration_id=cob, is_extended_id=ext, data=data,
-                                         channel=self.name, is_rx=True))
+                bus._receive(msg)
 
     def counters(self) -> dict[str, Any]:
         """Every frame accounted for: sent + injected = delivered + dropped by a rule + refused
         by the wire's queue + still on the way (delayed by a rule, or on the wire)."""
         return {"sent": self.sent, "injected": self.injected, "delivered": self.delivered,
-                "dropped_by_rule": self.dropped_by_rule, "wire": self.wire.stats()}
+                "dropped_by_rule": self.dropped_by_rule, "delayed_pending": self.delayed_pending,
+                "wire": self.wire.stats()}
+
+
+def _message(stamp_s: float, cob: int, ext: bool, data: bytes, channel: str) -> can.Message:
+    """A received data frame, built without python-can's constructor (its checks and copies are
+    most of a simulated frame's cost; the fields are the ones it would set)."""
+    m = _new_message(can.Message)
+    m.timestamp, m.arbitration_id, m.is_extended_id, m.data, m.dlc = stamp_s, cob, ext, bytearray(data), len(data)
+    m.channel, m.is_rx = channel, True
+    m.is_remote_frame = m.is_error_frame = m.is_fd = m.bitrate_switch = m.error_state_indicator = False
+    return m
+
+
+_new_message = can.Message.__new__
 
 
 class _Attached:
@@ -212,10 +229,20 @@ class SimBus(can.BusABC):
         super().__init__(channel=channel.name, **kwargs)
         channel.buses.append(self)
 
+    sends_many = True            # devices.deviceset.send_frames hands over raw (id, payload) pairs
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.closed or self.down:
             raise can.CanOperationError(f"{self.channel_info}: the bus is down")
         self.channel.offer(self, msg)
+
+    def send_many(self, frames) -> None:
+        """Standard-id frames ``(cob_id, data)`` back to back, as one write."""
+        if self.closed or self.down:
+            raise can.CanOperationError(f"{self.channel_info}: the bus is down")
+        offer = self.channel.offer_raw
+        for cob, data in frames:
+            offer(self, cob, False, bytes(data))
 
     def _receive(self, msg: can.Message) -> None:
         if self.closed:

@@ -52,6 +52,8 @@ class Command:
 COMMANDS: tuple[Command, ...] = (
     Command("sim", "offline closed-loop simulation of the tool-point law on the rig model",
             "hil.tools.commands.sim"),
+    Command("explore", "the fault explorer: random fault schedules in virtual time, invariants checked",
+            "hil.tools.commands.explore"),
     Command("calibrate", "fit the rig model's uncertain parameters to a recording (Figs. 9-10)",
             "hil.tools.calibrate.command"),
     Command("busload", "frames of one control cycle and the CAN bus load", "hil.tools.commands.busload"),

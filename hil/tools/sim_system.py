@@ -57,6 +57,7 @@ SENSOR_SEED_OFFSET = 1_000_003
 ANSWER_SEED_OFFSET = 2_000_029
 """The devices' SYNC answer times are drawn from ``seed + ANSWER_SEED_OFFSET``."""
 TRACKER_HZ = 50.0          # the laser tracker's rate (simulated_bus.tracker)
+MOTION_GRID_HZ, MOTION_BLOCK = 1000, 1000   # the true motion's table: 1 ms samples, a second at a time
 MRU_SOURCE = "platform"
 
 
@@ -85,6 +86,8 @@ class SimSystem:
         self.observe = observe
         self.start_mode = start_mode
         self._hash = hashlib.sha256()
+        self._motion_block = -1
+        self._motion: list[tuple[float, float, float, float]] = []
         self.samples_state = 0
         self.mru = MruFilter(self.cfg.mru, on_event=self._health, clock=clock)
         self.mru_inject = MruFaultInjector(mru_rate_hz)
@@ -138,10 +141,18 @@ class SimSystem:
                 "mru_undecodable": self.mru_undecodable}
 
     def motion(self, t_s: float) -> tuple[float, float, float, float]:
-        """The platform's true (heave m, heave rate m/s, pitch rad, pitch rate rad/s) at virtual time t."""
-        p = self.platform.sample(np.array([t_s]))
-        return (float(p.heave_m[0]), float(p.heave_rate_m_s[0]), float(p.pitch_rad[0]),
-                float(p.pitch_rate_rad_s[0]))
+        """The platform's true (heave m, heave rate m/s, pitch rad, pitch rate rad/s) at virtual time t,
+        on a 1 ms grid (the control cycles, MRU and tracker instants all lie on it), computed a
+        second of samples at a time in one numpy call."""
+        k = round(t_s * MOTION_GRID_HZ)
+        block, i = divmod(k, MOTION_BLOCK)
+        if block != self._motion_block:
+            ts = (block * MOTION_BLOCK + np.arange(MOTION_BLOCK)) / MOTION_GRID_HZ
+            p = self.platform.sample(ts)
+            self._motion = list(zip(p.heave_m.tolist(), p.heave_rate_m_s.tolist(), p.pitch_rad.tolist(),
+                                    p.pitch_rate_rad_s.tolist()))
+            self._motion_block = block
+        return self._motion[i]
 
     def rig_state(self) -> list[float]:
         """The rig model's true state vector (joints, rates, pressures, spools)."""

@@ -1,0 +1,87 @@
+"""The fault explorer (issue 22, item 7): random schedules over the whole system in virtual time,
+invariants every cycle, a replay and a shrunk schedule per violation.
+
+A fixed set of seeds must pass; and the explorer must find what it is there to find: a gateway
+that forgets to latch the safe state, and a valve command out of range, each with a replay that
+violates again and a shrunk schedule no longer than the original that still violates.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from devices.config import default_rig_config
+from hil.model.params import load_config
+from hil.tools import explore as ex
+from hil.tools.fault_schedule import parse_schedule
+
+CFG = load_config()
+RIG = default_rig_config()
+SPAN = 24.0
+
+
+def test_schedules_are_seeded_cover_the_fault_kinds_and_parse_back():
+    a, b = ex.random_schedule(3, RIG), ex.random_schedule(3, RIG)
+    assert a == b and a != ex.random_schedule(4, RIG)
+    kinds = {o.kind for seed in range(40) for o in ex.obligations(ex.random_schedule(seed, RIG), CFG, RIG)}
+    assert {"sensor_silent", "tpdo_drop_all", "wrong_dlc", "tpdo_late", "valve_emcy", "valve_reset", "mru_stop",
+            "bus_down", "operator_stop"} <= kinds
+    import tomllib
+
+    back = parse_schedule(tomllib.loads("".join(e.as_toml() for e in a)), RIG)
+    assert back == a
+
+
+@pytest.mark.parametrize("seed", [101, 202])
+def test_fixed_seeds_hold_every_invariant(seed):
+    r = ex.run_seed(CFG, RIG, seed, span_s=SPAN)
+    assert r.cycles == round(SPAN * RIG.gateway.rate_hz)
+    assert not r.violations, [v.line() for v in r.violations]
+    assert any(o.latch_s for o in ex.obligations(r.events, CFG, RIG))     # it had something to judge
+
+
+def test_a_gateway_that_does_not_latch_is_found_replayed_and_shrunk(monkeypatch):
+    from hil.gateway.loop import ControlLoop
+
+    monkeypatch.setattr(ControlLoop, "_enter_safe", lambda self, fault, others=(): None)
+    seed = next(s for s in range(50) if any(o.latch_s for o in ex.obligations(ex.random_schedule(s, RIG, SPAN),
+                                                                              CFG, RIG)))
+    r = ex.run_seed(CFG, RIG, seed, span_s=SPAN)
+    assert r.violations and r.violations[0].invariant == "latch"
+    again = ex.run_seed(CFG, RIG, seed, span_s=SPAN)
+    assert [v.line() for v in again.violations] == [v.line() for v in r.violations]     # the replay is exact
+    small = ex.shrink(CFG, RIG, seed, r.events, "latch", SPAN, max_runs=10)
+    assert len(small) < len(r.events)
+    assert any(v.invariant == "latch" for v in ex.run_seed(CFG, RIG, seed, small, SPAN).violations)
+
+
+def test_a_spool_command_out_of_range_on_the_wire_is_found(monkeypatch):
+    from devices import valve
+
+    real = valve.ValveDriver.encode_command
+
+    def bad(self, state, spool_frac, reset=False):
+        out = real(self, state, spool_frac, reset)
+        return out[:2] + (0x7FFF).to_bytes(2, "little", signed=True) if state == valve.STATE_ACTIVE else out
+
+    monkeypatch.setattr(valve.ValveDriver, "encode_command", bad)
+    r = ex.run_seed(CFG, RIG, 5, [], SPAN)
+    assert r.violations and r.violations[0].invariant == "spool_range" and "outside [-1, 1]" in r.violations[0].detail
+
+
+def test_the_command_reports_and_exits_0_on_a_clean_seed(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "hil", "explore", "--seed", "7", "--seeds", "1", "--span", "12",
+                          "--json", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    d = json.loads(out.stdout)
+    assert d["seeds"] == 1 and d["violations"] == [] and d["cycles"] == 6000 and d["sim_hours_per_wall_minute"] > 0
+
+
+def test_bad_explore_options_exit_2_with_one_line():
+    out = subprocess.run([sys.executable, "-m", "hil", "explore", "--span", "3"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2 and "--span" in out.stderr and out.stderr.strip().count("\n") == 0
