@@ -98,7 +98,7 @@ class Harness:
         d = {"t_s": self.hw.t_s, "seq": self.seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
              "pitch_rate_rad_s": phd}
         d.update(changes)
-        return self.mru.offer(d, time.monotonic())
+        return self.mru.offer(d, self.hw.clock.monotonic())
 
     def run(self, seconds: float):
         n = round(seconds * self.cfg.controller.rate_hz)

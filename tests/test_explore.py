@@ -50,13 +50,13 @@ def test_a_gateway_that_does_not_latch_is_found_replayed_and_shrunk(monkeypatch)
     monkeypatch.setattr(ControlLoop, "_enter_safe", lambda self, fault, others=(): None)
     seed = next(s for s in range(50) if any(o.latch_s for o in ex.obligations(ex.random_schedule(s, RIG, SPAN),
                                                                               CFG, RIG)))
-    r = ex.run_seed(CFG, RIG, seed, span_s=SPAN)
+    r = ex.run_seed(CFG, RIG, seed, span_s=SPAN, stop_on="latch")
     assert r.violations and r.violations[0].invariant == "latch"
-    again = ex.run_seed(CFG, RIG, seed, span_s=SPAN)
+    again = ex.run_seed(CFG, RIG, seed, span_s=SPAN, stop_on="latch")
     assert [v.line() for v in again.violations] == [v.line() for v in r.violations]     # the replay is exact
-    small = ex.shrink(CFG, RIG, seed, r.events, "latch", SPAN, max_runs=10)
+    small = ex.shrink(CFG, RIG, seed, r.events, "latch", SPAN, max_runs=6)
     assert len(small) < len(r.events)
-    assert any(v.invariant == "latch" for v in ex.run_seed(CFG, RIG, seed, small, SPAN).violations)
+    assert any(v.invariant == "latch" for v in ex.run_seed(CFG, RIG, seed, small, SPAN, stop_on="latch").violations)
 
 
 def test_a_spool_command_out_of_range_on_the_wire_is_found(monkeypatch):
@@ -69,7 +69,7 @@ def test_a_spool_command_out_of_range_on_the_wire_is_found(monkeypatch):
         return out[:2] + (0x7FFF).to_bytes(2, "little", signed=True) if state == valve.STATE_ACTIVE else out
 
     monkeypatch.setattr(valve.ValveDriver, "encode_command", bad)
-    r = ex.run_seed(CFG, RIG, 5, [], SPAN)
+    r = ex.run_seed(CFG, RIG, 5, [], SPAN, stop_on="spool_range")
     assert r.violations and r.violations[0].invariant == "spool_range" and "outside [-1, 1]" in r.violations[0].detail
 
 

@@ -81,7 +81,7 @@ def test_stale_mru_stops_compensation_on_purpose():
     assert h.loop.safe and h.loop.mode == IDLE and not h.hw.active
     f = h.loop.faults[0]
     assert f.kind is FaultKind.MRU_STALE and f.source == "mru"
-    assert 0.0 < f.t_s <= h.hw.clock()                   # the loop's (virtual) clock at the fault
+    assert 0.0 < f.t_s <= h.hw.clock.time()                   # the loop's (virtual) clock at the fault
     ev = h.health[0]
     assert ev["event"] == "safe_state" and ev["fault_kind"] == "mru_stale" and ev["fault_source"] == "mru"
     assert ev["fault"] == f.text and ev["fault"].startswith("mru: feed stale (")     # the published text
@@ -126,7 +126,7 @@ def test_device_fault_and_joint_limit_are_faults():
     ev = next(e for e in h.health if e["event"] == "safe_state")
     assert ev["fault"] == "devices.valve2: EMCY 0x8130 (life guard or heartbeat error)"
     assert [r["kind"] for r in ev["fault_records"]] == ["emcy", "heartbeat_lost"]     # every one kept
-    st = h.loop.telemetry(h.hw.clock(), (0.0, 0.0, 0.0, 0.0))
+    st = h.loop.telemetry(h.hw.clock.time(), (0.0, 0.0, 0.0, 0.0))
     assert st["faults"] == [emcy.text] and st["fault_records"] == [emcy.as_dict()]
     h2 = Harness({"sim": {"seed": 4, "q0": [1.11, 1.3, 0.04]}})     # 10 mrad from q1's lower limit
     h2.loop.cycle()
@@ -172,17 +172,19 @@ def test_an_overrun_is_one_event_and_its_missed_deadlines_are_skipped_not_caught
     def slow_read():
         calls["n"] += 1
         if calls["n"] == 20:
-            time.sleep(0.0075)            # one cycle takes ~4 periods of 2 ms
+            h.hw.clock.sleep(0.0075)      # in virtual time: this cycle takes 7.5 ms + its 2 ms period
         return read()
 
     h.hw.read = slow_read
-    t0 = time.monotonic()
+    t0 = h.hw.clock.monotonic()
     summary = h.loop.run(duration_s=0.2)
-    elapsed_deadlines = (time.monotonic() - t0) / h.loop.period_s
+    elapsed_deadlines = (h.hw.clock.monotonic() - t0) / h.loop.period_s
     st = h.loop.stats
-    assert st.overruns >= 1 and st.skipped >= 3 and st.skipped >= st.overruns
-    # nothing caught up: cycles run plus deadlines skipped never exceed the deadlines that passed
-    assert st.n + st.skipped <= elapsed_deadlines + 1
+    # cycle 20 ends 7.5 ms after the next deadline: that and the 3 after it are skipped, one overrun
+    assert st.overruns == 1 and st.skipped == 4
+    # nothing caught up: cycles run plus deadlines skipped are exactly the deadlines that passed
+    # (each mock cycle lasts its period, so the run ends as deadline 100 comes, its cycle unstarted)
+    assert st.n + st.skipped == round(elapsed_deadlines) - 1
     assert summary["overrun_frac"] == st.overruns / st.n
     assert summary["skipped_frac"] == st.skipped / (st.n + st.skipped)
 

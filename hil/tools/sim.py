@@ -21,6 +21,7 @@ import numpy as np
 
 from hil.control.estimator import VelocityEstimator
 from hil.control.law import ToolPointLaw
+from hil.core.clock import SimClock
 from hil.link.faults import Fault
 from hil.model.kinematics import forward_kinematics, tool_point_earth
 from hil.model.params import Config
@@ -158,7 +159,8 @@ class SimHardware:
 
     Each ``write`` holds the spool commands for one control period and integrates
     the rig over it; ``read`` returns the sensors' quantised, noisy readings.
-    ``clock()`` is the virtual time (s). ``silent`` names input frames (labels as
+    ``clock`` is the loop's virtual clock (a :class:`hil.core.clock.SimClock` whose ``time()``
+    is ``t_s``): each ``write`` advances it by one period. ``silent`` names input frames (labels as
     the device set's, "encoder1 TPDO1", ...: the shipped rig configuration's TPDOs)
     that do not arrive (fault injection): as on the bus, they are reported missing,
     and their signals keep the last value that arrived and are named in
@@ -166,9 +168,10 @@ class SimHardware:
     ``faults`` (hil.link.faults.Fault records) are reported by every ``read`` until cleared.
     """
 
-    def __init__(self, cfg: Config, platform: PlatformMotion | None = None) -> None:
+    def __init__(self, cfg: Config, platform: PlatformMotion | None = None, clock: SimClock | None = None) -> None:
         m, s = cfg.manipulator, cfg.sim
         self.cfg = cfg
+        self.clock = clock if clock is not None else SimClock(epoch_s=0.0)   # the loop's clock: t_s is its time
         self.rig = RigModel(m, s.rig_step_s)
         self.x = self.rig.equilibrium_state(s.q0)
         self.sensors = SensorModel(m, seed=s.seed + 1_000_003)
@@ -186,9 +189,6 @@ class SimHardware:
             f"{d.name} TPDO{p.number}": tuple(sig.name for sig in p.signals)
             for d in default_rig_config().devices for p in d.tpdos}
         self._last: dict[str, float] = {}          # signal -> last value that "arrived"
-
-    def clock(self) -> float:
-        return self.t_s
 
     def motion(self, t_s: float):
         """(h, h_dot, phi, phi_dot) and the base tuple for the rig at time t."""
@@ -246,3 +246,4 @@ class SimHardware:
         for _ in range(self.n_sub):
             self.rig.step(self.x, cmd, base)
         self.t_s += self.period_s
+        self.clock.run_until(self.clock.monotonic() + self.period_s)   # the cycle's time has passed
