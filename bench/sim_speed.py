@@ -4,8 +4,9 @@
 (the whole product on one simulated clock: control loop, CANopen master, simulated devices,
 the wire, the MRU feed; issue 22's target: >= 5x real time at 500 Hz on one core) are run
 --repeats times each, alternating, in this process, so that a change in the machine's speed
-touches both alike. Prints the median and spread of each real-time factor, their ratio, and
-the CPU time per 2 ms control cycle.
+touches both alike. Both factors are virtual seconds per second of this process's CPU time (on
+a shared machine the wall clock also counts other processes' turns). Prints the median and
+spread of each, their ratio, and the CPU time per 2 ms control cycle.
 
     python bench/sim_speed.py [--duration 20] [--repeats 3]
 """
@@ -40,7 +41,9 @@ def main() -> None:
     cfg = load_config(overrides={"sim": {"duration_s": a.duration}})
     plain, can = [], []
     for _ in range(a.repeats):
-        plain.append(run_sim(cfg).summary["realtime_factor"])
+        c0 = time.process_time()
+        run_sim(cfg)
+        plain.append(a.duration / (time.process_time() - c0))
         can.append(_can_rtf(cfg, a.duration))
     mp, mc = statistics.median(plain), statistics.median(can)
     period_us = 1e6 / cfg.controller.rate_hz

@@ -57,7 +57,8 @@ class SimChannel:
         self.delivered = 0
         self.dropped_by_rule = 0
         self.delayed_pending = 0      # frames a delay rule holds, not yet on the wire
-        self._wake_s: float | None = None
+        self._wake_s: float | None = None        # when the wire next has something to do
+        self._wake_timer = None
         self._inject_timer = None
         self._load_mark = (0.0, 0.0)  # (clock s, wire busy s) a second ago: the load for "capacity"
         self.taps: list[Callable[[float, can.Message], None]] = []   # observers of every delivered frame
@@ -134,14 +135,14 @@ class SimChannel:
     def _wake(self) -> None:
         nd = self.wire.next_due_s()
         if nd is not None and (self._wake_s is None or nd < self._wake_s):
+            if self._wake_timer is not None:
+                self._wake_timer.cancel()              # superseded by the earlier one
             self._wake_s = nd
-            self.clock.call_at(nd, self._advance)
+            self._wake_timer = self.clock.call_at(nd, self._advance)
 
     def _advance(self) -> None:
         now = self.clock.now_s
-        if self._wake_s is not None and now < self._wake_s:
-            return                                     # an earlier wake-up, superseded
-        self._wake_s = None
+        self._wake_s = self._wake_timer = None
         for t_end, (sender, cob, ext, data) in self.wire.advance(now):
             self._deliver(t_end, sender, cob, ext, data)
         self._wake()

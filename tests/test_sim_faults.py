@@ -84,7 +84,8 @@ def test_a_share_of_dropped_tpdos_is_held_not_a_fault():
     assert cycles <= rule.matched <= cycles + 3               # + the three neutral cycles of the stop
     assert 0.2 * cycles < rule.dropped < 0.4 * cycles
     assert r.system.loop.stats.degraded >= rule.dropped // 2
-    assert r.excursion_mm <= 2 * max(r.base_mm, 0.2)           # issue 17: <= 2x the normal error
+    normal = run_fault([], ONSET, RUN)                          # the same seed, no fault: the same window
+    assert r.excursion_mm <= 2 * normal.excursion_mm            # issue 17: <= 2x the normal error
 
 
 def test_garbage_of_the_wrong_length_on_a_known_id_is_counted_not_used():
