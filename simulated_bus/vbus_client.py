@@ -1,28 +1,50 @@
 """Clients of a running virtual bus (:mod:`simulated_bus.vbus`): one control command over its
 TCP port (``< stats >``, ``< fault {...} >``), its statistics, a bare rawmode session (a socket
-for benches and passive listeners that read the frame lines themselves), and the server as a child process
-for tests and benches. The server's defaults and greeting live here, and the server imports them.
+for benches and passive listeners that read the frame lines themselves, with
+:func:`simulated_bus.vbus_protocol.parse_frame_line`), the server as a child process for tests
+and benches, and quieting python-can's socketcand client logger. The server's defaults live
+here, and the server imports them; the protocol's lines are :mod:`simulated_bus.vbus_protocol`'s.
+
+python-can's socketcand client logs a warning ("Got incomplete message") every time a ``recv``
+ends inside a frame, which under load is most reads. Processes that use it should call
+:func:`quiet_socketcand_logger` (the tests and the benches do); the logger is named after the
+module, ``can.interfaces.socketcand.socketcand``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import socket
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 from simulated_bus.proc import python_cmd, run_process
+from simulated_bus.vbus_protocol import GREETING, OK
 
-__all__ = ["DEFAULT_BITRATE", "DEFAULT_HOST", "DEFAULT_PORT", "GREETING", "ServerProcess", "control_request",
-           "query_stats", "raw_session", "run_server_process"]
+__all__ = ["DEFAULT_BITRATE", "DEFAULT_HOST", "DEFAULT_PORT", "GREETING", "SOCKETCAND_LOGGER", "ServerProcess",
+           "control_request", "query_stats", "quiet_socketcand_logger", "raw_session", "run_server_process"]
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 29536
 DEFAULT_BITRATE = 1_000_000
-#: the socketcand server's greeting, the first thing a client reads
-GREETING = b"< hi >"
+
+#: python-can's socketcand client logger (named after its module).
+SOCKETCAND_LOGGER = "can.interfaces.socketcand.socketcand"
+
+
+def quiet_socketcand_logger(level: int = logging.ERROR) -> None:
+    """Lower python-can's socketcand client logger to ``level`` (default ERROR).
+
+    Its "Got incomplete message => waiting for more data" warning fires whenever a
+    ``recv`` ends inside a frame, i.e. on most reads under load, and with no logging
+    configured Python's last-resort handler prints every one to stderr.
+    ``can.socketcand`` is set too, in case a python-can version names it so.
+    """
+    for name in (SOCKETCAND_LOGGER, "can.socketcand"):
+        logging.getLogger(name).setLevel(level)
 
 
 def raw_session(host: str, port: int, channel: str, timeout_s: float = 1.0) -> socket.socket:
@@ -34,7 +56,7 @@ def raw_session(host: str, port: int, channel: str, timeout_s: float = 1.0) -> s
     s = socket.create_connection((host, port), timeout=timeout_s)
     try:
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        for send, expect in ((None, GREETING), (f"< open {channel} >", b"< ok >"), ("< rawmode >", b"< ok >")):
+        for send, expect in ((None, GREETING), (f"< open {channel} >", OK), ("< rawmode >", OK)):
             if send is not None:
                 s.sendall(send.encode())
             got = b""
