@@ -319,8 +319,10 @@ class SimulatedValve(SimulatedNode):
 
     @property
     def command(self) -> float:
-        """The spool command the valve's own electronics apply (fraction): 0 unless ACTIVE."""
-        return self.setpoint_frac if self.state == STATE_ACTIVE else 0.0
+        """The spool command the valve's own electronics apply (fraction): 0 unless ACTIVE and
+        OPERATIONAL (a CiA 408 valve outside OPERATIONAL has its output stage off, as the
+        gateway assumes: hil.gateway.process.DeviceSetHardware.read)."""
+        return self.setpoint_frac if self.state == STATE_ACTIVE and self.operational else 0.0
 
     @property
     def status(self) -> int:

@@ -12,14 +12,15 @@ calls :mod:`time` or starts a thread itself (``tests/test_clock_seam.py`` reads 
 - :class:`SimClock` is virtual time in one thread, as FoundationDB and TigerBeetle run a
   cluster: a heap of (time, sequence, callback). ``sleep(s)`` runs every event due before
   ``now + s`` in time order and then stands at ``now + s``; nothing happens between events,
-  so a run is as fast as its work and, with seeded randomness, the same every time. It has
-  no threads: ``start_thread`` runs the job at once, to its end (its own waits advance
-  virtual time), and ``listen`` asks the bus to hand frames to the listeners as events.
+  so a run is as fast as its work and, with seeded randomness, the same every time.
+  ``start_thread`` runs a background job in lockstep with the events (one runs at a time, in a
+  fixed order), and ``listen`` asks the bus to hand frames to the listeners as events.
 """
 
 from __future__ import annotations
 
 import heapq
+import math
 import threading
 import time as _time
 from collections.abc import Callable, Sequence
@@ -166,16 +167,62 @@ class _SimTimer:
         self.cancelled = True
 
 
-class _DoneThread:
-    """What :meth:`SimClock.start_thread` returns: a job that has already run to its end."""
+class _SimTask:
+    """A background job in virtual time (what :meth:`SimClock.start_thread` returns): it runs in
+    a thread of its own, but only while the event loop waits for it, in lockstep, so that the
+    run stays one sequence of instants. When the job waits (``sleep``, ``wait_until``, a bus
+    receive) it hands control back and is resumed at the event that ends its wait: the instant
+    its condition becomes true, or its deadline."""
 
-    name: str
-
-    def __init__(self, name: str) -> None:
+    def __init__(self, clock: SimClock, fn: Callable[[], Any], name: str) -> None:
         self.name = name
+        clock._task_seq += 1
+        self.seq = clock._task_seq            # the order in which ready jobs are resumed
+        self._clock = clock
+        self._fn = fn
+        self._go = threading.Semaphore(0)      # main -> task: run
+        self._back = threading.Semaphore(0)    # task -> main: blocked again, or done
+        self._alive = True
+        self.until: Callable[[], bool] | None = None
+        self.deadline_s = math.inf
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name=f"sim-{name}", daemon=True)
+
+    def _main(self) -> None:
+        self._go.acquire()
+        try:
+            self._fn()
+        except BaseException as exc:  # noqa: BLE001 - kept for whoever joins, as a thread would
+            self.error = exc
+        finally:
+            self._alive = False
+            self._clock._tasks.discard(self)
+            self._back.release()
+
+    def resume(self) -> None:
+        """Run the job (from the event loop) until it waits again or ends."""
+        self.until, self.deadline_s = None, math.inf
+        self._clock._current = self
+        self._go.release()
+        self._back.acquire()
+        self._clock._current = None
+
+    def block(self, t_s: float, until: Callable[[], bool] | None) -> bool:
+        """From the job's thread: wait until ``until()`` or virtual time ``t_s``."""
+        if until is not None and until():
+            return True
+        self.until, self.deadline_s = until, t_s
+        self._clock._push(t_s, _SimTimer(self._wake_at_deadline, None))
+        self._back.release()
+        self._go.acquire()
+        return until is not None and until()
+
+    def _wake_at_deadline(self) -> None:
+        if self._alive and self.deadline_s <= self._clock.now_s and self._clock._current is None:
+            self.resume()
 
     def is_alive(self) -> bool:
-        return False
+        return self._alive
 
     def join(self, timeout: float | None = None) -> None:
         return None
@@ -198,6 +245,9 @@ class SimClock:
         self._seq = 0
         self._in_event = False
         self.events_run = 0
+        self._tasks: set[_SimTask] = set()      # background jobs not yet ended
+        self._current: _SimTask | None = None   # the job running now (its thread), if any
+        self._task_seq = 0
 
     # --- readings
     def monotonic(self) -> float:
@@ -232,10 +282,14 @@ class SimClock:
         self._push(self.now_s, timer)
         return timer
 
-    def start_thread(self, fn: Callable[[], Any], name: str) -> _DoneThread:
-        """No threads in virtual time: ``fn`` runs now, to its end."""
-        fn()
-        return _DoneThread(name)
+    def start_thread(self, fn: Callable[[], Any], name: str) -> _SimTask:
+        """A background job in lockstep with the event loop (see :class:`_SimTask`): it starts
+        at the next event and runs whenever what it waits for has come."""
+        task = _SimTask(self, fn, name)
+        self._tasks.add(task)
+        task._thread.start()
+        self._push(self.now_s, _SimTimer(task.resume, None))
+        return task
 
     def listen(self, bus: Any, listeners: Sequence[Any]) -> Listening:
         """Ask the bus (a :class:`simulated_bus.simbus.SimBus`) to hand each frame to the
@@ -257,6 +311,9 @@ class SimClock:
         """Run every event due by ``t_s`` in order, then stand at ``t_s``; with ``until``,
         stop right after the first event that makes it true (standing at that event's time).
         Returns True if ``until`` became true (False without one)."""
+        task = self._current
+        if task is not None and threading.current_thread() is task._thread:
+            return task.block(t_s, until)          # a background job waits: the event loop goes on
         if self._in_event:
             raise RuntimeError("SimClock: a wait inside an event (an event is an instant; schedule instead)")
         heap = self._heap
@@ -277,11 +334,19 @@ class SimClock:
             if timer.period_s is not None and again is not False and not timer.cancelled:
                 self._seq += 1
                 push(heap, (t + timer.period_s, self._seq, timer))
+            if self._tasks:
+                self._resume_ready()
             if until is not None and until():
                 return True
         if t_s > self.now_s:
             self.now_s = t_s
         return False
+
+    def _resume_ready(self) -> None:
+        """Resume each background job whose wait condition an event has just made true."""
+        for task in sorted(self._tasks, key=lambda t: t.seq):
+            if task.until is not None and task.until():
+                task.resume()
 
     def sleep(self, s: float) -> None:
         self.run_until(self.now_s + max(0.0, s))

@@ -13,7 +13,8 @@ Invariants (:class:`Checker`), every control cycle:
 
 - ``spool_range``: every spool command on the wire is finite and within [-1, 1];
 - ``latch``: after a fault that latches the safe state (docs/faults.md), the loop is in it and
-  every valve RPDO on the wire is neutral within the fault's bound, and stays so until reset;
+  every valve applies a neutral spool within the fault's bound (with the gateway's bus lost: by
+  the valves' own setpoint watchdog), and stays so until reset;
 - ``excursion``: the true tool point's distance from its target, from a latching fault's onset
   (while compensating steadily) to the safe state, within issue 17's bound for its kind;
 - ``recovery``: after the faults end, ``reset`` leaves the safe state within RESET_WAIT_S and an
@@ -215,6 +216,8 @@ class Checker:
         self._next = 0                         # the first obligation of _by_onset not yet live
         self._live: list[tuple[int, Obligation]] = []   # obligations started and not yet judged
         self.cycles = 0
+        self._valve_watchdog_s = max((d.setpoint_timeout_ms for d in rig.devices if d.profile == "cia408"),
+                                     default=0) / 1000.0 + 0.002     # + the rig's tick
 
     def _fail(self, invariant: str, t: float, detail: str) -> None:
         if not any(v.invariant == invariant for v in self.violations):
@@ -243,9 +246,13 @@ class Checker:
                 self._safe_since = t
         else:
             self._safe_since = None
-        neutral = self.probe.all_neutral_since()
-        if self._safe_since is not None and t - self._safe_since > 3 * period and neutral is None:
-            self._fail("latch", t, "in the safe state (or stopped) but a valve RPDO is not neutral")
+        # neutral as the valves apply it (their electronics: spool 0 unless ACTIVE): what the
+        # RPDOs of the safe state command, or, with the gateway's bus lost, their own watchdog
+        neutral = all(v.command == 0.0 for v in s.runner.valve_nodes)
+        grace = self._valve_watchdog_s + 2e-3 if self._bus_lost_near(t) else 3 * period
+        if self._safe_since is not None and t - self._safe_since > grace and not neutral:
+            self._fail("latch", t, f"in the safe state (or stopped) {1e3 * (t - self._safe_since):.1f} ms but "
+                                   "a valve still applies a spool command")
         point = s.tool_earth_m()
         steady = loop.mode == COMPENSATE and self._comp_since is not None and \
             t - self._comp_since > self.cfg.loop.ramp_s + 0.5
@@ -268,7 +275,7 @@ class Checker:
             if o.latch_s is not None and not reset_between and o.onset_s + o.latch_s <= t < o.onset_s + o.latch_s + period:
                 if not (loop.safe or loop.stopped):
                     self._fail("latch", t, f"{o.kind} at {o.onset_s:.3f} s: no safe state {1e3 * o.latch_s:.0f} ms on")
-                elif neutral is None and (loop.safe or loop.stopped):
+                elif not neutral and (loop.safe or loop.stopped) and o.kind != "bus_down":
                     self._fail("latch", t, f"{o.kind} at {o.onset_s:.3f} s: valves not neutral "
                                            f"{1e3 * o.latch_s:.0f} ms on")
             if o.excursion_mm is not None:
@@ -307,6 +314,10 @@ class Checker:
                     if err > RECOVERY_ERROR_M:
                         self._fail("recovery", t, f"compensate at {c:.3f} s: tool point {1e3 * err:.2f} mm from "
                                                   f"its target {self.cfg.loop.ramp_s + 1:g} s on")
+
+    def _bus_lost_near(self, t: float) -> bool:
+        """The gateway's bus was lost less than a second ago (its commands cannot reach the valves)."""
+        return any(o.kind == "bus_down" and o.onset_s <= t <= o.onset_s + 1.0 for o in self.obl)
 
     def _lone(self, o: Obligation) -> bool:
         return not any(p is not o and p.onset_s <= o.onset_s + (o.latch_s or 0) and p.end_s >= o.onset_s - 1.0
