@@ -121,6 +121,10 @@ class ValveDriver(DeviceDriver):
 
     def configure_profile(self, sdo: SdoLike, master_node_id: int) -> None:
         d = self.dev
+        # HOLD with a zero setpoint first: a valve re-configured while it is still ACTIVE (the
+        # bus came back after a loss) would otherwise apply its last setpoint again at NMT start
+        self._write(sdo, 0x6300, 1, "<h", 0)
+        self._write(sdo, 0x6040, 0, "<H", control_word(STATE_HOLD))
         self._write(sdo, 0x6042, 0, "<b", DEVICE_MODE_BUS_SETPOINT)
         self._write(sdo, 0x6043, 0, "<b", CONTROL_MODE_SPOOL_POSITION)
         self._write(sdo, 0x2000, 0, "<H", d.setpoint_timeout_ms)

@@ -219,6 +219,18 @@ class SimulatedValve(SimulatedNode):
         self._master_cob = None
         self._master_id = 0
 
+    def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        """An SDO write: the control word and the setpoint act as their RPDO would (CiA 408)."""
+        super()._on_write(index, subindex, od, data)
+        if index == 0x6040 and len(data) >= 2:
+            cw = struct.unpack_from("<H", data)[0]
+            with self._lock:
+                self._apply_control_word(cw)
+                self._last_cw = cw
+        elif index == 0x6300 and subindex == 1 and len(data) >= 2:
+            with self._lock:
+                self.setpoint_frac = struct.unpack_from("<h", data)[0] / SPOOL_FULL_SCALE
+
     def _reset_application(self) -> None:
         with self._lock:
             self.state = STATE_DISABLED

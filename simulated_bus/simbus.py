@@ -246,7 +246,7 @@ class SimBus(can.BusABC):
             offer(self, cob, False, bytes(data))
 
     def _receive(self, msg: can.Message) -> None:
-        if self.closed:
+        if self.closed or self.down:         # a lost connection receives nothing
             return
         att = self._attached
         if att is not None:

@@ -50,7 +50,8 @@ __all__ = ["SEED_SPAN_S", "Checker", "Violation", "explore", "obligations", "ran
 SEED_SPAN_S = 60.0           # virtual seconds per seed
 FIRST_FAULT_S = 5.0          # after the start-up and the compensate ramp
 RECOVERY_ERROR_M = 0.005     # the tool point within this of its target once compensation is back
-MAX_CYCLE_GAP_S = 1.0        # longer than any re-initialisation of the device set (virtual s)
+MAX_CYCLE_GAP_S = 1.0        # the loop cycles on, whatever its hardware does (virtual s)
+BUS_REOPEN_S = 2.5           # a lost bus is a fault this long for the recovery check: two reopen attempts
 #: issue 17's excursion bounds (mm) from the fault to the safe state, by fault kind (docs/faults.md)
 EXCURSION_MM = {"sensor_silent": 1.0, "tpdo_drop_all": 3.0, "wrong_dlc": 2.0, "valve_emcy": 3.0,
                 "valve_reset": 3.0, "bus_down": 3.0}
@@ -170,7 +171,10 @@ def obligations(events: list[Event], cfg: Config, rig: RigConfig) -> list[Obliga
         elif e.kind == "bus" and b.get("op") in ("drop", "dlc", "delay"):
             end = end_of(i, lambda x, c=b["cob_id"]: x.kind == "bus" and x.body.get("op") == "clear"
                          and x.body.get("cob_id") in (None, c))
-            full = b.get("op") != "drop" or b.get("share", 1.0) >= 1.0
+            # a frame held past its cycle that the wire's queue then carries past the next SYNC
+            # looks exactly like that SYNC's answer (docs/faults.md): only the late share can catch
+            # it, and not every mix of late and "fresh" frames trips it, so no bound is owed
+            full = b.get("op") == "dlc" or (b.get("op") == "drop" and b.get("share", 1.0) >= 1.0)
             if b.get("op") == "dlc" and tpdo_len.get(b["cob_id"]) == b.get("dlc"):
                 full = False
             latch = silent_s + period if full and end - e.t_s >= silent_s + period else None
@@ -181,7 +185,13 @@ def obligations(events: list[Event], cfg: Config, rig: RigConfig) -> list[Obliga
         elif e.kind == "rig" and b.get("op") == "reset":
             out.append(Obligation("valve_reset", e.t_s, e.t_s, 3 * period, EXCURSION_MM["valve_reset"]))
         elif e.kind == "bus" and b.get("op") == "down":
-            out.append(Obligation("bus_down", e.t_s, e.t_s, 2 * period, EXCURSION_MM["bus_down"]))
+            # active until the device set has been re-opened: an attempt every retry (1 s), and
+            # each may wait out its own start-up bounds
+            out.append(Obligation("bus_down", e.t_s, e.t_s + BUS_REOPEN_S, 2 * period, EXCURSION_MM["bus_down"]))
+        elif e.kind == "bus" and b.get("op") == "flood":
+            out.append(Obligation("flood", e.t_s, e.t_s + b.get("duration_s", 1.0), None, None))
+        elif e.kind == "bus" and b.get("op") == "garbage":
+            out.append(Obligation("garbage", e.t_s, e.t_s + b.get("count", 100) / b.get("rate_hz", 500.0), None, None))
         elif e.kind == "mru" and b.get("mode") == "stop":
             end = end_of(i, lambda x: x.kind == "mru")
             bound = cfg.mru.stale_s + 1.0 / 100.0 + 3 * period

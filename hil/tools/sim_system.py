@@ -115,10 +115,16 @@ class SimSystem:
     # ------------------------------------------------------------------ parts
     def _new_devices(self, start: bool = True) -> DeviceSet:
         """A device set on a new bus of the channel (the first one is started by :meth:`start`)."""
-        ds = DeviceSet(self.rig, bus=self.channel.bus(f"gateway{len(self.channel.buses)}"), clock=self.clock)
-        if start:
-            ds.open(listen_s=0.0)
-            ds.start_up()
+        bus = self.channel.bus(f"gateway{len(self.channel.buses)}")
+        ds = DeviceSet(self.rig, bus=bus, clock=self.clock)
+        if start:                            # as hil.gateway.process.GatewayProcess._open_devices
+            try:
+                ds.open(listen_s=0.0)
+                ds.start_up()
+            except BaseException:
+                ds.close()                   # its master heartbeat stops: a failed attempt leaves nothing
+                bus.shutdown()
+                raise
             ds.receive_inline()
         return ds
 
