@@ -317,8 +317,11 @@ def test_a_running_loop_reports_every_stage_in_its_summary_and_telemetry():
     assert summary["cycles"] > 10
     assert set(summary["stages_us"]) == set(STAGES)
     assert all(v["p99"] >= v["p50"] >= 0.0 for v in summary["stages_us"].values())
-    assert summary["stages_us"]["telemetry"]["p99"] > 0.0       # some cycles published a sample
-    assert samples and set(samples[-1]["loop"]["stages_us"]) == set(STAGES)
+    # the harness runs on a simulated clock: work takes no virtual time; the mock's write stands
+    # for the period it integrates the rig over
+    assert all(summary["stages_us"][k] == {"p50": 0.0, "p99": 0.0} for k in STAGES if k not in ("wait", "write"))
+    assert summary["stages_us"]["write"]["p50"] == 1e6 / h.cfg.controller.rate_hz
+    assert samples and set(samples[-1]["loop"]["stages_us"]) == set(STAGES)     # some cycles published
 
 
 def _cycling(h: Harness, on_cycle=None):
