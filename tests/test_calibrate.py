@@ -197,9 +197,14 @@ def test_residuals_are_reported_per_signal(fitted):
 
 
 def test_cli_entry_point(recording, tmp_path, capsys):
+    """The command on the recording's first half in quarter-second segments: the payload alone is
+    pinned down by far less than the whole fit needs (its 1-sigma is 0.1 % there)."""
+    data, cols = read_csv(recording)
+    half = tmp_path / "half.csv"
+    write_csv(half, data[: len(data) // 2], cols)
     ap = argparse.ArgumentParser()
     cal.add_arguments(ap)
-    a = ap.parse_args([str(recording), "--fit", "payload", "--segment", "0.5", "--out",
+    a = ap.parse_args([str(half), "--fit", "payload", "--segment", "0.25", "--out",
                        str(tmp_path / "cli"), "--config", str(_start_file(tmp_path)), "--quiet", "--no-plots"])
     assert cal.main_calibrate(a) == 0
     printed = capsys.readouterr().out

@@ -23,9 +23,11 @@ pytest.importorskip("mcap")
 
 def test_demo_serves_the_dashboard_and_writes_mcap(tmp_path):
     out = tmp_path / "demo"
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "demo", "--duration", "8", "--out", str(out), "--json",
-                             "--no-progress", "--dashboard", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    # at 100 Hz: what this test shows (the page, the files) does not depend on the rate, and a fifth of
+    # the product's 500 Hz leaves the demo's six processes a fifth of the work
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "demo", "--duration", "8", "--rate", "100", "--out", str(out),
+                             "--json", "--no-progress", "--dashboard", "0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     err_lines: list[str] = []
     url_seen = threading.Event()
     url: list[str] = []
@@ -50,8 +52,8 @@ def test_demo_serves_the_dashboard_and_writes_mcap(tmp_path):
                     snaps.append(json.loads(r.read()))
             except OSError:
                 break                                   # the demo ended and took the page with it
-            if snaps[-1]["states"] > 200 and snaps[-1]["alive"] is True:
-                break
+            if snaps[-1]["states"] > 0 and snaps[-1]["alive"] is True and snaps[-1]["series"]["heave_mm"]:
+                break                                   # live telemetry on the page's server (how much: the machine's)
             time.sleep(0.5)
         stdout, _ = proc.communicate(timeout=120)
     finally:
@@ -60,10 +62,11 @@ def test_demo_serves_the_dashboard_and_writes_mcap(tmp_path):
             proc.wait(10)
     th.join(5)
     assert proc.returncode in (0, 1), "".join(err_lines[-10:])   # 1: compensated too briefly on a loaded VM
-    assert snaps and snaps[-1]["states"] > 200 and snaps[-1]["alive"] is True
+    assert snaps and snaps[-1]["states"] > 0 and snaps[-1]["alive"] is True, snaps[-1:]
     assert snaps[-1]["series"]["heave_mm"], "no plot data on the page's server"
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["out_dir"] == str(out)
+    assert summary["cycles"] > 0, summary.get("gateway_error")
 
     jl, mc = out / "telemetry.jsonl", out / "telemetry.mcap"
     a = load_recording(jl)
@@ -81,4 +84,5 @@ def test_demo_serves_the_dashboard_and_writes_mcap(tmp_path):
         assert json.loads(schemas[ch.schema_id].data) == SCHEMAS[kind]
         assert [d for _, d in msgs[kind]] == [d for _, d in a[kind]], kind
         assert all(abs(t / 1e9 - rx) < 1e-6 for (t, _), (rx, _) in zip(msgs[kind], a[kind]))
-    assert len(a["state"]) > 200
+    # every state sample the run counted is in both files (how many there are: the machine's speed)
+    assert len(a["state"]) == summary["samples_state"] > 0

@@ -68,26 +68,35 @@ def test_null_values_are_not_plotted():
     assert "err_x_mm" not in f["points"] and "heave_mm" in f["points"]
 
 
-def test_memory_is_bounded_over_an_hour():
+def test_memory_is_bounded_over_a_long_run():
+    """Eight windows of 20 Hz pushes of 100 Hz telemetry (4 min; every container is bounded by
+    count or by the window, so more of the same adds nothing), with health events and command
+    replies each well past what is kept: every series holds one window, the rest their last N."""
     clock = FakeClock()
-    hub = DashboardHub(Limits(), window_s=30.0, push_hz=20.0, clock=clock)
+    window_s, push_hz = 30.0, 20.0
+    hub = DashboardHub(Limits(), window_s=window_s, push_hz=push_hz, clock=clock)
+    periods = round(8 * window_s * push_hz)
+    every = periods // (2 * max(HEALTH_KEPT, COMMANDS_KEPT))            # twice as many as kept
     t = 0.0
-    for _period in range(3600 * 20):                        # an hour of 20 Hz pushes, 100 Hz telemetry
+    for _period in range(periods):
         for _ in range(5):
             t += 0.01
             hub.on_state(st(t, 1e-3 * math.sin(t)))
-        if _period % 1000 == 0:
-            hub.on_health({"t_s": t, "event": "safe_state", "fault": "x"})
+        if _period % every == 0:
+            hub.on_health({"t_s": t, "event": "safe_state", "fault": f"x{_period}"})
             hub.on_command("stop", {}, {"accepted": True})
         clock.t = t
         hub.tick()
+    assert periods // every >= 2 * HEALTH_KEPT and periods > 2 * FRAMES_KEPT
     snap = hub.snapshot()
     for name, pts in snap["series"].items():
-        assert len(pts) <= 30 * 20 * 2 + 8, name
-        assert pts[-1][0] - pts[0][0] <= 30.0 + 1e-9        # the window, no more
+        assert len(pts) <= window_s * push_hz * 2 + 8, name
+        assert pts[-1][0] - pts[0][0] <= window_s + 1e-9        # the window, no more
+        assert pts[-1][0] - pts[0][0] >= window_s - 1.0, name   # and all of it
         assert t - 0.05 < pts[-1][0] <= t                      # up to the last push period
     assert len(hub.frames) == FRAMES_KEPT
-    assert len(snap["health"]) <= HEALTH_KEPT and len(snap["commands"]) <= COMMANDS_KEPT
+    assert len(snap["health"]) == HEALTH_KEPT and len(snap["commands"]) == COMMANDS_KEPT
+    assert snap["health"][-1]["fault"] == f"x{(periods - 1) // every * every}"     # the newest kept
     assert hub.rates["cycles"] == pytest.approx(500.0, rel=1e-6)     # from the counters' slope
 
 

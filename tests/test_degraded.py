@@ -12,6 +12,8 @@ how many cycles. The thresholds are hil demo's tolerant ones (a device silent af
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -82,10 +84,12 @@ def _gap(r: Rig, frame: str, n: int, checks=None) -> list[tuple[float, float]]:
     return rows
 
 
+@functools.cache
 def _twin(n_cycles: int) -> tuple[float, float]:
     """The same run without the fault: its peak error (m) over the same cycles (gap + 0.2 s)
     and its largest cycle-to-cycle command change over 1 s from the same cycle (the normal
-    change: what sensor noise and the sea make of the command in normal running)."""
+    change: what sensor noise and the sea make of the command in normal running). A pure
+    function of ``n_cycles`` (the Rig is seeded, virtual time): computed once per value."""
     r = Rig()
     rate = r.cfg.controller.rate_hz
     rows = r.cycles(n_cycles + round(rate))

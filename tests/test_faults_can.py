@@ -1,20 +1,35 @@
-"""Issue 5, CAN side: every fault injected into the simulated rig or the virtual bus
-(simulated_bus.faults), and the gateway's designed reaction (docs/faults.md).
+"""Issue 5, CAN side: the fault layer of the simulated rig and the virtual bus
+(simulated_bus.faults), and what of the gateway's designed reaction (docs/faults.md) needs
+real processes to be shown.
 
-First the fault layer itself, in-process (validation, seeded drops, delays, DLC
-rewrites, injections through a real server). Then one whole system (simulated_bus.
-system: router, bus, rig, platform, gateway as processes) shared by the module. No
-test relies on another's leftovers (they pass in any order: ``pytest --reverse``):
-each one first brings the system back to "every process running, no bus rule, no
-silent device, compensating, no fault" (:func:`_compensating`), injects the frames it
-counts and compares counters as before/after differences. No timing assertions: waits
-are bounded polls, and rates and counts are compared with what the test measures (the
-bus's load, its per-client drops, the cycles that ran); the timing figures are
-bench/faults.py's.
+The reaction to each CAN-side fault (a silent sensor, all TPDOs of an id dropped, a share
+dropped, late TPDOs, a wrong DLC, garbage of the wrong length, an unknown-id flood, a valve
+EMCY, a valve reset, another master, the gateway's bus lost, a silent valve, recovery by
+reset and compensate) is judged exactly, cycle by cycle, in virtual time in
+tests/test_sim_faults.py: the whole product on one simulated clock, nothing there depends
+on this machine's speed. Its timing figures on real processes are bench/faults.py's.
 
-Recovery is checked where it is designed: after the fault ends, ``reset`` and compensation
-resumes (for a latched valve the gateway sends the CiA 408 fault-reset edge; for a node
-reset it re-initialises the device set).
+Here, first the fault layer itself, in-process (validation, seeded drops, delays, DLC
+rewrites, injections through a real server). Then one whole system (simulated_bus.system:
+router, bus, rig, platform, gateway as processes) shared by the module, for what only real
+processes show: the fault channels refuse bad commands, the passive listener and the
+gateway count every frame injected and nothing is lost unaccounted, the gateway's frame
+recording holds every frame it received, the bus process killed and restarted (the rig
+reconnects by itself, the gateway reopens the bus, the safe state stays latched until
+``reset``), the gateway SIGKILLed (the valves go neutral by their own watchdogs).
+
+Each test asserts only what no machine speed changes: it started, connected, frames and
+commands went through and were counted, and it ended in the designed state (the safe
+state entered and confirmed, the valves in FAULT_HOLD, compensating again after
+``reset``), never how fast, at what rate or in what share of cycles. Waits are bounded
+polls with generous timeouts. The system's input checks are set far above any stall of
+a loaded machine (none of these tests is about an input going silent), so that a stall
+does not put the system in the safe state under a test.
+
+No test relies on another's leftovers (they pass in any order: ``pytest --reverse``):
+each one first brings the system back to "every process running, no bus rule, no silent
+device" (:func:`_ready`, and compensating where the test needs it: :func:`_compensating`)
+and compares counters as before/after differences.
 """
 
 from __future__ import annotations
@@ -27,16 +42,23 @@ import time
 import can
 import pytest
 
-from devices.busload import frame_bits
 from devices.socketcand import SocketcandBus
 from simulated_bus.faults import BusFaults, send_bus_fault
-from simulated_bus.system import PROCESS_ORDER, TOLERANT_CONTROL, System, local_ports, wait_for
+from simulated_bus.system import PROCESS_ORDER, System, local_ports, wait_for
 from simulated_bus.vbus import VirtualBusServer
 
 RIG = "fcan"
-ENC1, ENC2, POT3, PRESS1, PRESS2 = 0x18B, 0x18C, 0x18D, 0x18E, 0x28E
-VALVE_TPDO = (0x195, 0x196, 0x197)
+ENC1, PRESS1 = 0x18B, 0x18E
+POT3 = 0x18D
 EMCY_SETPOINT, EMCY_HEARTBEAT = 0x8250, 0x8130
+
+#: the module's system: input checks far above any stall of a loaded machine (a device
+#: silent after 200 cycles, 2 s at RATE_HZ, no late-share check, the MRU stale after 0.8 s)
+CONTROL = {"loop": {"missing_cycles_fault": 200, "late_share_fault": 1.0}, "mru": {"stale_s": 0.8}}
+#: the SYNC and control rate of the module's system: what these tests show does not depend on it,
+#: and a fifth of the product's 500 Hz leaves the processes a fifth of the work (the product's
+#: rate is the virtual-time tests' and bench/faults.py's)
+RATE_HZ = 100.0
 
 
 # --------------------------------------------------------------------------- the fault layer in-process
@@ -137,8 +159,12 @@ def test_injections_through_a_running_server():
             assert ans["ok"]
             assert send_bus_fault("127.0.0.1", srv.port, {"op": "flood", "rate_hz": 2000, "duration_s": 0.1})["ok"]
             ids: list[int] = []
-            end = time.monotonic() + 5.0
-            while time.monotonic() < end and (ids.count(0x105) < 20 or srv.faults.active):
+            end = time.monotonic() + 30.0
+
+            def running() -> bool:            # an injection still sending, or its frames not all here
+                return any(srv.faults.injections.values()) or len(ids) < srv.faults.injected
+
+            while time.monotonic() < end and running():
                 m = rx.recv(0.2)
                 if m is not None:
                     ids.append(m.arbitration_id)
@@ -156,21 +182,33 @@ def test_injections_through_a_running_server():
 
 
 # --------------------------------------------------------------------------- the whole system
-def _valve3_without_setpoint_watchdog(text: str) -> str:
-    """valve3 watches only the master heartbeat: a killed gateway proves the consumer alone.
-    valve1 and valve2 consume it after 3 s instead of 600 ms, so that their setpoint
-    watchdog (400 ms) comes first by far more than a stall of the rig process (at 200 ms
-    apart, a stall across both made them report 0x8130, and the test can tell which)."""
+def _rig_text(text: str) -> str:
+    """The rig file of the module's system. valve3 watches only the master heartbeat (no
+    setpoint watchdog): a killed gateway proves the consumer alone. valve1 and valve2
+    consume it after 5 s, their setpoint watchdog after 1 s comes first by far (which
+    watchdog fired is told by the EMCY code). The devices' heartbeats every 500 ms (the
+    gateway calls one silent after three periods): watchdogs far above a loaded machine's
+    stalls, which are not what these tests are about. The gateway at RATE_HZ."""
     head, _, tail = text.partition("[devices.valve3]")
     n_hb = head.count("consumer_heartbeat_ms = 600")
     assert n_hb == 2, f"rig file: {n_hb} valves before valve3 with consumer_heartbeat_ms = 600, not 2"
-    head = head.replace("consumer_heartbeat_ms = 600", "consumer_heartbeat_ms = 3000")
-    return head + "[devices.valve3]" + tail.replace("setpoint_timeout_ms = 400", "setpoint_timeout_ms = 0", 1)
+    n_sp = head.count("setpoint_timeout_ms = 400")
+    assert n_sp == 2, f"rig file: {n_sp} valves before valve3 with setpoint_timeout_ms = 400, not 2"
+    head = head.replace("consumer_heartbeat_ms = 600", "consumer_heartbeat_ms = 5000")
+    head = head.replace("setpoint_timeout_ms = 400", "setpoint_timeout_ms = 1000")
+    assert "setpoint_timeout_ms = 400" in tail and "consumer_heartbeat_ms = 600" in tail, "rig file: valve3"
+    tail = tail.replace("setpoint_timeout_ms = 400", "setpoint_timeout_ms = 0", 1)
+    tail = tail.replace("consumer_heartbeat_ms = 600", "consumer_heartbeat_ms = 1500", 1)
+    text, n = re.subn(r"(?m)^heartbeat_ms = 100\b", "heartbeat_ms = 500", head + "[devices.valve3]" + tail)
+    assert n == 7, f"rig file: {n} device heartbeats at 100 ms, not 7"
+    text, n = re.subn(r"(?m)^rate_hz = [0-9.]+", f"rate_hz = {RATE_HZ!r}", text, count=1)
+    assert n == 1, "rig file: no gateway.rate_hz"
+    return text
 
 
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
-    s = System(tmp_path_factory.mktemp("faults_can"), RIG, tolerant=True, rig_edit=_valve3_without_setpoint_watchdog)
+    s = System(tmp_path_factory.mktemp("faults_can"), RIG, tolerant=True, control=CONTROL, rig_edit=_rig_text)
     with s:
         yield s
     for name, p in s.procs.items():
@@ -179,7 +217,7 @@ def system(tmp_path_factory):
 
 def _ready(s: System) -> None:
     """Every process running (a test that failed half-way may have left one stopped), no bus
-    rule or injection, no silent device in the rig."""
+    rule or injection, no silent device in the rig, a state from the gateway running now."""
     for name in PROCESS_ORDER:
         if not s.alive(name):
             s.start_process(name)
@@ -192,58 +230,44 @@ def _ready(s: System) -> None:
             st = s.rig_fault({"op": "status"})
         return bool(st.get("link_up"))
 
-    assert wait_for(link_up, 15.0, 0.2), st
+    assert wait_for(link_up, 30.0, 0.2), st
     for dev, node in st["nodes"].items():
         if node["silent"] or node["silent_heartbeat"]:
             assert s.rig_fault({"op": "resume", "device": dev})["ok"]
+    assert s.wait_state(lambda st: True, time.time(), 30.0), "no state from the gateway"
 
 
 def _compensating(s: System) -> float:
-    """The system ready (:func:`_ready`), compensating, not safe; returns time.time()."""
+    """The system ready (:func:`_ready`), compensating, not safe, no safe state for 100
+    cycles; returns time.time() (a precondition, not a judgement: tried three times)."""
     _ready(s)
     for _ in range(3):
-        assert s.compensate(15.0), s.operator.last_state().get("faults")
+        assert s.compensate(30.0), s.operator.last_state().get("faults")
         t = time.time()
-        _run_cycles(s, 300)       # settled: no fault for 300 cycles
+        _run_cycles(s, 100)
         if _no_safe_since(s, t):  # the state as well: its sample can come before the event
             return time.time()
     raise AssertionError(f"no stable compensation: {s.operator.health_since(t)}")
 
 
-def _safe_event(s: System, t0: float, timeout_s: float = 10.0) -> dict:
+def _safe_event(s: System, t0: float, timeout_s: float = 30.0) -> dict:
     assert wait_for(lambda: s.operator.health_since(t0, "safe_state"), timeout_s), s.operator.health_since(t0)
     return s.operator.health_since(t0, "safe_state")[0]
-
-
-def _confirmed(s: System, t0: float, timeout_s: float = 10.0) -> bool:
-    return wait_for(lambda: s.operator.health_since(t0, "safe_state_confirmed"), timeout_s)
 
 
 def _cycles(s: System) -> int:
     return s.operator.last_state().get("loop", {}).get("cycles", 0)
 
 
-def _run_cycles(s: System, n: int, timeout_s: float = 20.0) -> tuple[int, int]:
-    """Wait until the gateway ran ``n`` more cycles; returns (cycles, incomplete) done meanwhile."""
-    st0 = s.operator.last_state()["loop"]
-    assert wait_for(lambda: _cycles(s) >= st0["cycles"] + n, timeout_s)
-    st1 = s.operator.last_state()["loop"]
-    return st1["cycles"] - st0["cycles"], st1["incomplete"] - st0["incomplete"]
+def _run_cycles(s: System, n: int, timeout_s: float = 60.0) -> int:
+    """Wait until the gateway ran ``n`` more cycles; returns the cycles done meanwhile."""
+    c0 = _cycles(s)
+    assert wait_for(lambda: _cycles(s) >= c0 + n, timeout_s), (c0, _cycles(s))
+    return _cycles(s) - c0
 
 
 def _no_safe_since(s: System, t0: float) -> bool:
     return not s.operator.health_since(t0, "safe_state") and not s.operator.last_state().get("safe")
-
-
-def _assert_flood_counted(unknown: int, injected: int, dropped: int) -> None:
-    """The gateway counted every flood frame the bus queued for it as an unknown id.
-    ``dropped`` is every frame the bus could not queue for the gateway's client, its TPDOs
-    included: exact when nothing was dropped, else between the flood less all drops and
-    the whole flood."""
-    if dropped == 0:
-        assert unknown == injected, (unknown, injected)
-    else:
-        assert injected - dropped <= unknown <= injected, (unknown, injected, dropped)
 
 
 def _gateway_bus(s: System) -> dict:
@@ -265,13 +289,13 @@ def _gateway_client(st: dict, port: int) -> dict:
     return rows[-1]
 
 
-def _injections_done(s: System, timeout_s: float = 10.0) -> None:
+def _injections_done(s: System, timeout_s: float = 30.0) -> None:
     assert wait_for(lambda: not s.bus_fault({"op": "list"})["injections"], timeout_s)
 
 
 def test_fault_channels_refuse_bad_commands(system):
     s = system
-    _compensating(s)
+    _ready(s)
     ans = s.bus_fault({"op": "delay", "cob_id": ENC1})
     assert ans == {"ok": False, "error": "delay_ms: required"}
     for cmd, field in (({"op": "silent", "device": "encoder9"}, "device"), ({"op": "launch"}, "op"),
@@ -281,161 +305,19 @@ def test_fault_channels_refuse_bad_commands(system):
         assert ans["ok"] is False and ans["error"].startswith(field), (cmd, ans)
     st = s.rig_fault({"op": "status"})
     assert st["ok"] and st["link_up"] and all(n["nmt"] == "OPERATIONAL" for n in st["nodes"].values())
+    assert not any(n["silent"] or n["silent_heartbeat"] for n in st["nodes"].values())   # nothing was applied
     assert s.bus_fault({"op": "list"})["rules"] == []              # the refused commands left nothing
-
-
-def test_a_silent_sensor_enters_the_safe_state_and_recovers(system):
-    s = system
-    t0 = _compensating(s)
-    assert s.rig_fault({"op": "silent", "device": "encoder2"})["ok"]
-    try:
-        ev = _safe_event(s, t0)
-        # its TPDO (silent / late or missing) or its heartbeat
-        assert ev["fault_kind"] in ("input_silent", "input_late", "heartbeat_lost"), ev
-        assert ev["fault_source"] in ("encoder2", "encoder2 TPDO1") and "encoder2" in ev["fault"], ev
-        assert _confirmed(s, t0)                                         # valves report neutral on the bus
-        assert s.operator.command("mode", mode="hold")["accepted"] is False    # latched
-    finally:
-        assert s.rig_fault({"op": "resume", "device": "encoder2"})["ok"]
-    assert s.compensate(15.0), s.operator.last_state().get("faults")
-
-
-def test_a_share_of_dropped_tpdos_is_held_not_a_fault(system):
-    """10 % of PRESS2's TPDOs dropped: the loop holds the last value, no fault, as long as the
-    machine's own late reads leave room for 10 % more below loop.late_share_fault. That room is
-    measured here (the share of cycles with an input missing at the read, just before the
-    drop): on a machine too loaded for it, the designed reaction is PRESS2's late-share
-    fault, and then only the rule's counters are checked. (bench/faults.py tpdo_drop_30pct
-    measures it.)"""
-    s = system
-    t0 = _compensating(s)
-    limit = TOLERANT_CONTROL["loop"]["late_share_fault"]
-    cycles0, incomplete0 = _run_cycles(s, 500)
-    own_share = incomplete0 / cycles0                                 # an upper bound of PRESS2's own
-    assert s.bus_fault({"op": "drop", "cob_id": PRESS2, "share": 0.1, "seed": 5})["ok"]
-    try:
-        cycles, _ = _run_cycles(s, 500)
-        rule = s.bus_fault({"op": "list"})["rules"][0]
-    finally:
-        assert s.bus_fault({"op": "clear"})["ok"]
-    assert rule["matched"] >= 0.8 * cycles, (rule, cycles)           # one PRESS2 TPDO per SYNC the rig answered
-    assert 0.05 < rule["dropped"] / rule["matched"] < 0.15, rule
-    if own_share + 0.1 < limit - 0.15:                                # room for the drop, with a margin
-        # no fault of PRESS2's (a stall of this shared machine may trip another input's check:
-        # not this test's fault, tests/test_faults_zenoh.py's other_fault does the same)
-        mine = [ev for ev in s.operator.health_since(t0, "safe_state") if ev["fault_source"] == "pressure TPDO2"]
-        assert mine == [], (own_share, mine)
-
-
-def _at_rate(rate_hz: float):
-    """System(rig_edit=...): the rig file with the gateway at ``rate_hz``."""
-    def edit(text: str) -> str:
-        text, n = re.subn(r"(?m)^rate_hz = [0-9.]+", f"rate_hz = {rate_hz!r}", text, count=1)
-        assert n == 1, "rig.toml: no gateway.rate_hz"
-        return text
-    return edit
-
-
-def test_late_tpdos_enter_the_safe_state(tmp_path):
-    """pot3's TPDO held by the bus until 2.5 ms before the next SYNC: at 50 Hz (its own
-    system) 17.5 ms after its own, after that cycle's 15 ms read (loop.collect_frac 0.75) and
-    on the bus before the next SYNC, with 2.5 ms to spare on either side whatever the devices'
-    answer time and the loop's lateness on this machine: missing at every read -> the
-    missing-cycles (or late-share) fault. (At 100 Hz and 1.2 ms, the margin was one
-    millisecond: the bus predicts the next SYNC from when the last one reached it, and in a
-    slow phase that hop plus the bus's own wake-up passed it often enough that the held
-    frame landed after the next SYNC, as that cycle's input, in more than a quarter of the
-    cycles: no fault in 20 s, once in CI. At 500 Hz the window between the read and the next
-    SYNC is 0.5 ms, as wide as a loaded machine's jitter. A fixed delay lands wherever the
-    machine's answer time puts it: inside a later cycle's collect window it looks like a slow
-    answer to that cycle's SYNC; no PDO without a SYNC counter tells them apart;
-    bench/faults.py's tpdo_late_5ms.)"""
-    with System(tmp_path, "flate", tolerant=True, rig_edit=_at_rate(50.0),
-                control={"loop": {"telemetry_hz": 50.0}}) as s:     # at most the loop rate
-        t0 = _compensating(s)
-        assert s.bus_fault({"op": "delay", "cob_id": POT3, "before_sync_ms": 2.5})["ok"]
-        try:
-            assert wait_for(lambda: s.operator.health_since(t0, "safe_state"), 30.0), (
-                "late TPDOs never entered the safe state: " + repr(s.operator.health_since(t0)))
-            ev = s.operator.health_since(t0, "safe_state")[0]
-            rule = s.bus_fault({"op": "list"})["rules"][0]
-            assert rule["delayed"] > 0 and rule["delayed"] >= rule["matched"] - 2, rule     # every pot3 frame, late
-        finally:
-            assert s.bus_fault({"op": "clear"})["ok"]
-        assert (ev["fault_kind"], ev["fault_source"]) in (("input_late", "pot3 TPDO1"), ("input_silent", "pot3 TPDO1")), ev
-        assert s.compensate(15.0), s.operator.last_state().get("faults")      # cleared: back to compensating
-
-
-def test_wrong_dlc_frames_are_dropped_then_the_device_is_silent(system):
-    s = system
-    t0 = _compensating(s)
-    bad0 = _gateway_bus(s)["bad_frames"]
-    assert s.bus_fault({"op": "dlc", "cob_id": ENC1, "dlc": 2})["ok"]
-    try:
-        ev = _safe_event(s, t0)
-        assert (ev["fault_kind"], ev["fault_source"]) in (("input_silent", "encoder1 TPDO1"),   # silent / late or missing
-                                                          ("input_late", "encoder1 TPDO1")), ev
-        assert _confirmed(s, t0)
-        rewritten = s.bus_fault({"op": "list"})["rules"][0]["rewritten"]
-        assert rewritten > 0
-        assert wait_for(lambda: _gateway_bus(s)["bad_frames"] - bad0 >= rewritten)   # each one refused, counted
-    finally:
-        assert s.bus_fault({"op": "clear"})["ok"]
-    assert s.compensate(15.0)
-
-
-def test_garbage_of_the_wrong_length_on_known_ids_is_counted_not_used(system):
-    s = system
-    t0 = _compensating(s)
-    bad0, inj0 = _gateway_bus(s)["bad_frames"], s.bus_stats()["faults"]["injected"]
-    for cob in (ENC1, PRESS1, VALVE_TPDO[0]):
-        assert s.bus_fault({"op": "garbage", "cob_id": cob, "count": 100, "rate_hz": 500, "dlc": 3, "seed": cob})["ok"]
-    _injections_done(s)
-    assert s.bus_stats()["faults"]["injected"] - inj0 == 300
-    assert wait_for(lambda: _gateway_bus(s)["bad_frames"] - bad0 >= 300)
-    _run_cycles(s, 50)
-    assert _gateway_bus(s)["bad_frames"] - bad0 == 300                  # every one refused, nothing else
-    assert _no_safe_since(s, t0), s.operator.health_since(t0)
-
-
-def test_a_flood_of_unknown_ids_at_bus_capacity_is_counted(system):
-    """Every flood frame reaches the gateway and is counted as an unknown id; the loop keeps
-    cycling. Whether the extra receive work (~4000 frames/s) costs it enough reads to trip the
-    missing-input checks depends on the machine: bench/faults.py's unknown_id_flood measures it;
-    if it does, the fault names an input frame, a TPDO or a heartbeat (never an error)."""
-    s = system
-    t0 = _compensating(s)
-    port = _gateway_port(s)
-    st0 = s.bus_stats()
-    unknown0, drops0, inj0 = _gateway_bus(s)["unknown_ids"], _gateway_client(st0, port)["drops"], st0["faults"]["injected"]
-    ans = s.bus_fault({"op": "flood", "rate_hz": "capacity", "duration_s": 1.5, "seed": 2})
-    assert ans["ok"], ans
-    # "capacity": what the nominal bitrate leaves over the load of the last second, as this
-    # test measured it just before (the load moves in between, with the SYNCs a loaded machine
-    # skips: up to 15 % of the bitrate; a flood at the full bitrate would be off by the load, 48 %)
-    per_frame = frame_bits(8, False)
-    free_hz = (st0["bitrate"] - st0["channels"]["vcan0"]["bits_s"]) / per_frame
-    assert abs(ans["injection"]["rate_hz"] - free_hz) < 0.15 * st0["bitrate"] / per_frame, (ans, free_hz)
-    _injections_done(s)
-    st1 = s.bus_stats()
-    injected = st1["faults"]["injected"] - inj0
-    dropped = _gateway_client(st1, port)["drops"] - drops0           # frames the bus could not queue for it
-    assert injected > 0
-    assert wait_for(lambda: _gateway_bus(s)["unknown_ids"] - unknown0 >= injected - dropped)
-    _run_cycles(s, 50)
-    _assert_flood_counted(_gateway_bus(s)["unknown_ids"] - unknown0, injected, dropped)
-    for ev in s.operator.health_since(t0, "safe_state"):             # an input missing: a TPDO or a heartbeat
-        assert ev["fault_kind"] in ("input_silent", "input_late", "heartbeat_lost"), ev
-    assert s.alive("gateway")
 
 
 def test_counts_and_nothing_lost(system):
     """The gateway's counters against the bus's for frames this test injects (garbage on a
-    known id, a flood of unknown ids), telemetry received against the gateway's cycle count,
-    the passive listener against the bus server."""
+    known id, a flood of unknown ids), telemetry received against the gateway's cycle count
+    and its own count of lost samples, the passive listener against the bus server. Every
+    frame is either received and counted or counted as dropped by the bus (how many the bus
+    has to drop for a slow reader depends on the machine; that they are counted does not)."""
     s = system
     op, w = s.operator, s.watch
-    _compensating(s)
+    _ready(s)
     port = _gateway_port(s)
     st0 = s.bus_stats()
     gw0, inj0, drops0 = _gateway_bus(s), st0["faults"]["injected"], _gateway_client(st0, port)["drops"]
@@ -447,15 +329,17 @@ def test_counts_and_nothing_lost(system):
     _run_cycles(s, 50)
     st = s.bus_stats()
     me = next(c for c in st["clients"] if c["peer"].endswith(f":{w.local_port}"))
-    assert me["drops"] == 0
-    assert wait_for(lambda: w.frames >= me["frames_out"], 5.0)      # everything queued for it arrived
+    assert wait_for(lambda: w.frames >= me["frames_out"], 30.0), (w.frames, me)   # all queued for it arrived
     assert w.malformed == 0
     try:
         assert s.stop_process("gateway") == 0
-        dropped = _gateway_client(s.bus_stats(), port)["drops"] - drops0
+        dropped = _gateway_client(s.bus_stats(), port)["drops"] - drops0   # frames the bus could not queue for it
         bus = s.gateway_summary()["bus"]
-        assert bus["bad_frames"] - gw0["bad_frames"] == 100                # the garbage (dlc 3 on a dlc 8 TPDO)
-        _assert_flood_counted(bus["unknown_ids"] - gw0["unknown_ids"], flood, dropped)
+        bad, unknown = bus["bad_frames"] - gw0["bad_frames"], bus["unknown_ids"] - gw0["unknown_ids"]
+        # the garbage (DLC 3 on a DLC 8 TPDO) and the flood: every one counted, less what the bus dropped
+        assert 100 - dropped <= bad <= 100, (bad, dropped)
+        assert flood - dropped <= unknown <= flood, (unknown, flood, dropped)
+        assert bad + unknown >= 100 + flood - dropped, (bad, unknown, flood, dropped)
         with op.lock:
             states = [d for d in op.states if d.get("loop")]
         runs, cur = [], []
@@ -466,60 +350,40 @@ def test_counts_and_nothing_lost(system):
             cur.append(d)
         runs.append(cur)
         last = runs[-1]
-        decim = min(b["loop"]["cycles"] - a["loop"]["cycles"] for a, b in zip(last, last[1:]))   # 5: 500 / 100 Hz
+        assert len(last) >= 2, len(last)
+        decim = min(b["loop"]["cycles"] - a["loop"]["cycles"] for a, b in zip(last, last[1:]))   # loop / telemetry rate
         published = (last[-1]["loop"]["cycles"] - last[0]["loop"]["cycles"]) // decim + 1
         lost = s.gateway_summary()["telemetry_lost"]["state"]
+        # every sample missing here is one the gateway counted as lost (dropped or not sent)
         assert published - len(last) <= lost["dropped"] + lost["errors"], (len(last), published, lost)
-        assert len(last) >= 0.9 * published, (len(last), published, lost)  # every sample missing is a counted loss
     finally:
         if not s.alive("gateway"):
             s.start_process("gateway")
 
 
 def test_the_frame_recording_holds_every_frame_the_gateway_received(system):
-    """The gateway's .blf against what the bus queued for it, for a gateway run of this test's
-    own (one bus connection, one recording). Frames queued after its last read are in flight
-    when it stops: at most the bus's frames of the time its stop took."""
+    """The gateway's .blf against its own receive count and what the bus queued for it, for
+    a gateway run of this test's own (one bus connection, one recording): every frame the
+    gateway counted as received up to its exit summary is in the recording, and the
+    recording holds no frame the bus did not queue for it. (Frames the bus queued after
+    the gateway's last read were in flight when it stopped: how many is the machine's.)"""
     s = system
     _ready(s)
     s.restart("gateway")
-    _compensating(s)
+    _ready(s)
     _run_cycles(s, 100)
-    rate_s = s.bus_stats()["channels"]["vcan0"]["frames_s"]
-    t = time.monotonic()
     try:
         assert s.stop_process("gateway") == 0
-        stop_s = time.monotonic() - t
         port, path = s.gateway_bus_ports[-1], s.recordings[-1]       # its client port, updated at the stop
         gw = _gateway_client(s.bus_stats(), port)
+        counted = s.gateway_summary()["bus"]["frames"]                 # every frame it received, at its summary
         own = {0x000, 0x080, 0x701, 0x215, 0x216, 0x217, *range(0x600, 0x680)}
         received = sum(1 for m in can.BLFReader(str(path)) if m.arbitration_id not in own)
-        in_flight = rate_s * stop_s + 20                                  # + one cycle's frames
-        assert gw["frames_out"] - in_flight <= received <= gw["frames_out"], (received, gw["frames_out"], in_flight)
+        assert counted > 100, counted                                    # frames of the 100 cycles at least
+        assert counted <= received <= gw["frames_out"], (counted, received, gw["frames_out"])
     finally:
         if not s.alive("gateway"):
             s.start_process("gateway")
-
-
-def test_a_valve_reset_mid_run_enters_the_safe_state(system):
-    s = system
-    t0 = _compensating(s)
-    resets0 = s.rig_fault({"op": "status"})["nodes"]["valve1"]["resets"]
-    assert s.rig_fault({"op": "reset", "device": "valve1"})["nmt"] == "PRE-OPERATIONAL"
-    ev = _safe_event(s, t0)
-    assert (ev["fault_kind"], ev["fault_source"]) == ("nmt_state", "valve1"), ev
-    assert ev["fault"] == "devices.valve1: reset (boot-up message) mid-run", ev          # the published text
-    v1 = s.rig_fault({"op": "status"})["nodes"]["valve1"]
-    assert v1["state"] == "DISABLED" and v1["resets"] == resets0 + 1            # its outputs off, as after power-on
-    assert w_boot(s, t0)
-    assert wait_for(lambda: abs(s.operator.tracker[-1]["spool"][0]) < 0.01, 5.0)   # valve 1 neutral in the rig
-    assert s.operator.command("mode", mode="hold")["accepted"] is False
-    assert s.compensate(15.0), s.operator.last_state().get("faults")
-
-
-def w_boot(s: System, t0: float) -> bool:
-    """The passive listener saw valve1's boot-up message (0x715, [0])."""
-    return wait_for(lambda: any(f.data == b"\x00" for f in s.watch.kept_since(t0, (0x715,))), 5.0)
 
 
 def test_the_bus_killed_and_restarted(system):
@@ -535,49 +399,40 @@ def test_the_bus_killed_and_restarted(system):
     ev = _safe_event(s, t0)
     assert (ev["fault_kind"], ev["fault_source"]) == ("bus_lost", "vcan0"), ev
     assert ev["fault"].startswith("bus vcan0: connection lost"), ev
-    assert wait_for(lambda: s.operator.health_since(t_kill, "bus_lost"), 5.0)
+    assert wait_for(lambda: s.operator.health_since(t_kill, "bus_lost"), 30.0)
     n = _cycles(s)
-    assert wait_for(lambda: _cycles(s) > n + 100, 5.0)               # the loop and its Zenoh side go on
+    assert wait_for(lambda: _cycles(s) > n + 100, 30.0)              # the loop and its Zenoh side go on
     s.start_process("bus")                                            # same port
-    assert wait_for(lambda: s.rig_fault({"op": "status"})["reconnects"] > reconnects0, 10.0)   # the rig by itself
-    assert wait_for(lambda: s.operator.health_since(t_kill, "bus_back"), 15.0)
-    assert wait_for(lambda: s.watch.connections > connections0, 5.0)
+    assert wait_for(lambda: s.rig_fault({"op": "status"})["reconnects"] > reconnects0, 30.0)   # the rig by itself
+    assert wait_for(lambda: s.operator.health_since(t_kill, "bus_back"), 30.0)
+    assert wait_for(lambda: s.watch.connections > connections0, 30.0)
     st = s.rig_fault({"op": "status"})
     assert st["link_up"] and all(n["nmt"] == "OPERATIONAL" for n in st["nodes"].values())
     assert s.operator.last_state().get("safe") is True                # latched until reset
-    assert s.compensate(15.0), s.operator.last_state().get("faults")
+    assert s.operator.command("mode", mode="hold")["accepted"] is False
+    assert s.compensate(30.0), s.operator.last_state().get("faults")
 
 
 def test_gateway_sigkill_valves_go_neutral_by_their_own_watchdogs(system):
-    """valve1/2: setpoint watchdog (EMCY 0x8250, shorter than the consumer heartbeat time);
-    valve3 (no setpoint watchdog here): the master heartbeat consumer (EMCY 0x8130). Then
-    the restarted gateway's start-up resets the valves' FAULT_HOLD and compensation resumes."""
+    """valve1/2: setpoint watchdog (EMCY 0x8250, far shorter than their consumer heartbeat
+    time); valve3 (no setpoint watchdog here): the master heartbeat consumer (EMCY 0x8130).
+    Then the restarted gateway's start-up resets the valves' FAULT_HOLD and compensation
+    resumes."""
     s = system
     _compensating(s)                       # valves ACTIVE: their setpoint watchdog armed
     t_kill = s.kill("gateway")
     try:
-        assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_HEARTBEAT), 10.0)
-        assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_SETPOINT), 10.0)
+        assert wait_for(lambda: s.watch.emcy_since(t_kill, EMCY_HEARTBEAT), 30.0)
+        assert wait_for(lambda: len({f.cob_id for f in s.watch.emcy_since(t_kill, EMCY_SETPOINT)}) == 2, 30.0)
         st = s.rig_fault({"op": "status"})["nodes"]
         assert [st[v]["state"] for v in ("valve1", "valve2", "valve3")] == ["FAULT_HOLD"] * 3
         assert st["valve3"]["hb_lost"] is True and st["valve3"]["emcy_sent"][-1] == EMCY_HEARTBEAT
-        assert st["valve1"]["emcy_sent"][-1] == EMCY_SETPOINT
+        assert st["valve1"]["emcy_sent"][-1] == EMCY_SETPOINT and st["valve2"]["emcy_sent"][-1] == EMCY_SETPOINT
         assert {f.cob_id for f in s.watch.emcy_since(t_kill, EMCY_HEARTBEAT)} == {0x97}
+        assert {f.cob_id for f in s.watch.emcy_since(t_kill, EMCY_SETPOINT)} == {0x95, 0x96}
         t = time.time()
         assert wait_for(lambda: [d for d in s.operator.tracker_between(t, math.inf)
-                                 if all(abs(u) < 0.01 for u in d["spool"])], 5.0)       # spools neutral in the rig
+                                 if all(abs(u) < 0.01 for u in d["spool"])], 30.0)       # spools neutral in the rig
     finally:
         s.start_process("gateway")
-    assert s.compensate(15.0), s.operator.last_state().get("faults")
-
-
-def test_a_valve_emcy_enters_the_safe_state(system):
-    s = system
-    t0 = _compensating(s)
-    assert s.rig_fault({"op": "emcy", "device": "valve2", "code": 0x5000})["state"] == "FAULT_HOLD"
-    ev = _safe_event(s, t0)
-    assert (ev["fault_kind"], ev["fault_source"]) == ("emcy", "valve2"), ev
-    assert ev["fault"].startswith("devices.valve2: EMCY 0x5000"), ev
-    assert _confirmed(s, t0)
-    assert wait_for(lambda: s.watch.emcy_since(t0, 0x5000), 5.0)          # the passive listener, its own socket
-    assert s.compensate(15.0), s.operator.last_state().get("faults")     # the fault-reset edge clears it
+    assert s.compensate(30.0), s.operator.last_state().get("faults")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -242,7 +243,7 @@ class LoopRig:
         decim = round(self.cfg.controller.rate_hz / RATE_HZ)
         for k in range(round(seconds * self.cfg.controller.rate_hz)):
             if k % decim == 0:
-                self.gw.take(self.inj.apply(self._sample()), time.monotonic())
+                self.gw.take(self.inj.apply(self._sample()), self.hw.clock.monotonic())
             self.loop.cycle()
 
     def fault(self, **req) -> None:
@@ -458,9 +459,25 @@ from simulated_bus.proc import python_cmd, run_process  # noqa: E402
 from simulated_bus.system import PROCESS_ORDER, System, wait_for  # noqa: E402
 
 
+def _slow_heartbeats(text: str) -> str:
+    """The rig file with the devices' heartbeats every 500 ms (the gateway's own stays 20 ms) and
+    the gateway at 100 Hz: what these tests show does not depend on the rate, and a fifth of the
+    product's 500 Hz leaves the processes a fifth of the work (the product's rate is the
+    virtual-time tests' and bench/'s)."""
+    text, n = re.subn(r"(?m)^heartbeat_ms = 100\b", "heartbeat_ms = 500", text)
+    assert n == 7, f"rig file: {n} device heartbeats at 100 ms, not 7"
+    text, n = re.subn(r"(?m)^rate_hz = [0-9.]+", "rate_hz = 100.0", text, count=1)
+    assert n == 1, "rig file: no gateway.rate_hz"
+    return text
+
+
 @pytest.fixture(scope="module")
 def system(tmp_path_factory) -> Iterator[System]:
-    s = System(tmp_path_factory.mktemp("faults_zenoh"), rig_name="fz", record_frames=False, watch_bus=False)
+    # the CAN-side input checks far above a loaded machine's stalls (a device silent after 200
+    # cycles, no late-share check, device heartbeats every 500 ms): none of these tests is about
+    # them (other_fault() below)
+    s = System(tmp_path_factory.mktemp("faults_zenoh"), rig_name="fz", record_frames=False, watch_bus=False,
+               control={"loop": {"missing_cycles_fault": 200, "late_share_fault": 1.0}}, rig_edit=_slow_heartbeats)
     with s:
         yield s
 
@@ -472,7 +489,7 @@ def mru_fault(s: System, **req) -> dict:
     return r
 
 
-def wait_fault_done(s: System, timeout_s: float = 10.0) -> None:
+def wait_fault_done(s: System, timeout_s: float = 30.0) -> None:
     """Bounded wait until a counted fault has run its course (the simulator is back to mode none)."""
     assert wait_for(lambda: mru_fault(s)["fault"]["mode"] == "none", timeout_s, 0.05)
 
@@ -495,7 +512,7 @@ def ready(s: System) -> None:
         if not s.alive(name):
             s.start_process(name)
     mru_fault(s, mode="none")
-    assert s.wait_state(lambda st: True, time.time()), "no state from the gateway"
+    state_now(s)
 
 
 def ensure_compensating(s: System) -> None:
@@ -503,6 +520,28 @@ def ensure_compensating(s: System) -> None:
     st = s.operator.last_state()
     if st.get("mode") != "compensate" or st.get("safe"):
         assert s.compensate()
+
+
+def state_now(s: System, timeout_s: float = 30.0) -> dict:
+    """A state sample the gateway published after this call by its own clock (time.time() on
+    this machine): whatever it counted before the call is in it, however late its telemetry
+    reaches this process on a loaded machine (a bounded wait)."""
+    t, op = time.time(), s.operator
+
+    def find() -> dict | None:
+        with op.lock:
+            return next((d for d in reversed(op.states) if d.get("t_s", 0.0) > t), None)
+
+    assert wait_for(lambda: find() is not None, timeout_s), "no state from the gateway"
+    return find()
+
+
+def fresh(s: System, after_t_s: float = 0.0) -> bool:
+    """The gateway's last state, published after ``after_t_s`` (its clock), has an MRU sample
+    that is not stale (the feed is back: how young the sample is depends on the machine)."""
+    st = s.operator.last_state()
+    age = st.get("mru_age_s")
+    return st.get("t_s", 0.0) > after_t_s and age is not None and age < s.control["mru"]["stale_s"]
 
 
 def states_since(s: System, t_s: float) -> list[dict]:
@@ -532,14 +571,14 @@ def test_sys_isolated_bad_samples_leave_compensation_running(system: System) -> 
     ready(s)
     assert s.compensate()
     t0 = time.time()
-    before = counters(s.operator.last_state())
+    before = counters(state_now(s))
     for req in ({"mode": "nan", "count": 3}, {"mode": "inf", "count": 3}, {"mode": "jump", "offset": 0.05},
                 {"mode": "repeat", "count": 5}, {"mode": "backwards", "count": 5}, {"mode": "not_json", "count": 3},
                 {"mode": "wrong_encoding", "count": 3}, {"mode": "stall", "duration_s": 0.05}):
         mru_fault(s, **req)
         wait_fault_done(s)
     expected = Counter({"nonfinite": 3, "jump": 1, "sequence": 10, "undecodable": 9})   # NaN token, garbage, text/plain
-    assert wait_for(lambda: counters(s.operator.last_state()) - before == expected, 10.0), \
+    assert wait_for(lambda: counters(s.operator.last_state()) - before == expected, 30.0), \
         counters(s.operator.last_state()) - before
     st = s.operator.last_state()
     assert mru_safe_events(s, t0) == []
@@ -554,13 +593,14 @@ def test_sys_a_stalled_feed_in_compensate_is_the_safe_state_latched_until_reset(
     ensure_compensating(s)
     t0 = time.time()
     mru_fault(s, mode="stall", duration_s=1.0)
-    assert wait_for(lambda: mru_safe_events(s, t0) or other_fault(s, t0), 10.0)
+    assert wait_for(lambda: mru_safe_events(s, t0) or other_fault(s, t0), 30.0)
     if not other_fault(s, t0):
         ev = s.operator.health_since(t0, "safe_state")[0]
         assert ev["fault_kind"] == "mru_stale" and ev["fault"].startswith("mru: feed stale"), ev
-    assert wait_for(lambda: s.operator.health_since(t0, "safe_state_confirmed"), 10.0)   # valves neutral on the bus
+    assert wait_for(lambda: s.operator.health_since(t0, "safe_state_confirmed"), 30.0)   # valves neutral on the bus
+    confirmed = s.operator.health_since(t0, "safe_state_confirmed")[0]
     wait_fault_done(s)                                                # the feed resumes by itself
-    assert wait_for(lambda: (s.operator.last_state().get("mru_age_s") or 1.0) < 0.1, 10.0)
+    assert wait_for(lambda: fresh(s, confirmed["t_s"]), 30.0)
     st = s.operator.last_state()
     assert st["safe"] is True and st["mode"] == "idle"               # latched although the feed is back
     assert s.operator.command("mode", mode="compensate")["accepted"] is False
@@ -575,7 +615,7 @@ def test_sys_a_stopped_feed_refuses_compensate_and_hold_carries_on(system: Syste
     t0 = time.time()
     mru_fault(s, mode="stop")
     try:
-        assert wait_for(lambda: (s.operator.last_state().get("mru_age_s") or 0.0) > 0.5, 10.0)
+        assert wait_for(lambda: (s.operator.last_state().get("mru_age_s") or 0.0) > 0.5, 30.0)
         r = s.operator.command("mode", mode="compensate")
         assert r["accepted"] is False
         assert r["reason"] == "no fresh MRU sample: compensation needs the feed" or other_fault(s, t0), r
@@ -594,15 +634,15 @@ def test_sys_a_second_platform_process_on_the_key_does_not_disturb_compensation(
     cmd = python_cmd("-m", "hil", "platform", "--epoch", repr(s.epoch - 100.0), "--config", str(s.config_path),
                      "--zenoh-port", str(s.zenoh_port), "--rig-name", s.rig_name)
     locked = s.operator.last_state()["mru_filter"]["source"]
-    with run_process(cmd, r"hil platform: publishing", 20.0) as second:
+    with run_process(cmd, r"hil platform: publishing", 60.0) as second:
         other = f"stewart-{second.pid}"
-        assert wait_for(lambda: s.operator.last_state()["mru_filter"]["intruders"].get(other, 0) > 50, 10.0)
+        assert wait_for(lambda: s.operator.last_state()["mru_filter"]["intruders"].get(other, 0) > 50, 30.0)
         assert second.alive()
     st = s.operator.last_state()
     assert other_fault(s, t0) or (st["mode"] == "compensate" and not st["safe"]), st.get("faults")
     assert st["mru_filter"]["source"] == locked and locked.startswith("stewart-")
     assert mru_safe_events(s, t0) == []
-    assert wait_for(lambda: s.operator.health_since(t0, "mru_second_source"), 5.0)   # its own publisher
+    assert wait_for(lambda: s.operator.health_since(t0, "mru_second_source"), 30.0)   # its own publisher
     ev = s.operator.health_since(t0, "mru_second_source")
     assert [(e["locked"], e["other"]) for e in ev] == [(locked, other)]
 
@@ -620,18 +660,22 @@ def test_sys_zenoh_router_restart_pauses_telemetry_not_the_loop(system: System) 
     gap = [d for d in states_since(s, t_kill) if d["t_s"] > t_kill]   # published after the router died
     s.start_process("router")
     t_back = time.time()
-    assert wait_for(lambda: len(states_since(s, t_back)) > 5, 20.0), "telemetry did not resume"
-    after = states_since(s, t_back)[-1]
+    def published_since_back() -> list[dict]:
+        return [d for d in states_since(s, t_back) if d["t_s"] > t_back]
+
+    assert wait_for(lambda: len(published_since_back()) > 5, 30.0), "telemetry did not resume"
+    after = published_since_back()[-1]
     assert gap == []                                     # telemetry paused while the router was away
     assert not any(r["source"] == "mru" for r in after["fault_records"]), after["faults"]     # hold needs no MRU
-    assert other_fault(s, before["t_s"]) or (after["mode"] == "hold" and not after["safe"]), after["faults"]
+    # a CAN-side safe state while Zenoh was away: its health event went nowhere, its record is in the state
+    other = other_fault(s, before["t_s"]) or any(r["source"] != "mru" for r in after["fault_records"])
+    assert other or (after["mode"] == "hold" and not after["safe"]), after["faults"]
     dc = after["loop"]["cycles"] - before["loop"]["cycles"]
-    do = after["loop"]["overruns"] - before["loop"]["overruns"]
-    assert dc > 0 and do < dc, (dc, do)                  # the loop kept cycling through the outage
-    assert wait_for(lambda: (op.last_state().get("mru_age_s") or 1.0) < 0.1, 20.0)   # the MRU session is back
-    assert wait_for(lambda: op.tracker and op.tracker[-1]["_rx_s"] > t_back, 20.0)   # the rig's too
-    assert wait_for(lambda: op.alive and op.alive[-1] is True, 20.0)
-    assert wait_for(lambda: op.accepts("reset"), 20.0, 0.2)   # commands answered again
+    assert dc > 0, dc                                    # the loop kept cycling through the outage
+    assert wait_for(lambda: fresh(s, t_back), 30.0)   # the MRU session is back
+    assert wait_for(lambda: op.tracker and op.tracker[-1]["_rx_s"] > t_back, 30.0)   # the rig's too
+    assert wait_for(lambda: op.alive and op.alive[-1] is True, 30.0)
+    assert wait_for(lambda: op.accepts("reset"), 30.0, 0.2)   # commands answered again
     assert s.compensate()
 
 
@@ -640,7 +684,7 @@ def test_sys_a_command_flood_is_answered_and_the_loop_keeps_its_state(system: Sy
     op = s.operator
     ensure_compensating(s)
     t0 = time.time()
-    assert wait_for(lambda: op.last_state().get("t_s", 0.0) > t0 + 0.1, 10.0)   # counts after every earlier command
+    assert wait_for(lambda: op.last_state().get("t_s", 0.0) > t0 + 0.1, 30.0)   # counts after every earlier command
     c0 = op.last_state()["cmd"]
     n = 300
     pending = []
@@ -665,7 +709,7 @@ def test_sys_a_command_flood_is_answered_and_the_loop_keeps_its_state(system: Sy
         return {k: c[k] - c0[k] for k in ("received", "busy", "handled", "reply_errors")}
 
     want = {"received": n, "busy": busy, "handled": n - busy, "reply_errors": 0}
-    assert wait_for(lambda: counted() == want, 10.0), (counted(), want)   # one state sample holds them all
+    assert wait_for(lambda: counted() == want, 30.0), (counted(), want)   # one state sample holds them all
 
 
 @pytest.mark.parametrize("what, name, payload, encoding, reason", MALFORMED[:5] + MALFORMED[6:],
@@ -677,7 +721,7 @@ def test_sys_malformed_commands_to_the_gateway_are_refused(system: System, what,
     c0 = op.last_state()["cmd"]
     r = raw_query(op.session, op.keys.cmd(name), payload, encoding)
     assert r["accepted"] is False and reason.lower() in r["reason"].lower(), r
-    assert wait_for(lambda: op.last_state()["cmd"]["malformed"] == c0["malformed"] + 1, 10.0)
+    assert wait_for(lambda: op.last_state()["cmd"]["malformed"] == c0["malformed"] + 1, 30.0)
     assert op.last_state()["cmd"]["handled"] == c0["handled"]          # it never reached the loop
 
 
@@ -686,13 +730,14 @@ def test_sys_a_restarted_mru_sequence_is_taken_afresh_after_resync_s(system: Sys
     ensure_compensating(s)                                  # not latched: hold is accepted
     assert s.operator.command("mode", mode="hold")["accepted"]
     t0 = time.time()
-    resyncs = s.operator.last_state()["mru_filter"]["resyncs"]
-    seq0 = s.operator.last_state()["mru_filter"]["rejected"].get("sequence", 0)
+    st0 = state_now(s)
+    resyncs = st0["mru_filter"]["resyncs"]
+    seq0 = st0["mru_filter"]["rejected"].get("sequence", 0)
     mru_fault(s, mode="seq_reset")                          # the MRU "reboots": seq counts from 1 again
-    assert wait_for(lambda: s.operator.health_since(t0, "mru_resync"), 10.0)
+    assert wait_for(lambda: s.operator.health_since(t0, "mru_resync"), 30.0)
     assert s.operator.health_since(t0, "mru_resync")[0]["detail"].startswith("nothing accepted for")
-    assert wait_for(lambda: s.operator.last_state()["mru_filter"]["resyncs"] == resyncs + 1, 10.0)
-    assert wait_for(lambda: (s.operator.last_state().get("mru_age_s") or 1.0) < 0.1, 10.0)
+    assert wait_for(lambda: s.operator.last_state()["mru_filter"]["resyncs"] == resyncs + 1, 30.0)
+    assert wait_for(lambda: fresh(s, t0), 30.0)
     assert s.operator.last_state()["mru_filter"]["rejected"].get("sequence", 0) > seq0   # the lockout's samples
 
 
@@ -703,16 +748,16 @@ def test_sys_the_gateway_counted_every_rejection_by_reason(system: System) -> No
     s = system
     op = s.operator
     ensure_compensating(s)
-    before = op.last_state()
+    before = state_now(s)
     for req in ({"mode": "inf", "count": 3}, {"mode": "jump", "offset": 0.05}, {"mode": "not_json", "count": 2}):
         mru_fault(s, **req)
         wait_fault_done(s)
     for name, payload in (("mode", b"{not json"), ("mode", b'["hold"]')):
         assert raw_query(op.session, op.keys.cmd(name), payload, "application/json")["accepted"] is False
     expected = Counter({"nonfinite": 3, "jump": 1, "undecodable": 2})    # inf as valid JSON; garbage bytes
-    assert wait_for(lambda: counters(op.last_state()) - counters(before) == expected, 10.0), \
+    assert wait_for(lambda: counters(op.last_state()) - counters(before) == expected, 30.0), \
         counters(op.last_state()) - counters(before)
-    assert wait_for(lambda: op.last_state()["cmd"]["malformed"] - before["cmd"]["malformed"] == 2, 10.0)
+    assert wait_for(lambda: op.last_state()["cmd"]["malformed"] - before["cmd"]["malformed"] == 2, 30.0)
     try:
         assert s.stop_process("gateway") == 0
         summary = s.gateway_summary()

@@ -1,8 +1,8 @@
 """Issue 10 item 5: no single bad reading has a lasting effect.
 
 Every input the loop reads (each joint, each chamber and the supply pressure, each
-MRU field) is made non-finite (NaN, +inf, -inf) for one cycle in idle, hold and
-compensate, on the mock hardware (hil.tools.sim.SimHardware) in virtual time, cycles
+MRU field) is made non-finite (NaN; +inf and -inf for one input of each kind: MEAS_CASES,
+MRU_CASES) for one cycle in idle, hold and compensate, on the mock hardware (hil.tools.sim.SimHardware) in virtual time, cycles
 stepped by hand (deterministic: fixed seeds, no wall-clock timing). Each faulted run
 is compared with the same run without the bad value: within a second of the last
 bad value the error is back within the unfaulted run's (normal) error, every state
@@ -31,6 +31,12 @@ WINDOW_S = 0.5                     # the error is compared over this window afte
 MEAS_INPUTS = ("q1_rad", "q2_rad", "q3_m", "pa1_pa", "pa2_pa", "pa3_pa", "pb1_pa", "pb2_pa", "pb3_pa", "ps_pa")
 MRU_INPUTS = ("mru.t_s", "mru.heave_m", "mru.heave_rate_m_s", "mru.pitch_rad", "mru.pitch_rate_rad_s")
 BAD = {"nan": math.nan, "+inf": math.inf, "-inf": -math.inf}
+# The cases: every input with NaN, and +-inf for one input of each kind (a joint, a chamber, the
+# supply; one MRU field). Where the loop takes an input (ControlLoop._condition: ``v - v == 0.0``)
+# and where the MRU filter takes a field (``math.isfinite``), the three are refused by one test,
+# whatever the input; the infinities of every input again would run the same lines.
+MEAS_CASES = [(n, "nan") for n in MEAS_INPUTS] + [(n, b) for n in ("q1_rad", "pa1_pa", "ps_pa") for b in ("+inf", "-inf")]
+MRU_CASES = [(n, "nan") for n in MRU_INPUTS] + [("mru.heave_m", b) for b in ("+inf", "-inf")]
 
 
 def _replace(m, name: str, value: float):
@@ -139,8 +145,7 @@ def _assert_recovered(r: Rig, errors: list[float], normal_m: float, mode: str) -
 
 
 @pytest.mark.parametrize("mode", [IDLE, HOLD, COMPENSATE])
-@pytest.mark.parametrize("bad", list(BAD))
-@pytest.mark.parametrize("name", MEAS_INPUTS)
+@pytest.mark.parametrize("name, bad", MEAS_CASES, ids=[f"{n}-{b}" for n, b in MEAS_CASES])
 def test_one_nonfinite_reading_has_no_lasting_effect(normal, mode, bad, name):
     r, errors = _scenario(mode, name, BAD[bad])
     _assert_recovered(r, errors, normal[mode], mode)
@@ -151,8 +156,7 @@ def test_one_nonfinite_reading_has_no_lasting_effect(normal, mode, bad, name):
 
 
 @pytest.mark.parametrize("mode", [IDLE, HOLD, COMPENSATE])
-@pytest.mark.parametrize("bad", list(BAD))
-@pytest.mark.parametrize("name", MRU_INPUTS)
+@pytest.mark.parametrize("name, bad", MRU_CASES, ids=[f"{n}-{b}" for n, b in MRU_CASES])
 def test_one_nonfinite_mru_field_has_no_lasting_effect(normal, mode, bad, name):
     r, errors = _scenario(mode, name, BAD[bad])
     _assert_recovered(r, errors, normal[mode], mode)

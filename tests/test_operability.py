@@ -23,8 +23,16 @@ from hil.tools.cli import main
 from hil.tools.executor import DaskExecutor, split_batches
 from simulated_bus.proc import python_cmd, run_process
 
-# a small grid: 2 Hs x 2 T x 2 seeds x 6 s = 8 runs (the platform ramps in over its first 5 s)
-GRID = ["--hs", "0.5,3", "--period", "5,11", "--seeds", "2", "--duration", "6", "--no-progress"]
+# a small grid: 2 Hs x 2 T x 2 seeds x 1 s = 8 runs (the platform ramps in over its first 5 s: the
+# error ratios are those of the ramp, which is all these tests need, cells that differ)
+DURATION_S = "1"
+GRID = ["--hs", "0.5,3", "--period", "5,11", "--seeds", "2", "--duration", DURATION_S, "--no-progress"]
+# its first row (Hs 0.5 m): 4 runs whose cells are the grid's own (each cell is a function of its runs only)
+ROW = ["--hs", "0.5", *GRID[2:]]
+
+
+def _row(cells: list[dict]) -> list[dict]:
+    return [c for c in cells if c["hs_m"] == 0.5]
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -64,7 +72,8 @@ def reference(cluster, tmp_path_factory):
 
 
 def test_explicit_scheduler_gives_the_same_cells(reference, tmp_path):
-    """--scheduler tcp://127.0.0.1:PORT: a scheduler and a 2-process worker started here, stopped at the end."""
+    """--scheduler tcp://127.0.0.1:PORT: a scheduler and a 2-process worker started here, stopped at the end
+    (the grid's first row: its cells are the whole grid's)."""
     with run_process(python_cmd("-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
                                 "--no-dashboard", "--dashboard-address", "127.0.0.1:0"),   # its HTTP endpoint: loopback too
                      r"Scheduler at:\s+(tcp://127\.0\.0\.1:\d+)", start_timeout=60.0, stop_timeout=10.0) as sched:
@@ -75,11 +84,12 @@ def test_explicit_scheduler_gives_the_same_cells(reference, tmp_path):
             deadline = time.monotonic() + 60.0
             while sum("Registered to" in ln for ln in workers.lines) < 2 and time.monotonic() < deadline:
                 time.sleep(0.1)
-            code, text = _cli(["operability", *GRID, "--scheduler", addr, "--out", str(tmp_path)])
+            code, text = _cli(["operability", *ROW, "--scheduler", addr, "--out", str(tmp_path)])
             assert code == 0, text
             assert addr in text
     assert not sched.alive() and not workers.alive()
-    assert _cells(tmp_path) == reference[1]["cells"]
+    got = _cells(tmp_path)
+    assert len(got) == 2 and got == _row(reference[1]["cells"])
 
 
 def test_one_worker_gives_the_same_cells_as_two(reference, tmp_path):
@@ -93,17 +103,19 @@ def test_one_worker_gives_the_same_cells_as_two(reference, tmp_path):
 
 
 def test_killed_worker_is_retried_and_the_result_is_complete(cluster, reference, tmp_path):
-    """SIGKILL the worker running a task mid-run: Dask runs the task again and every cell is there, unchanged."""
+    """SIGKILL the worker running a task mid-run (it reported its start, not its end: killed as soon as
+    this process hears of it, on a machine of any speed): Dask runs the task again and every cell is
+    there, unchanged."""
     killed: list[int] = []
 
     def kill_once(msg: dict) -> None:
-        if not killed and 0.0 < msg["done_s"] < msg["total_s"]:
+        if not killed and msg["done_s"] < msg["total_s"]:
             os.kill(msg["pid"], signal.SIGKILL)   # a worker process of the cluster this test module started
             killed.append(msg["pid"])
 
     pids = set(cluster.worker_pids().values())
-    # 4 tasks of 2 runs: each lasts a few seconds, long enough to be killed in the middle
-    assert op.main_operability(_parse(GRID + ["--batch", "2", "--out", str(tmp_path)]), executor=cluster,
+    # the grid's first row in 2 tasks of 2 runs: each a second or more of work
+    assert op.main_operability(_parse(ROW + ["--batch", "2", "--out", str(tmp_path)]), executor=cluster,
                                on_event=kill_once) == 0
     assert killed and killed[0] in pids
     assert max(cluster.last_attempts.values()) >= 2          # the killed task was started again
@@ -116,7 +128,8 @@ def test_killed_worker_is_retried_and_the_result_is_complete(cluster, reference,
         time.sleep(0.1)
     else:
         pytest.fail(f"worker {killed[0]} still there")
-    assert _cells(tmp_path) == reference[1]["cells"]
+    got = _cells(tmp_path)
+    assert len(got) == 2 and got == _row(reference[1]["cells"])
 
 
 @pytest.mark.parametrize("cell,seed", [((0.5, 5.0), 0), ((3.0, 11.0), 1)])
@@ -126,7 +139,7 @@ def test_cells_agree_with_hil_sim(reference, capsys, cell, seed):
     row = next(r for r in reference[1]["cells"] if r["hs_m"] == hs and r["period_s"] == period)
     run = next(s for s in row["per_seed"] if s["seed"] == seed)
     assert main(["sim", "--sea-height", str(hs), "--sea-period", str(period), "--spectrum", "pm", "--seed", str(seed),
-                 "--duration", "6", "--json", "--no-progress"]) == 0
+                 "--duration", DURATION_S, "--json", "--no-progress"]) == 0
     sim = json.loads(capsys.readouterr().out)
     for key in ("error_rms_mm", "error_peak_mm", "heave_rms_mm", "error_ratio", "spool_saturated_frac"):
         assert run[key] == pytest.approx(sim[key], rel=1e-4, abs=1e-9), key

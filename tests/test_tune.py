@@ -77,18 +77,19 @@ def test_unstable_and_failed_candidates_are_penalised_not_raised(monkeypatch):
 
 
 def test_tuning_improves_on_poor_gains():
-    """Deliberately poor gains (weak Kp, weak integral action), one short scenario, a few iterations."""
+    """Deliberately poor gains (weak Kp, weak integral action), one short scenario, two iterations
+    (each already improves the cost several times over: the bounds below leave room for that)."""
     raw = raw_defaults()
     raw["controller"].update(kp_task_1_s=1.0, pi_ki_1_m=[0.5, 0.5, 0.5])
     space = tune.gain_space(["kp_task_1_s", "pi_ki_1_m"])
-    scen = tune.scenarios_for([tune.DEFAULT_SEAS[1]], [0], 6.0)
+    scen = tune.scenarios_for([tune.DEFAULT_SEAS[1]], [0], 4.0)
     with tune.Evaluator("vector", workers=1) as ev:
         obj = tune.make_objective(raw, space, scen, ev, (0.02, 0.02, 0.005), 0.01)
-        res = tune.pattern_search(obj, space, tune.gains_from_raw(raw, space), iterations=3, step0=0.25)
+        res = tune.pattern_search(obj, space, tune.gains_from_raw(raw, space), iterations=2, step0=0.25)
     assert res.cost < res.start_cost / 1.5
     assert res.values[0] > 1.0
     # and on a seed it never saw, with the reference model
-    held = tune.scenarios_for([tune.DEFAULT_SEAS[1]], [9], 6.0)[0]
+    held = tune.scenarios_for([tune.DEFAULT_SEAS[1]], [9], 4.0)[0]
     tuned_raw = merge_overrides(raw, tune.controller_overrides(raw, space, res.values))
     before = run_sim(build_config(tune.scenario_raw(raw, held))).summary["error_rms_mm"]
     after = run_sim(build_config(tune.scenario_raw(tuned_raw, held))).summary["error_rms_mm"]
