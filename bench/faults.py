@@ -54,7 +54,8 @@ from typing import Any
 
 import numpy as np
 
-from simulated_bus.system import SETTLE_HOLD_S, Scenario, System, observe_fault, wait_for
+from simulated_bus.fault_campaign import Scenario, observe_fault
+from simulated_bus.system import SETTLE_HOLD_S, System, wait_for
 
 __all__ = ["CAN_SCENARIOS", "nothing_lost", "run_scenario"]
 

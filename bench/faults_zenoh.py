@@ -1,6 +1,6 @@
 """Fault campaign, the MRU / Zenoh / operator-command half (issue 5): scenarios and figures.
 
-``SCENARIOS`` (simulated_bus.system.Scenario) are run by the campaign (bench/faults.py);
+``SCENARIOS`` (simulated_bus.fault_campaign.Scenario) are run by the campaign (bench/faults.py);
 ``MEASURES`` maps a scenario name to its extra figures ``measure(system, t_fault, t_end)``.
 Run standalone, with the same figures (detection, time from fault to safe state, largest
 tool-point excursion from the fault to the safe state, or over the observation window
@@ -34,9 +34,10 @@ from typing import Any
 import numpy as np
 
 from hil.link import zenoh_link as zl
+from simulated_bus.fault_campaign import Scenario, event_time, observe_fault
 from simulated_bus.mru_faults import fault_key
 from simulated_bus.proc import python_cmd, run_process
-from simulated_bus.system import VALVE_TPDO_IDS, Scenario, System, event_time, observe_fault, wait_for
+from simulated_bus.system import VALVE_TPDO_IDS, System, wait_for
 
 __all__ = ["MEASURES", "SCENARIOS", "run_scenario", "valves_neutral_time"]
 

@@ -69,10 +69,10 @@ def grid(argv: list[str], workers: int, out: Path) -> dict:
     import psutil
 
     from hil.tools.executor import DaskExecutor
-    from hil.tools.operability import add_operability_arguments, main_operability
+    from hil.tools.commands.operability import add_arguments, run
 
     ap = argparse.ArgumentParser()
-    add_operability_arguments(ap)
+    add_arguments(ap)
     a = ap.parse_args(argv + ["--out", str(out), "--workers", str(workers)])
     with DaskExecutor(n_workers=workers) as ex:
         pids = list(ex.worker_pids().values())
@@ -95,7 +95,7 @@ def grid(argv: list[str], workers: int, out: Path) -> dict:
                 print(f"  {now - t0:6.0f} s: {sim:,.0f} s simulated, {cpu:.0f} CPU-s used "
                       f"({sim / max(cpu, 1e-9):.0f} simulated s per CPU-s), load {os.getloadavg()[0]:.1f}", flush=True)
 
-        code = main_operability(a, executor=ex, on_event=report)
+        code = run(a, executor=ex, on_event=report)
         wall = time.perf_counter() - t0
         busy1, tot1 = _busy_jiffies()
         load1 = os.getloadavg()

@@ -1,8 +1,7 @@
-"""Fault injection in the simulated rig and the virtual bus (never in the gateway).
+"""The virtual CAN bus's fault rules: a faulty medium or transceiver on command (never in the gateway).
 
-Two run-time channels, loopback only, every command validated, one JSON answer each:
-
-**The virtual bus** (:class:`BusFaults`, served by simulated_bus.vbus): a client sends
+One run-time channel, loopback only, every command validated, one JSON answer each. The
+virtual bus (:class:`BusFaults`, served by simulated_bus.vbus): a client sends
 ``< fault JSON >`` instead of ``< open CH >`` (the JSON must not contain ``<`` or
 ``>``); the server answers one JSON line and closes, as for ``< stats >``.
 :func:`send_bus_fault` does this. The bus acts as a faulty medium / transceiver:
@@ -33,19 +32,7 @@ Two run-time channels, loopback only, every command validated, one JSON answer e
 be given with any op. Every answer carries ``ok`` and ``t_s`` (the bus's time.time()
 when the rule took effect); a refused command ``{"ok": false, "error": "<field>: ..."}``.
 
-**The simulated rig** (:class:`RigFaultServer`): a Zenoh queryable on
-``hil/<rig>/sim/fault`` in the ``hil rig`` process (its loopback session), JSON in and out:
-
-    {"op": "silent", "device": "encoder1", "what": "all"|"pdo"}    stop TPDOs (and heartbeat: "all")
-    {"op": "resume", "device": "encoder1"}                         back to normal
-    {"op": "reset",  "device": "valve2"}      NMT reset as a real node: boot-up message, object
-                                              dictionary back to its defaults (PDO maps, watchdogs
-                                              lost), valve DISABLED and neutral, PRE-OPERATIONAL
-    {"op": "emcy",   "device": "valve2", "code": 0x5000, "fault": true}
-                                              send EMCY; a valve with fault=true (default) goes to
-                                              FAULT_HOLD (neutral) first, as CiA 408 valves do
-    {"op": "status"}                          every node's NMT state, valve states, link counters,
-                                              the SYNC answers' ledger ("sync": nodes.SyncLedger)
+The simulated rig's node faults (silent, reset, EMCY) are :mod:`simulated_bus.rig_faults`.
 """
 
 from __future__ import annotations
@@ -53,15 +40,13 @@ from __future__ import annotations
 import json
 import math
 import random
-import threading
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from hil.core.clock import WALL, Clock
 
-__all__ = ["BusFaults", "FaultError", "RigFaultServer", "rig_fault_key", "send_bus_fault"]
+__all__ = ["BusFaults", "FaultError", "send_bus_fault"]
 
 MAX_DELAY_MS = 10_000.0
 MAX_RATE_HZ = 50_000.0
@@ -74,7 +59,7 @@ class FaultError(ValueError):
 
 
 # --------------------------------------------------------------------------- validation
-def _int(obj: Mapping[str, Any], key: str, lo: int, hi: int, default: int | None = None) -> int:
+def check_int(obj: Mapping[str, Any], key: str, lo: int, hi: int, default: int | None = None) -> int:
     v = obj.get(key, default)
     if v is None:
         raise FaultError(f"{key}: required")
@@ -83,7 +68,7 @@ def _int(obj: Mapping[str, Any], key: str, lo: int, hi: int, default: int | None
     return v
 
 
-def _num(obj: Mapping[str, Any], key: str, lo: float, hi: float, default: float | None = None) -> float:
+def check_num(obj: Mapping[str, Any], key: str, lo: float, hi: float, default: float | None = None) -> float:
     v = obj.get(key, default)
     if v is None:
         raise FaultError(f"{key}: required")
@@ -92,7 +77,7 @@ def _num(obj: Mapping[str, Any], key: str, lo: float, hi: float, default: float 
     return float(v)
 
 
-def _only(obj: Mapping[str, Any], allowed: set[str]) -> None:
+def only_fields(obj: Mapping[str, Any], allowed: set[str]) -> None:
     extra = sorted(set(obj) - allowed - {"op"})
     if extra:
         raise FaultError(f"{extra[0]}: unknown field for op {obj.get('op')!r}")
@@ -222,14 +207,14 @@ class BusFaults:
             raise FaultError(f"channel: {ch!r} is not one of {', '.join(channels)}")
         common = {"channel"}
         if op == "list":
-            _only(obj, common)
+            only_fields(obj, common)
             return {"rules": [r.info() for (c, _), r in self.rules.items() if c == ch],
                     "injections": [i.info() for i in self.injections.get(ch, [])],
                     "injected": self.injected, "dropped": self.dropped, "delayed": self.delayed}
         if op == "clear":
-            _only(obj, common | {"cob_id"})
+            only_fields(obj, common | {"cob_id"})
             if "cob_id" in obj:
-                cob = _int(obj, "cob_id", 0, 0x7FF)
+                cob = check_int(obj, "cob_id", 0, 0x7FF)
                 self.rules.pop((ch, cob), None)
                 self.injections[ch] = [i for i in self.injections.get(ch, []) if i.ids != (cob, cob)]
             else:
@@ -238,45 +223,45 @@ class BusFaults:
                 self.injections[ch] = []
             return {}
         if op in ("drop", "delay", "dlc"):
-            cob = _int(obj, "cob_id", 0, 0x7FF)
+            cob = check_int(obj, "cob_id", 0, 0x7FF)
             rule = self.rules.get((ch, cob)) or _Rule(cob)
             if op == "drop":
-                _only(obj, common | {"cob_id", "share", "seed"})
-                rule.drop_share = _num(obj, "share", 0.0, 1.0, 1.0)
-                rule.rng = random.Random(_int(obj, "seed", 0, 2**63 - 1, 0))
+                only_fields(obj, common | {"cob_id", "share", "seed"})
+                rule.drop_share = check_num(obj, "share", 0.0, 1.0, 1.0)
+                rule.rng = random.Random(check_int(obj, "seed", 0, 2**63 - 1, 0))
             elif op == "delay":
-                _only(obj, common | {"cob_id", "delay_ms", "before_sync_ms", "sync_cob_id"})
+                only_fields(obj, common | {"cob_id", "delay_ms", "before_sync_ms", "sync_cob_id"})
                 if "before_sync_ms" in obj:
-                    rule.before_sync_s = _num(obj, "before_sync_ms", 0.0, MAX_DELAY_MS) / 1e3
-                    rule.sync_cob_id = _int(obj, "sync_cob_id", 0, 0x7FF, 0x080)
+                    rule.before_sync_s = check_num(obj, "before_sync_ms", 0.0, MAX_DELAY_MS) / 1e3
+                    rule.sync_cob_id = check_int(obj, "sync_cob_id", 0, 0x7FF, 0x080)
                     if rule.sync_cob_id == cob:
                         raise FaultError(f"sync_cob_id: {cob:#x} is the delayed id itself")
-                    rule.delay_s = _num(obj, "delay_ms", 0.0, MAX_DELAY_MS, 0.0) / 1e3
+                    rule.delay_s = check_num(obj, "delay_ms", 0.0, MAX_DELAY_MS, 0.0) / 1e3
                 else:
                     if "sync_cob_id" in obj:
                         raise FaultError("sync_cob_id: only with before_sync_ms")
                     rule.before_sync_s = None
-                    rule.delay_s = _num(obj, "delay_ms", 0.0, MAX_DELAY_MS) / 1e3
+                    rule.delay_s = check_num(obj, "delay_ms", 0.0, MAX_DELAY_MS) / 1e3
             else:
-                _only(obj, common | {"cob_id", "dlc"})
-                rule.dlc = _int(obj, "dlc", 0, 8)
+                only_fields(obj, common | {"cob_id", "dlc"})
+                rule.dlc = check_int(obj, "dlc", 0, 8)
             self.rules[(ch, cob)] = rule
             return {"rule": rule.info()}
         if op == "garbage":
-            _only(obj, common | {"cob_id", "count", "rate_hz", "dlc", "seed"})
-            cob = _int(obj, "cob_id", 0, 0x7FF)
+            only_fields(obj, common | {"cob_id", "count", "rate_hz", "dlc", "seed"})
+            cob = check_int(obj, "cob_id", 0, 0x7FF)
             dlc_opt = obj.get("dlc", "same")
-            dlc: int | str = dlc_opt if dlc_opt in ("same", "random") else _int(obj, "dlc", 0, 8)
-            inj = _Injection("garbage", _num(obj, "rate_hz", 0.1, MAX_RATE_HZ, 500.0), now, float("inf"),
-                             _int(obj, "count", 1, MAX_COUNT, 100), (cob, cob), dlc,
-                             random.Random(_int(obj, "seed", 0, 2**63 - 1, 0)))
+            dlc: int | str = dlc_opt if dlc_opt in ("same", "random") else check_int(obj, "dlc", 0, 8)
+            inj = _Injection("garbage", check_num(obj, "rate_hz", 0.1, MAX_RATE_HZ, 500.0), now, float("inf"),
+                             check_int(obj, "count", 1, MAX_COUNT, 100), (cob, cob), dlc,
+                             random.Random(check_int(obj, "seed", 0, 2**63 - 1, 0)))
             self.injections.setdefault(ch, []).append(inj)
             self.last_len.setdefault((ch, cob), 8)
             return {"injection": inj.info()}
         if op == "flood":
-            _only(obj, common | {"rate_hz", "duration_s", "id_min", "id_max", "dlc", "seed"})
-            dlc = _int(obj, "dlc", 0, 8, 8)
-            lo, hi = _int(obj, "id_min", 0, 0x7FF, 0x480), _int(obj, "id_max", 0, 0x7FF, 0x4FF)
+            only_fields(obj, common | {"rate_hz", "duration_s", "id_min", "id_max", "dlc", "seed"})
+            dlc = check_int(obj, "dlc", 0, 8, 8)
+            lo, hi = check_int(obj, "id_min", 0, 0x7FF, 0x480), check_int(obj, "id_max", 0, 0x7FF, 0x4FF)
             if hi < lo:
                 raise FaultError(f"id_max: {hi:#x} is below id_min {lo:#x}")
             rate = obj.get("rate_hz", "capacity")
@@ -286,10 +271,10 @@ class BusFaults:
                 free = max(0.0, 1.0 - float(load_frac.get(ch, 0.0)))
                 rate_hz = max(1.0, free * bitrate / frame_bits(dlc, False))
             else:
-                rate_hz = _num(obj, "rate_hz", 0.1, MAX_RATE_HZ)
-            dur = _num(obj, "duration_s", 0.001, MAX_DURATION_S, 1.0)
+                rate_hz = check_num(obj, "rate_hz", 0.1, MAX_RATE_HZ)
+            dur = check_num(obj, "duration_s", 0.001, MAX_DURATION_S, 1.0)
             inj = _Injection("flood", rate_hz, now, now + dur, MAX_COUNT, (lo, hi), dlc,
-                             random.Random(_int(obj, "seed", 0, 2**63 - 1, 0)))
+                             random.Random(check_int(obj, "seed", 0, 2**63 - 1, 0)))
             self.injections.setdefault(ch, []).append(inj)
             return {"injection": inj.info()}
         raise FaultError(f"op: {op!r} is not one of drop, delay, dlc, garbage, flood, clear, list")
@@ -382,124 +367,3 @@ def send_bus_fault(host: str, port: int, command: Mapping[str, Any], timeout_s: 
         raise ConnectionError(f"bus at {host}:{port} answered {buf[:120]!r} to a fault command "
                               "(a server without fault injection?)")
     return json.loads(buf)
-
-
-# --------------------------------------------------------------------------- the rig side
-def rig_fault_key(keys) -> str:
-    """``hil/<rig>/sim/fault`` for a :class:`hil.link.zenoh_link.Keys`."""
-    return f"{keys.prefix}/sim/fault"
-
-
-def apply_rig_fault(runner, obj: Any) -> dict[str, Any]:
-    """Apply one rig fault command to a running :class:`simulated_bus.rig_runner.RigRunner`;
-    returns the answer (``ok``, ``t_s``; or ``error`` naming the field). Never raises."""
-    try:
-        ans = _apply_rig_fault(runner, obj)
-    except FaultError as exc:
-        return {"ok": False, "error": str(exc)}
-    except Exception as exc:  # noqa: BLE001 - a bad command must never kill the rig
-        return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-    ans.update(ok=True, t_s=runner.clock.time())
-    return ans
-
-
-def _node(runner, obj: Mapping[str, Any]):
-    name = obj.get("device")
-    for n in runner.nodes:
-        if n.dev.name == name:
-            return n
-    raise FaultError(f"device: {name!r} is not one of {', '.join(n.dev.name for n in runner.nodes)}")
-
-
-def _apply_rig_fault(runner, obj: Any) -> dict[str, Any]:
-    from simulated_bus.nodes import SimulatedSensor, SimulatedValve
-
-    if not isinstance(obj, dict):
-        raise FaultError(f"command: a JSON object expected, got {type(obj).__name__}")
-    op = obj.get("op")
-    if op == "status":
-        _only(obj, set())
-        return runner.fault_status()
-    if op == "silent":
-        _only(obj, {"device", "what"})
-        n = _node(runner, obj)
-        what = obj.get("what", "all")
-        if what not in ("all", "pdo"):
-            raise FaultError(f"what: {what!r} is not 'all' or 'pdo'")
-        n.set_silent(pdo=True, heartbeat=what == "all")
-        return {"device": n.dev.name, "silent": what}
-    if op == "resume":
-        _only(obj, {"device"})
-        n = _node(runner, obj)
-        n.set_silent(pdo=False, heartbeat=False)
-        return {"device": n.dev.name}
-    if op == "reset":
-        _only(obj, {"device"})
-        n = _node(runner, obj)
-        n.reset_node()
-        return {"device": n.dev.name, "nmt": n.node.nmt.state}
-    if op == "emcy":
-        _only(obj, {"device", "code", "fault", "register"})
-        n = _node(runner, obj)
-        code = _int(obj, "code", 0, 0xFFFF, 0x5000)
-        register = _int(obj, "register", 0, 0xFF, 0x01)
-        fault = obj.get("fault", True)
-        if not isinstance(fault, bool):
-            raise FaultError(f"fault: {fault!r} must be true or false")
-        if isinstance(n, SimulatedValve) and fault:
-            n.internal_fault(code)
-        else:
-            n.emcy(code, register)
-        return {"device": n.dev.name, "code": code,
-                "state": n.state if isinstance(n, SimulatedValve) else None,
-                "kind": "sensor" if isinstance(n, SimulatedSensor) else "valve"}
-    raise FaultError(f"op: {op!r} is not one of silent, resume, reset, emcy, status")
-
-
-class RigFaultServer:
-    """The rig's fault queryable ``hil/<rig>/sim/fault`` on a Zenoh session (see the module
-    docstring). Every query gets one JSON reply; bad ones a refusal naming the field."""
-
-    def __init__(self, session, keys, runner) -> None:
-        from hil.link import zenoh_link as zl
-        self._zl = zl
-        self.runner = runner
-        self.key = rig_fault_key(keys)
-        self.lock = threading.Lock()
-        self.received = 0
-        self.refused = 0
-        self.log: deque[dict[str, Any]] = deque(maxlen=256)
-        self._q = session.declare_queryable(self.key, self._on_query)
-
-    def _on_query(self, query) -> None:
-        zl = self._zl
-        try:
-            try:
-                zb = query.payload
-                enc = query.encoding
-                obj = zl.decode_json(zb.to_bytes() if zb is not None else b"{}",
-                                     str(enc) if enc is not None else zl.JSON_ENCODING)
-            except ValueError as exc:
-                ans: dict[str, Any] = {"ok": False, "error": f"payload: {exc}"}
-            else:
-                with self.lock:
-                    ans = apply_rig_fault(self.runner, obj)
-            with self.lock:
-                self.received += 1
-                self.refused += not ans.get("ok")
-                self.log.append({"command": obj if ans.get("ok") else None, **ans})
-            query.reply(query.key_expr, zl.encode_json(ans), encoding=zl.JSON_ENCODING)
-        except Exception:  # noqa: BLE001 - never into Zenoh's thread
-            pass
-        finally:
-            try:
-                query.drop()
-            except Exception:  # noqa: BLE001
-                pass
-
-    def close(self) -> None:
-        try:
-            self._q.undeclare()
-        except Exception:  # noqa: BLE001
-            pass
-

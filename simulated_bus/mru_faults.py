@@ -39,7 +39,7 @@ query or ``{}`` asks for the status. Every reply is one JSON object, ``{"accepte
 "fault": {...}, "stats": {...}}`` or ``{"accepted": false, "reason": ...}``. A
 request is validated (:func:`parse_fault`): unknown keys, wrong types or values out
 of range are refused naming the field; nothing is evaluated. The simulator's session
-is loopback-only like every other (hil.link.zenoh_link.make_config); under the shipped
+is loopback-only like every other (hil.link.zenoh_session.make_config); under the shipped
 access-control router configuration no login may use the key, so fault injection is
 a simulator-only facility.
 """

@@ -4,6 +4,8 @@
 its output in a thread (so a full pipe never blocks it), waits until a line
 matches the ``ready`` regular expression, and on exit stops it by its pid:
 SIGTERM, then SIGKILL after ``stop_timeout``. Nothing is left running.
+:func:`local_ports` reads from Linux /proc which local ports a child's TCP connections use
+(which client of the virtual bus a process is).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import sys
 import threading
 from collections.abc import Iterator, Sequence
 
-__all__ = ["ChildProcess", "python_cmd", "run_process"]
+__all__ = ["ChildProcess", "local_ports", "python_cmd", "run_process"]
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -90,3 +92,23 @@ def run_process(cmd: Sequence[str], ready: str, start_timeout: float = 20.0,
         reader.join(10.0)                  # the last lines (an exit summary): returns at EOF, bounded for a grandchild
         with contextlib.suppress(Exception):
             proc.stdout.close()
+
+
+def local_ports(pid: int, remote_port: int) -> list[int]:
+    """Local TCP ports of process ``pid``'s connections to 127.0.0.1:``remote_port`` (Linux /proc)."""
+    inodes = set()
+    with contextlib.suppress(OSError):
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            with contextlib.suppress(OSError):
+                link = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if link.startswith("socket:["):
+                    inodes.add(link[8:-1])
+    out = []
+    with contextlib.suppress(OSError), open("/proc/net/tcp", encoding="ascii") as f:
+        next(f)
+        for line in f:
+            cols = line.split()
+            local, remote, inode = cols[1], cols[2], cols[9]
+            if inode in inodes and int(remote.split(":")[1], 16) == remote_port:
+                out.append(int(local.split(":")[1], 16))
+    return out

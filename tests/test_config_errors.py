@@ -29,7 +29,8 @@ from typing import Any
 import pytest
 
 from devices.config import parse_rig_config
-from hil.model.params import ConfigError, check_live, default_config, load_config, read_toml
+from hil.model.params import ConfigError, check_live, default_config, load_config
+from hil.model.toml_tables import read_toml
 from hil.tools import cli
 from hil.tools.commands import common
 

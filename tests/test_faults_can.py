@@ -44,7 +44,8 @@ import pytest
 
 from devices.socketcand import SocketcandBus
 from simulated_bus.faults import BusFaults, send_bus_fault
-from simulated_bus.system import PROCESS_ORDER, System, local_ports, wait_for
+from simulated_bus.proc import local_ports
+from simulated_bus.system import PROCESS_ORDER, System, wait_for
 from simulated_bus.vbus import VirtualBusServer
 
 RIG = "fcan"

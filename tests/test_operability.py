@@ -18,6 +18,8 @@ import pytest
 
 from hil.model.params import load_config
 from hil.tools import operability as op
+from hil.tools import operability_output as op_out
+from hil.tools.commands import operability as op_command
 from hil.tools import tune
 from hil.tools.cli import main
 from hil.tools.executor import DaskExecutor, split_batches
@@ -37,7 +39,7 @@ def _row(cells: list[dict]) -> list[dict]:
 
 def _parse(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser()
-    op.add_operability_arguments(ap)
+    op_command.add_arguments(ap)
     return ap.parse_args(argv)
 
 
@@ -67,7 +69,7 @@ def cluster():
 def reference(cluster, tmp_path_factory):
     """The small grid on the 2-worker LocalCluster: (output dir, result JSON)."""
     out = tmp_path_factory.mktemp("op_ref")
-    assert op.main_operability(_parse(GRID + ["--out", str(out)]), executor=cluster) == 0
+    assert op_command.run(_parse(GRID + ["--out", str(out)]), executor=cluster) == 0
     return out, json.loads((out / "operability.json").read_text())
 
 
@@ -115,7 +117,7 @@ def test_killed_worker_is_retried_and_the_result_is_complete(cluster, reference,
 
     pids = set(cluster.worker_pids().values())
     # the grid's first row in 2 tasks of 2 runs: each a second or more of work
-    assert op.main_operability(_parse(ROW + ["--batch", "2", "--out", str(tmp_path)]), executor=cluster,
+    assert op_command.run(_parse(ROW + ["--batch", "2", "--out", str(tmp_path)]), executor=cluster,
                                on_event=kill_once) == 0
     assert killed and killed[0] in pids
     assert max(cluster.last_attempts.values()) >= 2          # the killed task was started again
@@ -183,7 +185,7 @@ def test_csv_json_png_and_the_boundary_matches_the_csv(reference, tmp_path):
     res2 = dict(result, cells=op.cell_rows(g["hs_m"], g["period_s"], g["spectrum"], g["seeds"], runs, crit),
                 criteria={"max_error_ratio": crit.max_error_ratio, "min_margin": list(crit.min_margin),
                           "max_saturation": crit.max_saturation})
-    op.write_outputs(tmp_path, res2)
+    op_out.write_outputs(tmp_path, res2)
     rows2 = list(csv.DictReader(open(tmp_path / "operability.csv", encoding="utf-8")))
     assert sorted(r["operable"] for r in rows2) == ["0", "0", "1", "1"]
     assert all(r["limited_by"] == ("" if r["operable"] == "1" else "error/heave") for r in rows2)
@@ -193,7 +195,7 @@ def test_csv_json_png_and_the_boundary_matches_the_csv(reference, tmp_path):
                                                                                  for s in res2["boundary"]]
     # an L-shaped envelope, so that the boundary has edges of both orientations
     res_l = dict(res2, cells=[dict(c, operable=not (c["i_hs"] == 1 and c["i_period"] == 1)) for c in res2["cells"]])
-    op.write_outputs(tmp_path / "l", res_l)
+    op_out.write_outputs(tmp_path / "l", res_l)
     rows_l = list(csv.DictReader(open(tmp_path / "l" / "operability.csv", encoding="utf-8")))
     drawn_l = {tuple((round(x, 9), round(y, 9)) for x, y in seg) for seg in res_l["boundary"]}
     assert len(drawn_l) == 2 and drawn_l == _expected_boundary(rows_l)

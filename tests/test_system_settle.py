@@ -1,4 +1,4 @@
-"""The fault campaign's pacing (simulated_bus.system.Operator.tool_error_m / wait_settled):
+"""The fault campaign's pacing (simulated_bus.operator_client.Operator.tool_error_m / wait_settled):
 the tool error is measured against the gateway's target of the last state before the
 window, and a campaign waits for a settled arm before it injects a fault."""
 
@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from simulated_bus.system import Operator
+from simulated_bus.operator_client import Operator
 
 
 def _operator(target, tool_points, t0_s: float, dt_s: float = 0.01) -> Operator:

@@ -215,6 +215,7 @@ class GatewayProcess:
 
     def start(self) -> None:
         from hil.link import zenoh_link as zl
+        from hil.link import zenoh_session
         from hil.link.commands import CommandServer
         self.recorder = FrameRecorder(self.record_path) if self.record_path else None
         if self.recorder is not None:
@@ -234,7 +235,7 @@ class GatewayProcess:
             ds.open()                   # listens first: AnotherMasterError, nothing sent
             if rt > IO_BELOW_LOOP:      # every thread made from here (Zenoh, publishers) inherits it
                 sched_fifo(rt - IO_BELOW_LOOP)
-            session = zenoh.open(self.zenoh_config if self.zenoh_config is not None else zl.make_config("client"))
+            session = zenoh.open(self.zenoh_config if self.zenoh_config is not None else zenoh_session.make_config("client"))
             self._closers.append(session.close)
             refuse_if_gateway_alive(session, keys)
             ds.start_up()

@@ -1,26 +1,25 @@
-"""Parameters: TOML in, validated frozen dataclasses out, SI units throughout.
+"""The crane's and the controller's configuration as validated frozen dataclasses, SI units
+throughout: every field's range and the rules between fields, and :func:`load_config`.
 
-The shipped defaults live in ``hil/data/manipulator.toml`` (the physical crane) and
-``hil/data/control.toml`` (controller, sea state, simulation). A user file has the
-same shape and may set any subset of their keys; an unknown key, a wrong type, a
-wrong list length or a value out of range raises :class:`ConfigError` naming the
-field, e.g. ``controller.rate_hz: -5.0 must be > 0``. The CLI turns that into one
-line on stderr and exit code 2.
+The raw tables (the shipped defaults in ``hil/data/manipulator.toml``, the physical crane,
+and ``hil/data/control.toml``, controller, sea state, simulation; a user's file over them)
+are :mod:`hil.model.toml_tables`'. A user file has the same shape and may set any subset of
+their keys; an unknown key, a wrong type, a wrong list length or a value out of range raises
+:class:`ConfigError` naming the field, e.g. ``controller.rate_hz: -5.0 must be > 0``. The CLI
+turns that into one line on stderr and exit code 2.
 
-This module is pure data: it knows neither the law nor the rig model.
-"""
+This module is pure data: it knows neither the law nor the rig model."""
 
 from __future__ import annotations
 
-import copy
 import math
-import tomllib
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from hil.model.errors import ConfigError, short_repr, unknown_key_message
+from hil.model.errors import ConfigError, unknown_key_message
+from hil.model.toml_tables import merge_into, raw_defaults, read_toml
+from hil.model.values import is_int
 
 __all__ = [
     "Config",
@@ -203,76 +202,7 @@ class Config:
     mru: MruLimits
 
 
-# --------------------------------------------------------------------------- loading
-
-
-def _read_default(name: str) -> dict[str, Any]:
-    text = resources.files("hil").joinpath("data", name).read_text(encoding="utf-8")
-    return tomllib.loads(text)
-
-
-def _defaults() -> dict[str, Any]:
-    merged = _read_default("manipulator.toml")
-    for key, value in _read_default("control.toml").items():
-        if key in merged:  # pragma: no cover - guards the shipped files
-            raise ConfigError(f"{key}: defined in both default files")
-        merged[key] = value
-    return merged
-
-
-
-
-def _paths_of(tree: dict[str, Any], key: str, path: str = "") -> list[str]:
-    """Dotted paths of every entry named ``key`` in the nested tables of ``tree``."""
-    out = []
-    for k, v in tree.items():
-        if k == key:
-            out.append(f"{path}{k}")
-        if isinstance(v, dict):
-            out += _paths_of(v, key, f"{path}{k}.")
-    return out
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any], path: str = "", root: dict[str, Any] | None = None) -> None:
-    """Write ``over`` into ``base`` in place; every key of ``over`` must exist in ``base``."""
-    root = base if root is None else root
-    for key, value in over.items():
-        where = f"{path}{key}"
-        if key not in base:
-            raise ConfigError(unknown_key_message(where, key, list(base), _paths_of(root, key)))
-        old = base[key]
-        if isinstance(old, dict):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{where}: must be a table (got {short_repr(value)})")
-            _merge(old, value, where + ".", root)
-            continue
-        base[key] = _coerce(where, old, value)
-
-
-
-def _coerce(where: str, old: Any, value: Any) -> Any:
-    """Check ``value`` has the type (and list length) of the default ``old``."""
-    if isinstance(old, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: {short_repr(value)} must be true or false")
-        return value
-    if isinstance(old, int) and not isinstance(old, bool):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: {short_repr(value)} must be an integer")
-        return value
-    if isinstance(old, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: {short_repr(value)} must be a number")
-        return float(value)
-    if isinstance(old, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: {short_repr(value)} must be a string")
-        return value
-    if isinstance(old, list):
-        if not isinstance(value, list) or len(value) != len(old):
-            raise ConfigError(f"{where}: {short_repr(value)} must be a list of {len(old)} numbers")
-        return [_coerce(f"{where}[{i}]", o, v) for i, (o, v) in enumerate(zip(old, value))]
-    raise ConfigError(f"{where}: unsupported value {value!r}")  # pragma: no cover
+# --------------------------------------------------------------------------- validation
 
 
 def _check(where: str, value: float, lo: float | None = None, hi: float | None = None,
@@ -290,7 +220,7 @@ def _check(where: str, value: float, lo: float | None = None, hi: float | None =
 
 
 def _int_in(where: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
+    if not is_int(value):
         raise ConfigError(f"{where}: {value!r} must be an integer")
     if not lo <= value <= hi:
         raise ConfigError(f"{where}: {value} must be in [{lo}, {hi}]")
@@ -535,40 +465,13 @@ def check_live(cfg: Config, rate_hz: float, rate_field: str = "controller.rate_h
                               "the gateway would fault on its first cycle")
 
 
-def raw_defaults() -> dict[str, Any]:
-    """A fresh copy of the shipped default tables (manipulator + control)."""
-    return copy.deepcopy(_defaults())
-
-
-def merge_overrides(raw: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """Merge ``overrides`` into a copy of ``raw``; unknown keys raise ConfigError."""
-    out = copy.deepcopy(raw)
-    _merge(out, overrides)
-    return out
-
-
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """A TOML file as a dict; ConfigError naming the file if unreadable or not TOML."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML (not UTF-8 text: byte {exc.start})") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-
-
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """Defaults, then the TOML file at ``path`` (if any), then ``overrides``."""
     raw = raw_defaults()
     if path is not None:
-        _merge(raw, read_toml(path))
+        merge_into(raw, read_toml(path))
     if overrides:
-        _merge(raw, overrides)
+        merge_into(raw, overrides)
     return build_config(raw)
 
 

@@ -34,6 +34,7 @@ from pathlib import Path
 
 from hil.link import zenoh_link as zl
 from hil.link.rt import SIM_PRIORITY
+from hil.link.zenoh_session import free_tcp_port, make_config
 from hil.model.params import ConfigError, load_config
 from hil.tools.progress import ProgressBar
 from hil.tools.recording import (
@@ -44,7 +45,7 @@ from hil.tools.recording import (
     to_timeseries,
 )
 from simulated_bus.demo_config import demo_overrides, demo_rig_file, to_toml
-from simulated_bus.proc import python_cmd, run_process
+from simulated_bus.processes import Loopback
 
 __all__ = ["DemoEndpoints", "format_demo_summary", "run_demo", "write_by_hand"]
 
@@ -52,14 +53,14 @@ RIG_NAME = "demo"
 
 
 def _free_port() -> int:
-    return zl.free_tcp_port()
+    return free_tcp_port()
 
 
 def _demo_config(out: Path, user_config: str | None, rate_hz: float | None = None,
                  name: str = "demo-config.toml") -> Path:
     """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``.
     At a ``rate_hz`` below the telemetry rate, telemetry comes at the loop rate."""
-    from hil.model.params import merge_overrides, raw_defaults, read_toml
+    from hil.model.toml_tables import merge_overrides, raw_defaults, read_toml
 
     base = demo_overrides()
     if user_config:
@@ -182,11 +183,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     config_path = _demo_config(out, config, rate_hz)
     cfg = load_config(config_path)
     endpoints = DemoEndpoints(interface, channel, bport, zport)
-    zargs = ["--zenoh-port", str(zport), "--rig-name", RIG_NAME]
-    cfg_args = ["--config", str(config_path)]
+    procs = Loopback(zport, RIG_NAME, config_path)       # the processes' commands (simulated_bus.processes)
     rig_toml = out / "rig.toml"
     rig_toml.write_text(demo_rig_file(bport or 29536, interface, channel, rate_hz), encoding="utf-8")
-    rt = ["--rt-priority", str(SIM_PRIORITY)]      # the simulated devices, as separate hardware (hil.link.rt)
     epoch = time.time() + 3.0
     recording = out / "telemetry.jsonl"
     gw_lines: list[str] = []
@@ -197,10 +196,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     budget = cycle_budget(load_rig_config(rig_toml))
     latency = budget.latency_probe()
     with contextlib.ExitStack() as stack:
-        stack.enter_context(run_process(python_cmd("-m", "hil", "router", *zargs, *rt), r"hil router:"))
+        stack.enter_context(procs.router().run())
         if socketcand:
-            stack.enter_context(run_process(
-                python_cmd("-m", "hil", "bus", "--port", str(bport), *rt), r"listening on"))
+            stack.enter_context(procs.bus(bport).run())
             from simulated_bus.buswatch import BusWatch  # SYNC -> RPDO from the bus's own stamps
 
             stack.enter_context(BusWatch("127.0.0.1", bport, channel, keep_max=0, probe=latency.feed))
@@ -208,7 +206,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             announce(endpoints)
         import zenoh
 
-        session = zenoh.open(zl.make_config("client", port=zport))
+        session = zenoh.open(make_config("client", port=zport))
         stack.callback(session.close)
         recorder = Recorder(session, zl.Keys(RIG_NAME), recording, mcap_path=recording.with_suffix(".mcap"))
         stack.callback(recorder.close)
@@ -220,14 +218,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             stack.callback(dash.close)
             if on_dashboard is not None:
                 on_dashboard(dash.url)
-        stack.enter_context(run_process(python_cmd(
-            "-m", "hil", "rig", "--rig", str(rig_toml), "--platform", "--epoch", repr(epoch), "--tracker",
-            *cfg_args, *zargs, *rt), r"hil rig: \d+ simulated"))
-        stack.enter_context(run_process(python_cmd(
-            "-m", "hil", "platform", "--epoch", repr(epoch), *cfg_args, *zargs, *rt), r"hil platform: publishing"))
-        gw = stack.enter_context(run_process(python_cmd(
-            "-m", "hil", "run", "--rig", str(rig_toml), "--start-mode", "compensate", "--json",
-            "--duration", repr(duration_s), *cfg_args, *zargs), r"hil run: \d+ devices up", stop_timeout=10.0))
+        stack.enter_context(procs.rig(rig_toml, epoch).run())
+        stack.enter_context(procs.platform(epoch).run())
+        gw = stack.enter_context(procs.gateway(rig_toml, "compensate", "--duration", repr(duration_s)).run())
         bar = ProgressBar(f"hil demo {duration_s:g} s", enabled=progress)
         t0 = time.monotonic()
         try:

@@ -1,4 +1,5 @@
-"""``hil operability``: the sea-state envelope of the rig and its gains, in the manner of a workability table.
+"""The sea-state envelope of the rig and its gains computed: the grid of sea states, its runs on an
+executor, each cell's statistics and the operability criterion (``hil operability``).
 
 What it computes
     The closed loop of ``hil sim`` (the same law, rig model, sensors and sea-state mapping)
@@ -32,41 +33,31 @@ How it runs
     size. A run's figures do not depend on its batch, so the result is the same on 1 or N
     workers.
 
-Output (``--out DIR``)
-    ``operability.csv``  one row per cell (units in the column names), the seeds' spread;
-    ``operability.json`` the grid, the criterion, per cell the same figures plus every seed's
-                         run, and the boundary's segments ((T, Hs), (T, Hs)) as drawn;
-    ``operability.png``  error / heave (mean over seeds, %) over Hs x T, each cell labelled,
-                         the envelope's boundary drawn between operable and non-operable
-                         cells (an offshore workability table).
+The outputs (CSV, JSON, the heatmap, the text table) are :mod:`hil.tools.operability_output`;
+the command's options and main are :mod:`hil.tools.commands.operability`.
 """
 
 from __future__ import annotations
 
-import argparse
-import csv
-import json
 import math
-import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
-from hil.model.params import ConfigError, build_config, merge_overrides
+from hil.model.params import ConfigError, build_config
+from hil.model.toml_tables import merge_overrides
 
 __all__ = [
     "CSV_COLUMNS",
     "Criteria",
-    "add_operability_arguments",
     "boundary_segments",
+    "cell_edges",
     "cell_rows",
+    "finite_run",
     "grid_configs",
-    "main_operability",
+    "operable_grid",
     "parse_grid",
-    "plot_heatmap",
     "run_grid",
-    "write_outputs",
 ]
 
 JOINTS = ("q1_rad", "q2_rad", "q3_m")
@@ -165,7 +156,7 @@ _RUN_KEYS = ("seed", "error_rms_mm", "error_peak_mm", "heave_rms_mm", "error_rat
              "final_limit_margin", "spool_saturated_frac", "spool_saturated_frac_per_valve")
 
 
-def _finite(s: dict | None) -> bool:
+def finite_run(s: dict | None) -> bool:
     return s is not None and all(math.isfinite(s[k]) for k in ("error_rms_mm", "error_ratio", "spool_saturated_frac"))
 
 
@@ -182,7 +173,7 @@ def cell_rows(hs_m: Sequence[float], period_s: Sequence[float], spectrum: str, s
             k += ns
             row: dict[str, Any] = {"hs_m": float(h), "period_s": float(t), "spectrum": spectrum, "seeds": ns,
                                    "i_hs": i, "i_period": j}
-            ok = [s for s in runs if _finite(s)]
+            ok = [s for s in runs if finite_run(s)]
             failed = len(ok) < ns
             if ok:
                 def col(key, ok=ok):
@@ -232,7 +223,7 @@ def operable_grid(rows: Sequence[dict], n_hs: int, n_period: int) -> list[list[b
     return ok
 
 
-def _edges(v: Sequence[float]) -> list[float]:
+def cell_edges(v: Sequence[float]) -> list[float]:
     """Cell edges around centres ``v`` (mid-points; the ends half a spacing out)."""
     v = list(v)
     if len(v) == 1:
@@ -245,7 +236,7 @@ def boundary_segments(hs_m: Sequence[float], period_s: Sequence[float],
                       ok: Sequence[Sequence[bool]]) -> list[tuple[tuple[float, float], tuple[float, float]]]:
     """The envelope's boundary: every cell edge between an operable and a non-operable cell,
     as ((T0, Hs0), (T1, Hs1)) in the heatmap's axes (x = period s, y = Hs m)."""
-    ye, xe = _edges(hs_m), _edges(period_s)
+    ye, xe = cell_edges(hs_m), cell_edges(period_s)
     segs = []
     for i in range(len(hs_m)):
         for j in range(len(period_s)):
@@ -254,257 +245,3 @@ def boundary_segments(hs_m: Sequence[float], period_s: Sequence[float],
             if j + 1 < len(period_s) and ok[i][j] != ok[i][j + 1]:
                 segs.append(((xe[j + 1], ye[i]), (xe[j + 1], ye[i + 1])))
     return segs
-
-
-# --------------------------------------------------------------------------- output
-
-
-def plot_heatmap(path: Path, hs_m: Sequence[float], period_s: Sequence[float], rows: Sequence[dict],
-                 criteria: Criteria, title: str) -> list:
-    """The workability table as a PNG; returns the boundary segments drawn (from the figure)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.collections import LineCollection
-    from matplotlib.colors import LogNorm
-
-    nh, nt = len(hs_m), len(period_s)
-    z = np.full((nh, nt), np.nan)
-    for r in rows:
-        z[r["i_hs"], r["i_period"]] = 100.0 * r["error_ratio_mean"]
-    ok = operable_grid(rows, nh, nt)
-    fin = z[np.isfinite(z) & (z > 0)]
-    thr = 100.0 * criteria.max_error_ratio
-    vmin = min(float(fin.min()) if fin.size else thr / 4, thr / 2)
-    vmax = max(float(fin.max()) if fin.size else thr * 4, thr * 2)
-    xe, ye = _edges(period_s), _edges(hs_m)
-    fig, ax = plt.subplots(figsize=(max(7.5, 2.0 + 0.8 * nt), max(5.0, 2.2 + 0.42 * nh)))
-    mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(z), cmap="RdYlGn_r", norm=LogNorm(vmin, vmax),
-                         edgecolors="white", linewidth=0.5)
-    cb = fig.colorbar(mesh, ax=ax, pad=0.02)
-    cb.set_label("error / heave (%)")
-    ticks = [v for v in (0.1, 0.2, 0.5, 1, 2, 3, 5, 10, 20, 50, 100, 200, 500, 1000) if vmin <= v <= vmax]
-    cb.set_ticks(ticks, labels=[f"{v:g}" for v in ticks])
-    cb.ax.minorticks_off()
-    cb.ax.axhline(thr, color="black", linewidth=1.5)
-    for r in rows:
-        v = 100.0 * r["error_ratio_mean"]
-        txt = "fail" if not math.isfinite(v) else (f"{v:.2f}" if v < 9.995 else f"{v:.1f}" if v < 99.95 else f"{v:.0f}")
-        marks = ""
-        if "limit" in r["limited_by"]:
-            marks += "L"
-        if "saturation" in r["limited_by"]:
-            marks += "S"
-        if marks:
-            txt += f"\n{marks}"
-        ax.text(r["period_s"], r["hs_m"], txt, ha="center", va="center", fontsize=7.5,
-                fontweight="normal" if r["operable"] else "bold", color="black")
-    segs = boundary_segments(hs_m, period_s, ok)
-    lc = LineCollection(segs, colors="black", linewidths=2.6, gid="envelope")
-    ax.add_collection(lc)
-    ax.set_xticks(list(period_s))
-    ax.set_yticks(list(hs_m))
-    ax.set_xlim(xe[0], xe[-1])
-    ax.set_ylim(ye[0], ye[-1])
-    ax.set_xlabel("mean wave period T (s, full scale)")
-    ax.set_ylabel("significant wave height Hs (m, full scale)")
-    ax.set_title(title, fontsize=9)
-    m = criteria.min_margin
-    fig.text(0.01, 0.005, f"Black line: the envelope's boundary. Operable: error/heave <= {thr:g} % (mean of the seeds), "
-             f"margins to the joint limits >= {m[0]:g} rad, {m[1]:g} rad, {1e3 * m[2]:g} mm\nand spool saturation "
-             f"<= {100 * criteria.max_saturation:g} % of cycles (worst seed). Bold: not operable; L: a joint limit "
-             "reached; S: spool saturation; cb line: the threshold.", fontsize=7, va="bottom")
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
-    fig.savefig(path, dpi=120)
-    drawn = [tuple((float(x), float(y)) for x, y in s) for s in lc.get_segments()]
-    plt.close(fig)
-    return drawn
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
-
-
-def write_outputs(out: Path, result: dict[str, Any]) -> list[Path]:
-    """``operability.csv``, ``operability.json``, ``operability.png`` into ``out`` (created)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    g = result["grid"]
-    crit = Criteria(result["criteria"]["max_error_ratio"], tuple(result["criteria"]["min_margin"]),
-                    result["criteria"]["max_saturation"])
-    rows = result["cells"]
-    p_csv = out / "operability.csv"
-    with open(p_csv, "w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(CSV_COLUMNS)
-        for r in rows:
-            w.writerow([(f"{r[c]:.9g}" if isinstance(r[c], float) else
-                         (int(r[c]) if isinstance(r[c], bool) else r[c])) for c in CSV_COLUMNS])
-    p_json = out / "operability.json"
-    p_png = out / "operability.png"
-    spec = g["spectrum"] + (f" gamma {g['jonswap_gamma']:g}" if g["spectrum"] == "jonswap" else "")
-    n_ok = sum(1 for r in rows if r["operable"])
-    ns = len(g["seeds"])
-    title = (f"Operability: {spec}, {ns} seed{'s' if ns != 1 else ''} x {g['duration_s']:g} s per cell, "
-             f"{n_ok}/{len(rows)} cells operable\n{result.get('model', 'the shipped rig and gains')}")
-    result["boundary"] = plot_heatmap(p_png, g["hs_m"], g["period_s"], rows, crit, title)
-    p_json.write_text(json.dumps(_jsonable(result), indent=1), encoding="utf-8")
-    return [p_csv, p_json, p_png]
-
-
-def format_table(result: dict[str, Any]) -> str:
-    """The workability table as text: error/heave (%) per Hs (rows) x T (columns); * = not operable."""
-    g = result["grid"]
-    by = {(r["i_hs"], r["i_period"]): r for r in result["cells"]}
-    lines = ["error / heave (%), mean over seeds; * not operable (" + result["criteria_text"] + ")",
-             "  Hs m \\ T s " + "".join(f"{t:>7g}" for t in g["period_s"])]
-    for i, h in enumerate(g["hs_m"]):
-        cells = []
-        for j in range(len(g["period_s"])):
-            r = by[(i, j)]
-            v = 100.0 * r["error_ratio_mean"]
-            cells.append((f"{v:6.2f}" if math.isfinite(v) else "  fail") + (" " if r["operable"] else "*"))
-        lines.append(f"  {h:9g}  " + "".join(cells))
-    lim: dict[str, int] = {}
-    for r in result["cells"]:
-        for why in filter(None, r["limited_by"].split("; ")):
-            lim[why] = lim.get(why, 0) + 1
-    if lim:
-        lines.append("  not operable because of: " + ", ".join(f"{k} ({v} cells)" for k, v in sorted(lim.items())))
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- the command
-
-
-def add_operability_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of ``hil operability`` (no heavy imports: the CLI builds every parser)."""
-    p.add_argument("--config", metavar="FILE", help="the rig model and gains (TOML over the defaults, as hil sim)")
-    p.add_argument("--hs", default="0.5:3.0:0.25", metavar="START:STOP:STEP|A,B",
-                   help="significant wave heights, full scale, m (default %(default)s)")
-    p.add_argument("--period", default="5:13:1", metavar="START:STOP:STEP|A,B",
-                   help="mean wave periods T-bar, full scale, s (default %(default)s)")
-    p.add_argument("--spectrum", default="pm", choices=("pm", "jonswap"), help="wave spectrum (default pm)")
-    p.add_argument("--gamma", type=float, metavar="X", help="JONSWAP peak enhancement (default: sea.jonswap_gamma)")
-    p.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds per cell: 0..N-1 (default 3)")
-    p.add_argument("--first-seed", type=int, default=0, metavar="S", help="first seed (default 0)")
-    p.add_argument("--duration", type=float, default=600.0, metavar="S", help="simulated time per run (default 600)")
-    p.add_argument("--max-error-ratio", type=float, default=0.05, metavar="FRAC",
-                   help="operable: mean error/heave at most this (default 0.05)")
-    p.add_argument("--min-margin", type=float, nargs=3, metavar=("RAD", "RAD", "M"),
-                   help="operable: margin to every joint limit at least this (default loop.limit_margin, where the "
-                        "live gateway faults; 0 0 0: the end stops themselves)")
-    p.add_argument("--max-saturation", type=float, default=0.01, metavar="FRAC",
-                   help="operable: share of cycles with a saturated spool at most this (default 0.01)")
-    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                   help="an existing Dask scheduler (default: a LocalCluster on 127.0.0.1, one process per core)")
-    p.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: the cores)")
-    p.add_argument("--batch", type=int, metavar="N",
-                   help="at most N runs per task (default: the runs split evenly over the worker threads)")
-    p.add_argument("--out", metavar="DIR", default="operability",
-                   help="where to write operability.csv/.json/.png (default ./operability)")
-    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def _criteria(a: argparse.Namespace, raw: dict[str, Any]) -> Criteria:
-    if not 0.0 < a.max_error_ratio:
-        raise ConfigError(f"operability.max_error_ratio: {a.max_error_ratio} must be > 0")
-    if not 0.0 <= a.max_saturation <= 1.0:
-        raise ConfigError(f"operability.max_saturation: {a.max_saturation} must be in [0, 1]")
-    margin = tuple(float(v) for v in a.min_margin) if a.min_margin is not None else build_config(raw).loop.limit_margin
-    return Criteria(float(a.max_error_ratio), margin, float(a.max_saturation))
-
-
-def main_operability(a: argparse.Namespace, executor=None,
-                     on_event: Callable[[dict], None] | None = None) -> int:
-    """``hil operability``: grid, runs on Dask, cell table, CSV/JSON/PNG. Exit 0 (a diverged run is a
-    non-operable cell, not an error), 2 a configuration error (ConfigError).
-
-    ``executor``: an open :class:`hil.tools.executor.DaskExecutor` to use (default: one is started here,
-    from ``--scheduler`` / ``--workers``, and closed at the end).
-    """
-    import sys
-
-    from hil.tools.executor import DaskExecutor
-    from hil.tools.progress import ProgressBar
-    from hil.tools.tune.command import load_raw
-
-    wall0 = time.perf_counter()
-    raw = load_raw(a.config)
-    hs = parse_grid(a.hs, "operability.hs", 0.0)
-    periods = parse_grid(a.period, "operability.period", 0.0, open_min=True)
-    if a.seeds < 1:
-        raise ConfigError(f"operability.seeds: {a.seeds} must be >= 1")
-    if a.first_seed < 0:
-        raise ConfigError(f"operability.first_seed: {a.first_seed} must be >= 0")
-    if not (math.isfinite(a.duration) and a.duration > 0.0):
-        raise ConfigError(f"operability.duration: {a.duration} must be > 0")
-    if a.gamma is not None and not a.gamma >= 1.0:
-        raise ConfigError(f"operability.gamma: {a.gamma} must be >= 1")
-    if a.batch is not None and a.batch < 1:
-        raise ConfigError(f"operability.batch: {a.batch} must be >= 1")
-    crit = _criteria(a, raw)
-    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
-    cells, cfgs = grid_configs(raw, hs, periods, a.spectrum, a.gamma, seeds, a.duration)
-    gamma = a.gamma if a.gamma is not None else cfgs[0].sea.jonswap_gamma
-    say = (lambda *x: None) if a.json else (lambda *x: print(*x, flush=True))
-    sim_s = len(cfgs) * a.duration
-    own = executor is None
-    ex = DaskExecutor(a.scheduler, a.workers) if own else executor
-    try:
-        ex.start()
-        where = a.scheduler or f"a LocalCluster of {ex.nthreads} processes on 127.0.0.1"
-        say(f"hil operability: {len(hs)} Hs x {len(periods)} T = {len(cells)} cells x {len(seeds)} seeds x "
-            f"{a.duration:g} s ({sim_s:,.0f} s simulated) on {where}")
-        tty = sys.stderr.isatty()
-        bar = ProgressBar("hil operability: cells", enabled=not a.no_progress and tty)
-        ns = len(seeds)
-
-        def prog(runs_done: float, runs_total: int) -> None:
-            bar.label = f"hil operability: {runs_done / ns:5.1f}/{len(cells)} cells"
-            bar(runs_done / runs_total)
-
-        t_run = time.perf_counter()
-        try:
-            summaries = run_grid(cfgs, ex, prog, a.batch, on_event)
-        finally:
-            bar.close()
-        run_wall = time.perf_counter() - t_run
-        n_threads = ex.nthreads
-    finally:
-        if own:
-            ex.close()
-    rows = cell_rows(hs, periods, a.spectrum, seeds, summaries, crit)
-    result: dict[str, Any] = {
-        "grid": {"hs_m": hs, "period_s": periods, "spectrum": a.spectrum, "jonswap_gamma": gamma,
-                 "seeds": seeds, "duration_s": float(a.duration)},
-        "criteria": asdict(crit), "criteria_text": crit.describe(),
-        "model": (f"model and gains of {a.config}" if a.config else "the shipped rig and gains")
-                 + f", heave_scale {cfgs[0].sea.heave_scale:g}, pitch_scale {cfgs[0].sea.pitch_scale_rad_s_m:g} rad s/m",
-        "cells": rows,
-        "runs": len(cfgs), "simulated_s": sim_s, "run_wall_s": run_wall,
-        "aggregate_realtime_factor": sim_s / run_wall if run_wall > 0 else math.inf,
-        "worker_threads": n_threads, "scheduler": a.scheduler,
-    }
-    paths = write_outputs(Path(a.out), result)
-    result["wall_s"] = time.perf_counter() - wall0
-    failed = sum(1 for s in summaries if not _finite(s))
-    if a.json:
-        print(json.dumps(_jsonable(result)))
-        return 0
-    say(format_table(result))
-    say(f"{sum(1 for r in rows if r['operable'])}/{len(rows)} cells operable; {len(cfgs)} runs in {run_wall:.1f} s "
-        f"({result['aggregate_realtime_factor']:.0f}x real time on {n_threads} worker threads)"
-        + (f"; {failed} runs diverged" if failed else ""))
-    for p in paths:
-        say(f"wrote {p}")
-    return 0

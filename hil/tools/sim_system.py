@@ -42,10 +42,10 @@ from hil.model.kinematics import forward_kinematics, tool_point_earth
 from hil.model.params import Config
 from hil.tools.fault_schedule import Event
 from hil.tools.recording import summarize
-from simulated_bus.faults import apply_rig_fault
 from simulated_bus.mru_faults import MruFaultInjector, parse_fault
 from simulated_bus.nodes import ANSWER_TIME_S, answer_time
 from simulated_bus.platform import PlatformMotion
+from simulated_bus.rig_faults import apply_rig_fault
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.simbus import SimChannel
 

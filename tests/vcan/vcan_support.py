@@ -106,7 +106,8 @@ def guest_system(*args, **kwargs):
 
 def start_system(s, names=("router", "rig", "platform", "gateway")):
     """Start a System's processes with the guest's start-up times (System.start allows 30 s)."""
-    from simulated_bus.system import Operator, wait_for
+    from simulated_bus.operator_client import Operator
+    from simulated_bus.system import wait_for
 
     try:
         for name in names:

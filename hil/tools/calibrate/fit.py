@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.model.params import ConfigError, Manipulator, build_config, merge_overrides, raw_defaults, read_toml
+from hil.model.params import ConfigError, Manipulator, build_config
+from hil.model.toml_tables import merge_overrides, raw_defaults, read_toml
 from hil.tools.calibrate.identifiability import covariance, excitation_problems, refusal, sigma_problems
 from hil.tools.calibrate.output import CalibrationResult, write_calibrated_toml, write_plots
 from hil.tools.calibrate.recording import Recording, base_motion, derivative, load_recording, sensor_sigma

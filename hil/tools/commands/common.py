@@ -94,7 +94,8 @@ def demo_params(a: argparse.Namespace):
     """What ``hil demo`` will run with: defaults, hil/data/demo.toml, then the user's --config."""
     from importlib import resources
 
-    from hil.model.params import build_config, merge_overrides, raw_defaults, read_toml
+    from hil.model.params import build_config
+    from hil.model.toml_tables import merge_overrides, raw_defaults, read_toml
 
     demo = read_toml(Path(str(resources.files("hil").joinpath("data", "demo.toml"))))
     raw = merge_overrides(raw_defaults(), demo)
@@ -161,15 +162,15 @@ def preflight(a: argparse.Namespace) -> None:
 
 def zenoh_config(a: argparse.Namespace):
     """The Zenoh config of the --zenoh-* options (``hil router``: router mode); ConfigError on one line."""
-    from hil.link import zenoh_link as zl
+    from hil.link import zenoh_session
 
     try:
         if a.zenoh_config:
             if not Path(a.zenoh_config).is_file():
                 raise ConfigError(f"{a.zenoh_config}: cannot read (no such file)")
-            return zl.make_config(config_file=a.zenoh_config, allow_non_loopback=a.zenoh_allow_non_loopback)
+            return zenoh_session.make_config(config_file=a.zenoh_config, allow_non_loopback=a.zenoh_allow_non_loopback)
         mode = "router" if a.command == "router" else a.zenoh_mode
-        return zl.make_config(mode, port=a.zenoh_port)
+        return zenoh_session.make_config(mode, port=a.zenoh_port)
     except ValueError as exc:
         raise ConfigError(one_line(f"zenoh: {exc}")) from None
 

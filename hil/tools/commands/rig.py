@@ -35,13 +35,13 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
 class _TrackerSession:
     """The rig's Zenoh side with --tracker: one session with the laser tracker
     (:class:`simulated_bus.tracker.Tracker`) and the fault-injection queryable
-    (:class:`simulated_bus.faults.RigFaultServer`, hil/<rig>/sim/fault)."""
+    (:class:`simulated_bus.rig_faults.RigFaultServer`, hil/<rig>/sim/fault)."""
 
     def __init__(self, runner, a: argparse.Namespace) -> None:
         import zenoh
 
         from hil.link import zenoh_link as zl
-        from simulated_bus.faults import RigFaultServer
+        from simulated_bus.rig_faults import RigFaultServer
         from simulated_bus.tracker import Tracker
 
         keys = zl.Keys(a.rig_name)
