@@ -17,6 +17,7 @@ from typing import Any
 
 from hil.model.errors import ConfigError, short_repr, unknown_key_message
 from hil.model.signals import REQUIRED_INPUTS, SPOOL_COMMANDS
+from hil.model.values import is_int, is_number
 
 __all__ = [
     "PROFILES",
@@ -187,7 +188,7 @@ def _req(t: dict, key: str, where: str) -> Any:
 
 def _int(t: dict, key: str, where: str, lo: int, hi: int, default: int | None = None) -> int:
     v = t.get(key, default) if default is not None else _req(t, key, where)
-    if isinstance(v, bool) or not isinstance(v, int):
+    if not is_int(v):
         raise ConfigError(f"{where}.{key}: {short_repr(v)} must be an integer")
     if not lo <= v <= hi:
         raise ConfigError(f"{where}.{key}: {v} is outside {lo}..{hi}")
@@ -196,7 +197,7 @@ def _int(t: dict, key: str, where: str, lo: int, hi: int, default: int | None = 
 
 def _num(t: dict, key: str, where: str, positive: bool = False, default: float | None = None) -> float:
     v = t.get(key, default) if default is not None else _req(t, key, where)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    if not is_number(v, finite=True):
         raise ConfigError(f"{where}.{key}: {short_repr(v)} must be a finite number")
     if positive and not v > 0:
         raise ConfigError(f"{where}.{key}: {v!r} must be > 0")

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hil.core.clock import WALL, Clock
+from hil.model.values import is_int, is_number
 
 __all__ = ["BusFaults", "FaultError", "send_bus_fault"]
 
@@ -63,7 +64,7 @@ def check_int(obj: Mapping[str, Any], key: str, lo: int, hi: int, default: int |
     v = obj.get(key, default)
     if v is None:
         raise FaultError(f"{key}: required")
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+    if not is_int(v) or not lo <= v <= hi:
         raise FaultError(f"{key}: {v!r} must be an integer in {lo}..{hi}")
     return v
 
@@ -72,7 +73,7 @@ def check_num(obj: Mapping[str, Any], key: str, lo: float, hi: float, default: f
     v = obj.get(key, default)
     if v is None:
         raise FaultError(f"{key}: required")
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+    if not is_number(v) or not lo <= v <= hi:
         raise FaultError(f"{key}: {v!r} must be a number in [{lo}, {hi}]")
     return float(v)
 

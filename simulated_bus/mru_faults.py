@@ -52,6 +52,8 @@ import threading
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
+from hil.model.values import is_int, is_number
+
 __all__ = ["FAULT_MODES", "NONE", "Emit", "FaultSpec", "MruFaultInjector", "fault_key", "parse_fault", "send_fault"]
 
 FAULT_MODES = ("none", "stop", "stall", "nan", "inf", "jump", "repeat", "backwards", "seq_reset", "future",
@@ -103,7 +105,7 @@ def fault_key(rig_prefix: str) -> str:
 
 def _int(d: dict, name: str, lo: int, hi: int, default: int) -> int:
     v = d.get(name, default)
-    if isinstance(v, bool) or not isinstance(v, int):
+    if not is_int(v):
         raise ValueError(f"mru_fault.{name}: {v!r} is not an integer")
     if not lo <= v <= hi:
         raise ValueError(f"mru_fault.{name}: {v} is outside [{lo}, {hi}]")
@@ -112,7 +114,7 @@ def _int(d: dict, name: str, lo: int, hi: int, default: int) -> int:
 
 def _float(d: dict, name: str, lo: float, hi: float, default: float) -> float:
     v = d.get(name, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    if not is_number(v, finite=True):
         raise ValueError(f"mru_fault.{name}: {v!r} is not a finite number")
     if not lo <= v <= hi:
         raise ValueError(f"mru_fault.{name}: {v:g} is outside [{lo:g}, {hi:g}]")

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 from hil.core.clock import WALL, Clock
 from hil.model.params import MruLimits
+from hil.model.values import is_int, is_number
 
 _DEFAULT_LIMITS = MruLimits()
 
@@ -112,9 +113,9 @@ class MruFilter:
         for f in FIELDS:
             v = d.get(f)
             if f == "seq":
-                if isinstance(v, bool) or not isinstance(v, int):
+                if not is_int(v):
                     return self._reject("malformed", f"mru.seq: {v!r} is not an integer", rx_s)
-            elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            elif not is_number(v):
                 return self._reject("malformed", f"mru.{f}: {v!r} is not a number", rx_s)
             elif not math.isfinite(v):
                 self.nonfinite_fields[f] += 1

@@ -38,6 +38,7 @@ from typing import Any
 from devices.config import RigConfig
 from hil.gateway.loop import MODES
 from hil.model.errors import ConfigError
+from hil.model.values import is_number
 from simulated_bus.faults import BusFaults
 from simulated_bus.mru_faults import parse_fault
 
@@ -124,7 +125,7 @@ def parse_schedule(doc: dict[str, Any], rig: RigConfig, source: str = "schedule"
         if not isinstance(e, dict):
             raise ConfigError(f"{where}: must be a table")
         t = e.get("t_s")
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= t <= MAX_T_S:
+        if not is_number(t) or not 0.0 <= t <= MAX_T_S:
             raise ConfigError(f"{where}.t_s: {t!r} must be a number of seconds in [0, {MAX_T_S:g}]")
         kinds = [k for k in KINDS if k in e]
         unknown = sorted(set(e) - set(KINDS) - {"t_s"})

@@ -24,6 +24,7 @@ from typing import Any
 
 from hil.link import zenoh_link as zl
 from hil.link.telemetry_schemas import CHANNEL_KINDS, SCHEMAS, topic
+from hil.model.values import is_number
 
 __all__ = ["DEFAULT_FOXGLOVE_PORT", "FoxgloveBridge", "foxglove_available"]
 
@@ -82,7 +83,7 @@ class FoxgloveBridge:
 
         def forward(d: dict[str, Any], info: zl.SampleInfo) -> None:
             t = d.get("t_s")
-            t_ns = int(t * 1e9) if isinstance(t, (int, float)) and not isinstance(t, bool) and t > 0 \
+            t_ns = int(t * 1e9) if is_number(t) and t > 0 \
                 else time.time_ns()
             try:
                 ch.log(json.dumps(d).encode("utf-8"), log_time=t_ns)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.link.telemetry_schemas import CHANNEL_KINDS, SCHEMA_NAMES, SCHEMAS
+from hil.model.values import is_number
 
 __all__ = ["McapSink", "is_mcap", "load_mcap"]
 
@@ -75,7 +76,7 @@ class McapSink:
         """One sample received at ``rx_s`` (UNIX s) on Zenoh key ``key``."""
         cid = self._channel(key)
         t = data.get("t_s") if isinstance(data, dict) else None
-        pub = _ns(t) if isinstance(t, (int, float)) and not isinstance(t, bool) else _ns(rx_s)
+        pub = _ns(t) if is_number(t) else _ns(rx_s)
         seq = self._seq.get(cid, 0)
         self._seq[cid] = seq + 1
         self._writer.add_message(cid, log_time=_ns(rx_s), data=json.dumps(data).encode("utf-8"),

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from hil.model.errors import ConfigError
+from hil.model.values import is_number
 
 __all__ = ["Parser", "add_zenoh_args", "check_options", "demo_params", "in_file", "live_checks", "one_line",
            "params", "preflight", "rig_config", "zenoh_config"]
@@ -63,7 +64,7 @@ def check_options(a: argparse.Namespace) -> None:
     for dest, value in sorted(vars(a).items()):
         values = value if isinstance(value, list) else [value]
         for v in values:
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
+            if not is_number(v):
                 continue
             option = "--" + dest.replace("_", "-")
             if isinstance(v, float) and not math.isfinite(v):

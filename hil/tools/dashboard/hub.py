@@ -25,6 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from hil.model.values import is_number
+
 __all__ = ["GONE_BUDGET_S", "SERIES", "DashboardHub", "Limits", "predict_refusals", "series_values"]
 
 HEALTH_KEPT = 200
@@ -47,7 +49,7 @@ SERIES: dict[str, tuple[str, str, str]] = {
 
 
 def _f(v: Any) -> float | None:
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+    return float(v) if is_number(v, finite=True) else None
 
 
 def _at(seq: Any, i: int) -> Any:
