@@ -32,6 +32,7 @@ __all__ = [
     "CW_ENABLE",
     "CW_HOLD",
     "CW_RESET",
+    "NEUTRAL_SPOOL",
     "STATE_ACTIVE",
     "STATE_DISABLED",
     "STATE_FAULT_HOLD",
@@ -44,6 +45,7 @@ __all__ = [
     "ValveStatus",
     "control_word",
     "state_from_status",
+    "spool_neutral",
     "status_word",
 ]
 
@@ -62,8 +64,18 @@ STATE_HOLD = "HOLD"
 STATE_ACTIVE = "ACTIVE"
 STATE_FAULT_HOLD = "FAULT_HOLD"
 
+NEUTRAL_SPOOL = 0.01
+"""|spool| (fraction of full stroke) below which a valve counts as neutral: the actual value's
+quantisation and noise stay below it, a spool that still meters flow does not."""
+
 DEVICE_MODE_BUS_SETPOINT = 1
 CONTROL_MODE_SPOOL_POSITION = 1
+
+
+def spool_neutral(spool: float) -> bool:
+    """The spool is at neutral (:data:`NEUTRAL_SPOOL`): the one test of it, for the gateway's
+    reading of a valve's actual spool and for mock hardware's model spool alike."""
+    return abs(spool) < NEUTRAL_SPOOL
 
 
 def control_word(state: str, reset: bool = False) -> int:

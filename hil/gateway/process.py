@@ -29,7 +29,7 @@ from pathlib import Path
 
 from devices.config import RigConfig
 from devices.deviceset import AnotherMasterError, DeviceSet, FrameRecorder
-from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus
+from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus, spool_neutral
 from hil.core.clock import WALL, Clock
 from hil.gateway.loop import ControlLoop, Measurement
 from hil.gateway.mru import MruFilter
@@ -153,7 +153,7 @@ class DeviceSetHardware:
         for name, n, s in zip(self._valve_names, self._status, spool):
             word = v[n]
             state = ValveStatus(int(word)).state if math.isfinite(word) else "unknown"
-            if state not in (STATE_HOLD, STATE_FAULT_HOLD, "DISABLED") or not abs(s) < 0.01:
+            if state not in (STATE_HOLD, STATE_FAULT_HOLD, "DISABLED") or not spool_neutral(s):
                 # a valve that is not OPERATIONAL (reset, pre-operational) has its outputs
                 # off (CiA 301/408): neutral, whatever its last status word said
                 if self.ds.node_operational(name):
