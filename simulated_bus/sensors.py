@@ -17,9 +17,13 @@ import numpy as np
 
 from hil.model.params import Manipulator
 
-__all__ = ["INT16_FULL_SCALE", "NOISE_DRAWS_PER_READING", "SensorModel", "sensor_steps"]
+__all__ = ["INT16_FULL_SCALE", "NOISE_DRAWS_PER_READING", "SENSOR_SEED_OFFSET", "SensorModel", "sensor_steps"]
 
 INT16_FULL_SCALE = 32767
+
+SENSOR_SEED_OFFSET = 1_000_003
+"""The sensors' noise generator is seeded with ``sim.seed + SENSOR_SEED_OFFSET``: a stream of its own,
+apart from the wave's (seeded with ``sim.seed``), the same in every simulation of one seed."""
 
 NOISE_DRAWS_PER_READING = 8
 """Standard normals one reading draws, in order: the potentiometer, then pA1 pB1 pA2 pB2 pA3 pB3 p_supply."""

@@ -21,7 +21,7 @@ from devices.valve import STATE_HOLD
 from hil.gateway.loop import ControlLoop
 from hil.gateway.mru import MruFilter
 from hil.model.params import load_config
-from hil.tools.sim import SimHardware
+from hil.tools.sim_hardware import SimHardware
 from simulated_bus.system import wait_for
 
 __all__ = ["RIG_READY", "Harness", "cycle", "new_channel", "rig_file", "virtual_rig"]
@@ -92,10 +92,12 @@ class Harness:
         self.seq = 0
         self.feed = True
 
-    def offer_mru(self, **changes):
-        (h, hd, ph, phd), _ = self.hw.motion(self.hw.t_s)
+    def offer_mru(self, at_s: float | None = None, **changes):
+        """Offer the platform's sample of time ``at_s`` (default: now), with ``changes`` over it."""
+        t = self.hw.t_s if at_s is None else at_s
+        (h, hd, ph, phd), _ = self.hw.motion(t)
         self.seq += 1
-        d = {"t_s": self.hw.t_s, "seq": self.seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
+        d = {"t_s": t, "seq": self.seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
              "pitch_rate_rad_s": phd}
         d.update(changes)
         return self.mru.offer(d, self.hw.clock.monotonic())

@@ -1,5 +1,5 @@
 """Issue 17: the degraded mode between healthy and safe, on the mock hardware
-(hil.tools.sim.SimHardware) in virtual time, cycles stepped by hand (deterministic).
+(hil.tools.sim_hardware.SimHardware) in virtual time, cycles stepped by hand (deterministic).
 
 An input frame that does not arrive keeps its last value on the bus (as the device
 set does) and is named in ``Measurement.stale``. The loop's policy (``predict_ref``,
@@ -138,7 +138,7 @@ def test_a_predicted_joint_advances_by_the_time_that_passed_when_deadlines_are_s
     closer to the truth (the joint at the cycle's own time) than the held last value."""
     r = Rig()
     write = r.hw.write                            # from here on every cycle covers two periods
-    r.hw.write = lambda u, active: (write(u, active), write(u, active))
+    r.hw.write = lambda u, active: (write(u, active), r.hw.start_cycle(), write(u, active))
     r.cycles(1)
     x_now: list[float] = []                       # the true q1 when each cycle reads (rad)
     truth = lambda rig: x_now.append(rig.hw.x[0])  # noqa: E731
@@ -165,7 +165,7 @@ def test_the_law_integrates_the_time_that_passed_when_deadlines_are_skipped(monk
     the PI integrators integrate 2 periods per cycle, as the valves acted (not 1)."""
     r = Rig()
     write, step = r.hw.write, ToolPointLaw.step
-    r.hw.write = lambda u, active: (write(u, active), write(u, active))
+    r.hw.write = lambda u, active: (write(u, active), r.hw.start_cycle(), write(u, active))
     seen = []
 
     def spy(law, q, qd, pa, pb, mru, dt_s=None):

@@ -6,7 +6,7 @@ Three layers, each proving the designed reaction of docs/faults-zenoh.md:
    (simulated_bus.mru_faults) feeds what the gateway's subscriber does with a sample
    (hil.link.zenoh_link.decode_json, then hil.gateway.mru.MruFilter): which samples are refused and
    by which reason, and whether the feed recovers;
-2. the control loop in virtual time (hil.tools.sim.SimHardware, cycles stepped by hand) fed
+2. the control loop in virtual time (hil.tools.sim_hardware.SimHardware, cycles stepped by hand) fed
    through the injector: a stale or rejected feed in compensate puts the loop in the
    safe state, latched until reset;
 3. the command queryable in-process on a loopback router (hil.link.commands.CommandServer
@@ -38,7 +38,7 @@ from hil.link import zenoh_link as zl
 from hil.link.commands import CommandServer, send_command
 from hil.link.faults import FaultKind
 from hil.model.params import default_config, load_config
-from hil.tools.sim import SimHardware
+from hil.tools.sim_hardware import SimHardware
 from simulated_bus.mru_faults import FAULT_MODES, Emit, MruFaultInjector, parse_fault
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.stewart import mru_sample
@@ -458,6 +458,8 @@ from simulated_bus.mru_faults import fault_key  # noqa: E402
 from simulated_bus.proc import python_cmd, run_process  # noqa: E402
 from simulated_bus.system import PROCESS_ORDER, System, wait_for  # noqa: E402
 
+START_S = 120.0          # a bound on one process's start-up (a loaded machine starts them slowly)
+
 
 def _slow_heartbeats(text: str) -> str:
     """The rig file with the devices' heartbeats every 500 ms (the gateway's own stays 20 ms) and
@@ -510,7 +512,7 @@ def ready(s: System) -> None:
     fault set, and a state sample of the gateway running now received (not an earlier one's)."""
     for name in PROCESS_ORDER:
         if not s.alive(name):
-            s.start_process(name)
+            s.start_process(name, START_S)
     mru_fault(s, mode="none")
     state_now(s)
 
@@ -658,7 +660,7 @@ def test_sys_zenoh_router_restart_pauses_telemetry_not_the_loop(system: System) 
     t_kill = time.time()
     time.sleep(1.0)                                      # Zenoh is gone: no telemetry, no MRU, no commands
     gap = [d for d in states_since(s, t_kill) if d["t_s"] > t_kill]   # published after the router died
-    s.start_process("router")
+    s.start_process("router", START_S)
     t_back = time.time()
     def published_since_back() -> list[dict]:
         return [d for d in states_since(s, t_back) if d["t_s"] > t_back]
@@ -770,4 +772,4 @@ def test_sys_the_gateway_counted_every_rejection_by_reason(system: System) -> No
         assert summary["cmd"]["received"] > before["cmd"]["received"] and summary["cycles"] > before["loop"]["cycles"]
     finally:
         if not s.alive("gateway"):
-            s.start_process("gateway")
+            s.start_process("gateway", START_S)

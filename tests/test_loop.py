@@ -146,22 +146,18 @@ def test_device_fault_and_joint_limit_are_faults():
 def test_bad_mru_samples_are_rejected_and_counted(change, reason):
     h = Harness()
     assert h.offer_mru()[0]
-    h.hw.t_s += 0.01
-    ok, why = h.offer_mru(**change)
+    ok, why = h.offer_mru(h.hw.t_s + 0.01, **change)
     assert not ok and h.mru.rejected[reason] == 1 and why.startswith("mru.")
     assert h.mru.accepted == 1
 
 
 def test_backwards_time_and_jumps_are_rejected():
     h = Harness()
-    h.hw.t_s = 10.0
-    assert h.offer_mru()[0]
-    h.hw.t_s = 9.99
-    assert h.offer_mru()[1].startswith("mru.t_s")
-    h.hw.t_s = 10.01
-    ok, why = h.offer_mru(heave_m=h.mru.last.heave_m + 0.05)
+    assert h.offer_mru(10.0)[0]
+    assert h.offer_mru(9.99)[1].startswith("mru.t_s")
+    ok, why = h.offer_mru(10.01, heave_m=h.mru.last.heave_m + 0.05)
     assert not ok and h.mru.rejected["jump"] == 1
-    assert h.offer_mru()[0]                              # the feed goes on
+    assert h.offer_mru(10.01)[0]                         # the feed goes on
 
 
 def test_an_overrun_is_one_event_and_its_missed_deadlines_are_skipped_not_caught_up():

@@ -2,11 +2,11 @@
 
 Every input the loop reads (each joint, each chamber and the supply pressure, each
 MRU field) is made non-finite (NaN; +inf and -inf for one input of each kind: MEAS_CASES,
-MRU_CASES) for one cycle in idle, hold and compensate, on the mock hardware (hil.tools.sim.SimHardware) in virtual time, cycles
-stepped by hand (deterministic: fixed seeds, no wall-clock timing). Each faulted run
-is compared with the same run without the bad value: within a second of the last
-bad value the error is back within the unfaulted run's (normal) error, every state
-of the filters is finite, and the bad value is counted. A non-finite input that
+MRU_CASES) for one cycle in idle, hold and compensate, on the mock hardware
+(hil.tools.sim_hardware.SimHardware) in virtual time, cycles stepped by hand (deterministic: fixed
+seeds, no wall-clock timing). Each faulted run is compared with the same run without the
+bad value: within a second of the last bad value the error is back within the unfaulted
+run's (normal) error, every state of the filters is finite, and the bad value is counted. A non-finite input that
 stays for ``loop.missing_cycles_fault`` cycles is a named fault and the safe state.
 """
 

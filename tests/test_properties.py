@@ -16,7 +16,7 @@ from hil.gateway.loop import ControlLoop
 from hil.gateway.mru import FIELDS, MruFilter
 from hil.link import zenoh_link as zl
 from hil.model.params import default_config
-from hil.tools.sim import SimHardware
+from hil.tools.sim_hardware import SimHardware
 
 RIG = default_rig_config()
 CODECS = [PdoCodec(p) for d in RIG.devices for p in (*d.tpdos, *d.rpdos)]

@@ -1,34 +1,35 @@
-"""Offline closed-loop simulation: the tool-point law against the rig model under the
-platform motion, as fast as the machine allows (``hil sim``).
+"""Offline closed-loop simulation (``hil sim``): the gateway's control loop against the rig
+model under the platform motion, in virtual time, as fast as the machine allows.
 
-This is the one module that joins the law (:mod:`hil.control.law`) with the simulated rig
-(:mod:`simulated_bus`). Per control cycle (1 / controller.rate_hz):
-    sensors (quantised, noisy) -> velocity estimate -> law -> spool commands,
-then the rig integrates n_sub fixed steps with the commands held (zero-order hold).
-The platform motion is evaluated once per cycle and held over its rig steps: the
-wave's fastest components have periods above 2 s, so holding the base
-acceleration for 2 ms changes it by well under 1 %. The MRU sample the law sees is
-the platform's exact motion at the cycle's time.
+The product's :class:`~hil.gateway.loop.ControlLoop` runs (its conditioning, checks,
+degraded mode and safe state included) on :class:`hil.tools.sim_hardware.SimHardware`,
+one :class:`hil.core.clock.SimClock` for both. Per control cycle (1 / controller.rate_hz):
+    sensors (quantised, noisy) -> the loop (velocity estimate, checks, law) -> spool commands,
+then the rig integrates n_sub fixed steps with the commands held (zero-order hold), the
+platform motion of the cycle's start held over them: the wave's fastest components have
+periods above 2 s, so holding the base acceleration for 2 ms changes it by well under 1 %.
+The MRU sample the loop sees is the platform's exact motion at the cycle's time (a perfect
+feed, age 0). The run compensates from t = 0, without the operator's ramp, about the tool
+point's true earth position at t = 0 (what the laser tracker marks), so the error
+measures tracking alone; ``hil sim --can`` (hil.tools.sim_system) runs the operator's way.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.control.estimator import VelocityEstimator
-from hil.control.law import ToolPointLaw
+from hil.control.law import COMPENSATE
 from hil.core.clock import SimClock
-from hil.link.faults import Fault
+from hil.gateway.loop import ControlLoop
+from hil.gateway.mru import MruFilter
 from hil.model.kinematics import forward_kinematics, tool_point_earth
 from hil.model.params import Config
-from hil.model.signals import JOINTS, PRESSURES_A, PRESSURES_B, SENSOR_READINGS, SUPPLY
-from simulated_bus.platform import PlatformMotion
-from simulated_bus.rig import RigModel
-from simulated_bus.sensors import SensorModel
+from hil.tools.sim_hardware import SimHardware
 
 __all__ = ["COLUMNS", "SimResult", "run_sim", "summarize"]
 
@@ -59,65 +60,85 @@ class SimResult:
 
 
 def run_sim(cfg: Config, progress: Callable[[float], None] | None = None) -> SimResult:
-    """Run the closed loop for ``cfg.sim.duration_s`` and return the time series and summary."""
+    """Run the closed loop for ``cfg.sim.duration_s`` and return the time series and summary.
+
+    The summary has :func:`summarize`'s figures, the speed (``realtime_factor``, ``wall_s``),
+    and what the loop says of the run: ``safe_state`` (the fault text of its first safe-state
+    entry, or None) and ``overruns``."""
     m, c, s = cfg.manipulator, cfg.controller, cfg.sim
-    rig = RigModel(m, s.rig_step_s)
-    law = ToolPointLaw(m, c)
-    dt_c = 1.0 / c.rate_hz
-    n_sub = round(dt_c / s.rig_step_s)
-    est = VelocityEstimator(dt_c, c.velocity_filter_hz)
-    sensors = SensorModel(m, seed=s.seed + 1_000_003)
-    platform = PlatformMotion(cfg.sea, m.base_offset_m, s.seed)
-    e = m.base_offset_m
-    l1, l2 = m.link1_m, m.link2_m
-
+    period_s = 1.0 / c.rate_hz
     n_cycles = max(1, round(s.duration_s * c.rate_hz))
-    x = rig.equilibrium_state(s.q0)
-    p0 = platform.sample(np.array([0.0]))
-    q_meas, p_meas = sensors.measure(x)
-    est.update(q_meas)
-    law.capture_target(q_meas, (float(p0.heave_m[0]), 0.0, float(p0.pitch_rad[0]), 0.0))
-    # earth target from the true position (what the laser tracker would mark)
-    tx, ty = tool_point_earth(*forward_kinematics(x[0], x[1], x[2], l1, l2),
-                              float(p0.heave_m[0]), float(p0.pitch_rad[0]), e)
-    law.target = (tx, ty)
-
-    rows = np.empty((n_cycles, len(COLUMNS)))
-    chunk = max(1, int(c.rate_hz))  # one second of cycles per platform evaluation
+    clock = SimClock(start_s=-period_s, epoch_s=0.0)     # the first cycle's deadline is t = 0
+    rec = _Recorder(cfg, clock, n_cycles, progress)
+    mru = MruFilter(cfg.mru, clock=clock)
+    loop = ControlLoop(cfg, rec, mru, clock=clock)
+    rec.loop = loop
+    rec.offer_mru(0.0)                                   # the feed is there before the first cycle
+    tx, ty = rec.tool_point_earth_m()
+    rec.target = (tx, ty)
+    x0 = rec.x
+    loop.law.capture_target((x0[0], x0[1], x0[2]), rec.motion(0.0)[0], COMPENSATE)
+    loop.law.target = (tx, ty)                           # the true point, not the sensors' view of it
+    loop.mode = COMPENSATE
     wall0 = time.perf_counter()
-    k = 0
-    while k < n_cycles:
-        kn = min(n_cycles, k + chunk)
-        ps = platform.sample(np.arange(k, kn) * dt_c)
-        motion = zip(ps.heave_m.tolist(), ps.heave_rate_m_s.tolist(), ps.pitch_rad.tolist(),
-                     ps.pitch_rate_rad_s.tolist(), ps.pitch_acc_rad_s2.tolist(),
-                     ps.base_acc_x_m_s2.tolist(), ps.base_acc_y_m_s2.tolist())
-        block = []
-        t_k = k * dt_c
-        for h, hd, ph, phd, phdd, ax, ay in motion:
-            q_meas, p_meas = sensors.measure(x)
-            qd_est = est.update(q_meas)
-            u = law.step(q_meas, qd_est, (p_meas[0], p_meas[2], p_meas[4]),
-                         (p_meas[1], p_meas[3], p_meas[5]), (h, hd, ph, phd))
-            xe, ye = tool_point_earth(*forward_kinematics(x[0], x[1], x[2], l1, l2), h, ph, e)
-            xr = law.x_ref
-            block.append((t_k, h, hd, ph, phd, *x[0:12], u[0], u[1], u[2], x[12], x[13], x[14],
-                          xe, ye, xe - tx, ye - ty, xr[0], xr[1]))
-            base = (ph, phd, phdd, ax, ay)
-            for _ in range(n_sub):
-                rig.step(x, u, base)
-            t_k += dt_c
-        rows[k:kn] = block
-        k = kn
-        if progress is not None:
-            progress(k / n_cycles)
+    stats = loop.run((n_cycles + 1) * period_s)          # from t = -period: the wait for the first deadline, n cycles
     wall = time.perf_counter() - wall0
+    rows = rec.rows[:rec.k]
     summary = summarize(rows, m.q_min, m.q_max)
     summary["realtime_factor"] = summary["duration_s"] / wall if wall > 0 else float("inf")
     summary["wall_s"] = wall
     summary["seed"] = s.seed
     summary["null_space"] = c.null_space
+    summary["safe_state"] = loop.faults[0].text if loop.faults else None
+    summary["overruns"] = stats["overruns"]
     return SimResult(rows, summary, m.q_min, m.q_max)
+
+
+class _Recorder(SimHardware):
+    """SimHardware that feeds the loop's MRU filter a perfect sample at each cycle's start and
+    records one row of :data:`COLUMNS` per cycle (the true state at the cycle's start)."""
+
+    def __init__(self, cfg: Config, clock: SimClock, n_cycles: int,
+                 progress: Callable[[float], None] | None) -> None:
+        super().__init__(cfg, clock=clock)
+        self.loop: ControlLoop | None = None
+        self.rows = np.empty((n_cycles, len(COLUMNS)))
+        self.k = 0
+        self.target = (0.0, 0.0)
+        self._progress = progress
+        self._per_progress = max(1, int(cfg.controller.rate_hz))
+        self._seq = 0
+        m = cfg.manipulator
+        self._geom = (m.link1_m, m.link2_m, m.base_offset_m)
+
+    def offer_mru(self, t_s: float) -> None:
+        (h, hd, ph, phd), _ = self.motion(t_s)
+        self._seq += 1
+        self.loop.mru.offer({"t_s": t_s, "seq": self._seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
+                             "pitch_rate_rad_s": phd}, self.clock.monotonic())
+
+    def start_cycle(self) -> None:
+        super().start_cycle()
+        if self.k:
+            self.offer_mru(self.t_s)
+
+    def write(self, u: tuple[float, float, float], active: bool) -> None:
+        if not self._wrote and self.k < len(self.rows):
+            t = self.t_s
+            (h, hd, ph, phd), _ = self.motion(t)
+            x = self.x
+            l1, l2, e = self._geom
+            xe, ye = tool_point_earth(*forward_kinematics(x[0], x[1], x[2], l1, l2), h, ph, e)
+            cmd = u if active else (0.0, 0.0, 0.0)
+            law = self.loop.law
+            xr = law.x_ref if active else (math.nan, math.nan)
+            tx, ty = self.target
+            self.rows[self.k] = (t, h, hd, ph, phd, *x[0:12], cmd[0], cmd[1], cmd[2], x[12], x[13], x[14],
+                                 xe, ye, xe - tx, ye - ty, xr[0], xr[1])
+            self.k += 1
+            if self._progress is not None and self.k % self._per_progress == 0:
+                self._progress(self.k / len(self.rows))
+        super().write(u, active)
 
 
 def summarize(rows: np.ndarray, q_min, q_max) -> dict:
@@ -152,98 +173,3 @@ def summarize(rows: np.ndarray, q_min, q_max) -> dict:
         "spool_saturated_frac": float(sat.any(axis=1).mean()),
         "spool_saturated_frac_per_valve": [float(v) for v in sat.mean(axis=0)],
     }
-
-
-class SimHardware:
-    """Mock hardware for :class:`hil.gateway.loop.ControlLoop`: the rig model in virtual time.
-
-    Each ``write`` holds the spool commands for one control period and integrates
-    the rig over it; ``read`` returns the sensors' quantised, noisy readings.
-    ``clock`` is the loop's virtual clock (a :class:`hil.core.clock.SimClock` whose ``time()``
-    is ``t_s``): each ``write`` advances it by one period. ``silent`` names input frames (labels as
-    the device set's, "encoder1 TPDO1", ...: the shipped rig configuration's TPDOs)
-    that do not arrive (fault injection): as on the bus, they are reported missing,
-    and their signals keep the last value that arrived and are named in
-    ``Measurement.stale``. The valves report neutral unless commanded active.
-    ``faults`` (hil.link.faults.Fault records) are reported by every ``read`` until cleared.
-    """
-
-    def __init__(self, cfg: Config, platform: PlatformMotion | None = None, clock: SimClock | None = None) -> None:
-        m, s = cfg.manipulator, cfg.sim
-        self.cfg = cfg
-        self.clock = clock if clock is not None else SimClock(epoch_s=0.0)   # the loop's clock: t_s is its time
-        self.rig = RigModel(m, s.rig_step_s)
-        self.x = self.rig.equilibrium_state(s.q0)
-        self.sensors = SensorModel(m, seed=s.seed + 1_000_003)
-        self.platform = platform if platform is not None else PlatformMotion(cfg.sea, m.base_offset_m, s.seed)
-        self.period_s = 1.0 / cfg.controller.rate_hz
-        self.n_sub = round(self.period_s / s.rig_step_s)
-        self.t_s = 0.0
-        self.active = False
-        self.silent: set[str] = set()
-        self._silent_cycles: dict[str, int] = {}
-        self.faults: tuple[Fault, ...] = ()
-        from devices.config import default_rig_config
-
-        self.frames: dict[str, tuple[str, ...]] = {
-            f"{d.name} TPDO{p.number}": tuple(sig.name for sig in p.signals)
-            for d in default_rig_config().devices for p in d.tpdos}
-        self._last: dict[str, float] = {}          # signal -> last value that "arrived"
-
-    def motion(self, t_s: float):
-        """(h, h_dot, phi, phi_dot) and the base tuple for the rig at time t."""
-        p = self.platform.sample(np.array([t_s]))
-        mru = (float(p.heave_m[0]), float(p.heave_rate_m_s[0]), float(p.pitch_rad[0]), float(p.pitch_rate_rad_s[0]))
-        base = (float(p.pitch_rad[0]), float(p.pitch_rate_rad_s[0]), float(p.pitch_acc_rad_s2[0]),
-                float(p.base_acc_x_m_s2[0]), float(p.base_acc_y_m_s2[0]))
-        return mru, base
-
-    def tool_error_m(self, target: tuple[float, float]) -> float:
-        """True earth-frame distance of the tool point from ``target`` (m)."""
-        m = self.cfg.manipulator
-        (h, _, ph, _), _ = self.motion(self.t_s)
-        xe, ye = tool_point_earth(*forward_kinematics(self.x[0], self.x[1], self.x[2], m.link1_m, m.link2_m),
-                                  h, ph, m.base_offset_m)
-        return float(np.hypot(xe - target[0], ye - target[1]))
-
-    # --- the Hardware protocol
-    def start_cycle(self) -> None:
-        pass
-
-    def wait_inputs(self, timeout_s: float) -> bool:
-        return not self.silent
-
-    def reset_faults(self) -> str:
-        """No device to reset: the faults set in ``faults`` stay until cleared."""
-        return "no device reset"
-
-    def read(self):
-        from hil.gateway.loop import Measurement
-
-        q, p = self.sensors.measure(self.x)
-        spool = (self.x[12], self.x[13], self.x[14])
-        neutral = not self.active and all(abs(v) < 0.01 for v in spool)
-        for k in list(self._silent_cycles):
-            if k not in self.silent:
-                del self._silent_cycles[k]
-        for k in self.silent:
-            self._silent_cycles[k] = self._silent_cycles.get(k, 0) + 1
-        missing = {k: n * self.period_s for k, n in self._silent_cycles.items()}
-        now = dict(zip(SENSOR_READINGS, (*q, *p)))
-        stale: tuple[str, ...] = ()
-        if self.silent:
-            stale = tuple(n for k in self.silent for n in self.frames.get(k, ()) if n in now)
-            for n in stale:
-                now[n] = self._last.get(n, float("nan"))
-        self._last.update(now)
-        return Measurement(tuple(now[n] for n in JOINTS), tuple(now[n] for n in PRESSURES_A),
-                           tuple(now[n] for n in PRESSURES_B), now[SUPPLY], spool, missing, self.faults, neutral, stale)
-
-    def write(self, u: tuple[float, float, float], active: bool) -> None:
-        self.active = active
-        cmd = u if active else (0.0, 0.0, 0.0)
-        _, base = self.motion(self.t_s)
-        for _ in range(self.n_sub):
-            self.rig.step(self.x, cmd, base)
-        self.t_s += self.period_s
-        self.clock.run_until(self.clock.monotonic() + self.period_s)   # the cycle's time has passed

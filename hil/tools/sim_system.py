@@ -14,9 +14,8 @@ gateway's :class:`hil.gateway.mru.MruFilter`. Every random draw comes from the s
 state, sensor noise, the devices' SYNC answer times, the fault rules), so a seed, a rig, a
 configuration and a schedule give the same run, frame for frame: ``trace_sha256`` hashes
 every frame on the wire with its wire time and every telemetry sample.
-
-``can=False`` puts :class:`hil.tools.sim_hardware.SimHardware` (the rig model read and
-written directly, no frames) under the same loop: ``hil sim`` without ``--can``.
+``hil sim`` without ``--can`` runs the same loop on the mock hardware instead
+(:mod:`hil.tools.sim`).
 """
 
 from __future__ import annotations
@@ -49,11 +48,8 @@ from simulated_bus.rig_faults import apply_rig_fault
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.simbus import SimChannel
 
-__all__ = ["ANSWER_SEED_OFFSET", "SENSOR_SEED_OFFSET", "SimSystem"]
+__all__ = ["ANSWER_SEED_OFFSET", "SimSystem"]
 
-SENSOR_SEED_OFFSET = 1_000_003
-"""The sensors' noise stream is seeded with ``sim.seed + SENSOR_SEED_OFFSET`` (the sea state with
-``sim.seed`` itself): two independent streams from one seed."""
 ANSWER_SEED_OFFSET = 2_000_029
 """The devices' SYNC answer times are drawn from ``seed + ANSWER_SEED_OFFSET``."""
 TRACKER_HZ = 50.0          # the laser tracker's rate (simulated_bus.tracker)
@@ -68,7 +64,7 @@ class SimSystem:
     checks of ``hil explore`` hang there.
     """
 
-    def __init__(self, cfg: Config, rig: RigConfig | None = None, seed: int | None = None, can: bool = True,
+    def __init__(self, cfg: Config, rig: RigConfig | None = None, seed: int | None = None,
                  schedule: Iterable[Event] = (), answer_span_s: tuple[float, float] = ANSWER_TIME_S,
                  mru_rate_hz: float = 100.0, start_mode: str | None = COMPENSATE,
                  observe: Callable[[float, SimSystem], None] | None = None, keep_samples: bool = True) -> None:
@@ -76,9 +72,8 @@ class SimSystem:
             cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, seed=int(seed)))
         self.seed = cfg.sim.seed
         self.rig = rig if rig is not None else default_rig_config()
-        self.can = can
         self.clock = clock = SimClock()
-        self.cfg = live_config(cfg, self.rig) if can else cfg
+        self.cfg = live_config(cfg, self.rig)
         self.platform = PlatformMotion(cfg.sea, cfg.manipulator.base_offset_m, self.seed)
         self.health: list[dict] = []
         self.rec: dict[str, list[tuple[float, dict]]] = {"state": [], "tracker": [], "mru": []}
@@ -94,21 +89,14 @@ class SimSystem:
         self.mru_rate_hz = mru_rate_hz
         self.mru_undecodable = 0
         self._mru_seq = 0
-        self.channel: SimChannel | None = None
-        self.runner: RigRunner | None = None
-        if can:
-            self.channel = SimChannel(clock, self.rig.bus.bitrate, self.rig.bus.channel)
-            self.runner = RigRunner(self.rig, self.cfg, bus=self.channel.bus("rig"), platform=self.platform,
-                                    epoch_s=clock.epoch_s, clock=clock,
-                                    answer_delay_s=answer_time(self.seed + ANSWER_SEED_OFFSET, answer_span_s))
-            self.hw = DeviceSetHardware(self._new_devices(start=False), reopen=self._new_devices,
-                                        on_event=self._health, clock=clock)
-        else:
-            from hil.tools.sim_hardware import SimHardware
-
-            self.hw = SimHardware(self.cfg, self.platform, clock)
+        self.channel = SimChannel(clock, self.rig.bus.bitrate, self.rig.bus.channel)
+        self.runner = RigRunner(self.rig, self.cfg, bus=self.channel.bus("rig"), platform=self.platform,
+                                epoch_s=clock.epoch_s, clock=clock,
+                                answer_delay_s=answer_time(self.seed + ANSWER_SEED_OFFSET, answer_span_s))
+        self.hw = DeviceSetHardware(self._new_devices(start=False), reopen=self._new_devices,
+                                    on_event=self._health, clock=clock)
         self.loop = ControlLoop(self.cfg, self.hw, self.mru, publish=self._state, publish_health=self._health,
-                                clock=clock, extra_telemetry=self._counters if can else None)
+                                clock=clock, extra_telemetry=self._counters)
         self.schedule = sorted(schedule, key=lambda e: e.t_s)
         self.applied: list[dict] = []          # each scheduled event with its answer
 
@@ -129,8 +117,8 @@ class SimSystem:
         return ds
 
     @property
-    def ds(self) -> DeviceSet | None:
-        return self.hw.ds if self.can else None
+    def ds(self) -> DeviceSet:
+        return self.hw.ds
 
     def _health(self, ev: dict) -> None:
         self.health.append(ev)
@@ -162,7 +150,7 @@ class SimSystem:
 
     def rig_state(self) -> list[float]:
         """The rig model's true state vector (joints, rates, pressures, spools)."""
-        return self.runner.x if self.can else self.hw.x
+        return self.runner.x
 
     def tool_earth_m(self) -> tuple[float, float]:
         """The true earth-frame tool point now (m): the laser tracker's reading."""
@@ -203,9 +191,9 @@ class SimSystem:
                 self._bus_link(body["op"] == "down")
                 ans = {"ok": True}
             else:
-                ans = self.channel.fault(body) if self.channel is not None else {"ok": False, "error": "no bus"}
+                ans = self.channel.fault(body)
         elif kind == "rig":
-            ans = apply_rig_fault(self.runner, body) if self.runner is not None else {"ok": False, "error": "no rig"}
+            ans = apply_rig_fault(self.runner, body)
         elif kind == "mru":
             spec = parse_fault(body)
             self.mru_inject.set(spec, self.clock.time())
@@ -228,12 +216,11 @@ class SimSystem:
         """Power the rig up, bring the devices up over CAN (SDO, NMT), and start the feeds."""
         clock = self.clock
         clock.call_every(1.0 / self.mru_rate_hz, self._mru_tick, "mru")
-        if self.can:
-            self.runner.start()
-            ds = self.hw.ds
-            ds.open(listen_s=self.rig.gateway.listen_before_start_s)
-            ds.start_up()
-            ds.receive_inline()
+        self.runner.start()
+        ds = self.hw.ds
+        ds.open(listen_s=self.rig.gateway.listen_before_start_s)
+        ds.start_up()
+        ds.receive_inline()
         clock.call_every(1.0 / TRACKER_HZ, self._tracker_tick, "tracker")
         for ev in self.schedule:
             clock.call_at(ev.t_s, lambda ev=ev: self.apply(ev))
@@ -260,23 +247,21 @@ class SimSystem:
         return self.summary(stats, duration_s, wall_s)
 
     def stop(self) -> None:
-        if self.can:
-            ds = self.hw.ds
-            for _ in range(3):            # neutral, as GatewayProcess closes
-                ds.sync()
-                ds.wait(0.01)
-                ds.neutral()
-            self.clock.sleep(0.01)
-            ds.close()
-            self.runner.stop()
-            for bus in list(self.channel.buses):
-                bus.shutdown()
+        ds = self.hw.ds
+        for _ in range(3):                # neutral, as GatewayProcess closes
+            ds.sync()
+            ds.wait(0.01)
+            ds.neutral()
+        self.clock.sleep(0.01)
+        ds.close()
+        self.runner.stop()
+        for bus in list(self.channel.buses):
+            bus.shutdown()
 
     @property
     def trace_sha256(self) -> str:
         h = self._hash.copy()
-        if self.channel is not None:
-            h.update(self.channel.trace.digest())
+        h.update(self.channel.trace.digest())
         return h.hexdigest()
 
     def summary(self, stats: dict, duration_s: float, wall_s: float) -> dict:
@@ -287,15 +272,13 @@ class SimSystem:
             out[k] = stats.get(k)
         out["faults"] = [f.text for f in self.loop.faults]
         out["mru_rejected"] = dict(self.mru.rejected)
-        if self.can:
-            out["bus"] = {"interface": "simulated", "channel": self.rig.bus.channel, **self.ds.stats.as_dict(),
-                          **self.channel.counters()}
-            budget = cycle_budget(self.rig)
-            out["wire_floor_us"] = round(budget.wire_floor_s * 1e6, 1)
+        out["bus"] = {"interface": "simulated", "channel": self.rig.bus.channel, **self.ds.stats.as_dict(),
+                      **self.channel.counters()}
+        out["wire_floor_us"] = round(cycle_budget(self.rig).wire_floor_s * 1e6, 1)
         out["health_events"] = [e["event"] for e in self.health]
         out["schedule"] = self.applied
         out["seed"] = self.seed
-        out["can"] = self.can
+        out["can"] = True
         out["sim_s"] = duration_s
         out["wall_s"] = wall_s
         out["realtime_factor"] = duration_s / wall_s if wall_s > 0 else math.inf
@@ -303,7 +286,7 @@ class SimSystem:
         return out
 
 
-def run_once(cfg: Config, rig: RigConfig | None, seed: int, duration_s: float, can: bool = True,
+def run_once(cfg: Config, rig: RigConfig | None, seed: int, duration_s: float,
              schedule: Iterable[Event] = ()) -> dict[str, Any]:
     """One run; the summary."""
-    return SimSystem(cfg, rig, seed, can=can, schedule=schedule).run(duration_s)
+    return SimSystem(cfg, rig, seed, schedule=schedule).run(duration_s)

@@ -1,4 +1,4 @@
-"""``hil sim``: the tool-point law against the rig model, offline, as fast as the machine allows."""
+"""``hil sim``: the gateway's control loop against the rig model, in virtual time, as fast as the machine allows."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-DESCRIPTION = ("Run the tool-point law against the simulated rig under the platform motion, "
-               "as fast as the machine allows, and print the compensation summary. "
+DESCRIPTION = ("Run the gateway's control loop (the tool-point law, its input checks, degraded mode and safe "
+               "state) against the simulated rig under the platform motion, in virtual time, as fast as the "
+               "machine allows, and print the compensation summary. "
                "With --can the whole product runs on one simulated clock: the gateway's control loop "
                "and CANopen master, the simulated devices and rig, the CAN wire and the MRU feed, in "
                "virtual time, deterministic by --seed (--json prints trace_sha256, a hash of every frame "

@@ -21,13 +21,12 @@ from hil.model.params import Config
 from simulated_bus.batch_rig import BatchRig, BatchSensors
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
-from simulated_bus.sensors import NOISE_DRAWS_PER_READING
+from simulated_bus.sensors import NOISE_DRAWS_PER_READING, SENSOR_SEED_OFFSET
 
 __all__ = ["batch_run", "run_batch", "run_each", "run_one", "trim_summary"]
 
 log = logging.getLogger(__name__)
 
-SENSOR_SEED_OFFSET = 1_000_003
 """run_sim's sensor noise generator is seeded with sim.seed + this (hil.tools.sim)."""
 
 
@@ -149,7 +148,7 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
         return sensors.measure(q, pa, pb, noise[noise_idx, k_meas, :].T)
 
     with np.errstate(all="ignore"):
-        q_prev, _, _ = measure(0)
+        q_prev = None                    # the estimator has no estimate before its second reading
         chunk = max(1, int(rate))
         k = 0
         while k < n_cycles:
@@ -159,8 +158,9 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
                 kk = k + j
                 h, hd, ph, phd, phdd, aax, aay, xr1, xr2, xdr1, xdr2 = blk[:, j]
                 # sensors and velocity estimate
-                qm, pam, pbm = measure(kk + 1)
-                qd_est += alpha * ((qm - q_prev) * inv_dtc - qd_est)
+                qm, pam, pbm = measure(kk)
+                if q_prev is not None:
+                    qd_est += alpha * ((qm - q_prev) * inv_dtc - qd_est)
                 q_prev = qm
                 u = law.step(qm, qd_est, pam, pbm, xr1, xr2, xdr1, xdr2)
                 # statistics on the true state at the start of the cycle
