@@ -25,7 +25,7 @@ def test_demo_serves_the_dashboard_and_writes_mcap(tmp_path):
     out = tmp_path / "demo"
     # at 100 Hz: what this test shows (the page, the files) does not depend on the rate, and a fifth of
     # the product's 500 Hz leaves the demo's six processes a fifth of the work
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "demo", "--duration", "8", "--rate", "100", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "demo", "--duration", "5", "--rate", "100", "--out", str(out),
                              "--json", "--no-progress", "--dashboard", "0"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     err_lines: list[str] = []

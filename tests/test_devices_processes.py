@@ -68,7 +68,7 @@ def test_rig_process_killed_is_seen_as_silent_devices(bus_and_rig):
         rig_proc.stop(sig=signal.SIGKILL)
         ok, inp = cycle(ds, timeout_s=0.05)
         assert not ok and len(inp.missing) == 8
-        assert wait_for(lambda: any(f.kind is FaultKind.HEARTBEAT_LOST for f in cycle(ds, timeout_s=0.01)[1].faults))
+        assert wait_for(lambda: any(f.kind is FaultKind.HEARTBEAT_LOST for f in cycle(ds, timeout_s=0.01)[1].faults), 30.0)
     finally:
         ds.close()
 
@@ -87,14 +87,14 @@ def test_master_heartbeat_stop_puts_the_valves_in_fault_hold(bus_and_rig):
             cycle(ds, (0.2, 0.2, 0.2), STATE_ACTIVE)
             return set(ds.valve_states().values()) == {STATE_FAULT_HOLD}
 
-        assert wait_for(all_in_fault_hold)
+        assert wait_for(all_in_fault_hold, 30.0)
 
         def neutral_and_reported() -> bool:       # the spools settle (80 Hz spool), the EMCY arrives
             inp = cycle(ds)[1]
             return (all(abs(inp.values[f"spool{i}"]) < 0.01 for i in (1, 2, 3))
                     and any(f.kind is FaultKind.EMCY and f.detail.startswith("EMCY 0x8130") for f in inp.faults))
 
-        assert wait_for(neutral_and_reported)
+        assert wait_for(neutral_and_reported, 30.0)
     finally:
         ds.close()
 

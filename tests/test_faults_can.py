@@ -49,6 +49,7 @@ from simulated_bus.system import PROCESS_ORDER, System, wait_for
 from simulated_bus.vbus import VirtualBusServer
 
 RIG = "fcan"
+START_S = 120.0          # a bound on one process's start-up (a loaded machine starts them slowly)
 ENC1, PRESS1 = 0x18B, 0x18E
 POT3 = 0x18D
 EMCY_SETPOINT, EMCY_HEARTBEAT = 0x8250, 0x8130
@@ -221,7 +222,7 @@ def _ready(s: System) -> None:
     rule or injection, no silent device in the rig, a state from the gateway running now."""
     for name in PROCESS_ORDER:
         if not s.alive(name):
-            s.start_process(name)
+            s.start_process(name, START_S)
     assert s.bus_fault({"op": "clear"})["ok"]
     st: dict = {}
 
@@ -359,7 +360,7 @@ def test_counts_and_nothing_lost(system):
         assert published - len(last) <= lost["dropped"] + lost["errors"], (len(last), published, lost)
     finally:
         if not s.alive("gateway"):
-            s.start_process("gateway")
+            s.start_process("gateway", START_S)
 
 
 def test_the_frame_recording_holds_every_frame_the_gateway_received(system):
@@ -384,7 +385,7 @@ def test_the_frame_recording_holds_every_frame_the_gateway_received(system):
         assert counted <= received <= gw["frames_out"], (counted, received, gw["frames_out"])
     finally:
         if not s.alive("gateway"):
-            s.start_process("gateway")
+            s.start_process("gateway", START_S)
 
 
 def test_the_bus_killed_and_restarted(system):
@@ -403,7 +404,7 @@ def test_the_bus_killed_and_restarted(system):
     assert wait_for(lambda: s.operator.health_since(t_kill, "bus_lost"), 30.0)
     n = _cycles(s)
     assert wait_for(lambda: _cycles(s) > n + 100, 30.0)              # the loop and its Zenoh side go on
-    s.start_process("bus")                                            # same port
+    s.start_process("bus", START_S)                                            # same port
     assert wait_for(lambda: s.rig_fault({"op": "status"})["reconnects"] > reconnects0, 30.0)   # the rig by itself
     assert wait_for(lambda: s.operator.health_since(t_kill, "bus_back"), 30.0)
     assert wait_for(lambda: s.watch.connections > connections0, 30.0)
@@ -435,5 +436,5 @@ def test_gateway_sigkill_valves_go_neutral_by_their_own_watchdogs(system):
         assert wait_for(lambda: [d for d in s.operator.tracker_between(t, math.inf)
                                  if all(abs(u) < 0.01 for u in d["spool"])], 30.0)       # spools neutral in the rig
     finally:
-        s.start_process("gateway")
+        s.start_process("gateway", START_S)
     assert s.compensate(30.0), s.operator.last_state().get("faults")

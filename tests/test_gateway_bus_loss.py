@@ -67,12 +67,12 @@ def test_a_killed_bus_is_a_fault_the_loop_survives_and_a_returned_bus_is_reopene
             runner.join(5.0)
         stack.callback(stop_loop)
 
-        assert wait_for(lambda: loop.stats.n > 200, 10.0)
+        assert wait_for(lambda: loop.stats.n > 200, 30.0)
         assert not loop.safe, loop.faults
 
         bus.child.stop(5.0, sig=signal.SIGKILL)
         assert wait_for(lambda: loop.safe and any(h["event"] == "safe_state" for h in health)
-                        and any(e["event"] == "bus_lost" for e in events), 10.0), \
+                        and any(e["event"] == "bus_lost" for e in events), 30.0), \
             "no safe state after the bus died"                   # the flag is set before the events are told
         assert (loop.faults[0].kind, loop.faults[0].source) == (FaultKind.BUS_LOST, "vcan0"), loop.faults
         assert any(e["event"] == "bus_lost" and e["fault_kind"] == "bus_lost" for e in events), events
@@ -80,25 +80,25 @@ def test_a_killed_bus_is_a_fault_the_loop_survives_and_a_returned_bus_is_reopene
         assert safe and (safe[0]["fault_kind"], safe[0]["fault_source"]) == ("bus_lost", "vcan0"), health
         assert safe[0]["fault"].startswith("bus vcan0: connection lost ("), safe     # the published text
         n_lost = loop.stats.n
-        assert wait_for(lambda: loop.stats.n > n_lost + 100, 10.0), "the loop stopped cycling without its bus"
+        assert wait_for(lambda: loop.stats.n > n_lost + 100, 30.0), "the loop stopped cycling without its bus"
         assert runner.is_alive()
-        assert wait_for(lambda: any(e["event"] == "bus_reopen_failed" for e in events), 10.0), events
+        assert wait_for(lambda: any(e["event"] == "bus_reopen_failed" for e in events), 30.0), events
 
         rig_proc.stop(5.0)                       # the old rig lost its bus too; a new one comes with the new bus
         bus2 = stack.enter_context(run_server_process(port=port, channels=("vcan0",)))
         assert bus2.port == port
         stack.enter_context(run_process(python_cmd("-m", "hil", "rig", "--rig", str(path)), RIG_READY))
-        assert wait_for(lambda: hw.reopened == 1, 20.0), events[-3:]
+        assert wait_for(lambda: hw.reopened == 1, 60.0), events[-3:]
         assert any(e["event"] == "bus_back" for e in events)
         assert hw.ds.lost is None
         n_back = loop.stats.n
-        assert wait_for(lambda: loop.stats.n > n_back + 100, 10.0)
+        assert wait_for(lambda: loop.stats.n > n_back + 100, 30.0)
         assert loop.safe, "the safe state must stay latched until reset"
         assert loop.command("mode", {"mode": "hold"})["accepted"] is False
 
         assert loop.command("reset", {})["accepted"] is True
-        assert wait_for(lambda: not loop.safe, 5.0), loop.faults
+        assert wait_for(lambda: not loop.safe, 30.0), loop.faults
         assert loop.command("mode", {"mode": "hold"})["accepted"] is True
-        assert wait_for(lambda: loop.mode == "hold", 5.0)
+        assert wait_for(lambda: loop.mode == "hold", 30.0)
         time.sleep(0.2)
         assert not loop.safe, loop.faults

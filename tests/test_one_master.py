@@ -21,6 +21,7 @@ No timing assertions: waits are bounded polls (the timing figures are bench/one_
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import math
 import re
@@ -334,13 +335,16 @@ def test_a_second_gateway_refuses_and_the_first_is_undisturbed(system, tmp_path)
     t0 = _compensating(s)
     time.sleep(0.5)
     t1 = time.time()
-    same = _second_gateway(s, s.rig_path, RIG)                     # same bus, same rig name
-    other_name = _second_gateway(s, s.rig_path, "another")         # same bus, another rig name
     with VirtualBusServer(port=0) as empty:                        # an empty bus, the same rig name on Zenoh
         rig2 = tmp_path / "rig2.toml"
         rig2.write_text(s.rig_path.read_text(encoding="utf-8").replace(f"port = {s.bus_port}", f"port = {empty.port}"),
                         encoding="utf-8")
-        zenoh_only = _second_gateway(s, rig2, RIG)
+        # the three at once (each refuses before it sends anything: none can disturb another)
+        with concurrent.futures.ThreadPoolExecutor(3) as pool:
+            runs = [pool.submit(_second_gateway, s, s.rig_path, RIG),          # same bus, same rig name
+                    pool.submit(_second_gateway, s, s.rig_path, "another"),    # same bus, another rig name
+                    pool.submit(_second_gateway, s, rig2, RIG)]                # the empty bus, the same rig name
+            same, other_name, zenoh_only = (f.result() for f in runs)
         assert empty.stats()["channels"].get("vcan0", {}).get("frames", 0) == 0  # it refused before its first frame
     time.sleep(0.5)
     t2 = time.time()
