@@ -1,24 +1,32 @@
 """The device set's python-can bus: opening it (any interface, errors as one line that says
-what to check), the gateway's kernel filters, the cycle's frames sent back to back, and
-closing it.
+what to check), its kernel filters, the cycle's frames sent back to back, and closing it.
 
 The device set and the simulated rig open their bus here, so both sides of the bus read the
-same ``[bus]`` section of the rig file the same way.
+same ``[bus]`` section of the rig file the same way, and build their acceptance filters
+with the same :func:`can_filters`. :func:`python_can_socketcand_socket` is the one place
+that reads a private attribute of python-can (see there why).
 """
 
 from __future__ import annotations
 
 import logging
+import socket
 import threading
+from collections.abc import Iterable
 
 import can
 import canopen
 
-from devices.cia301 import cob_sdo_rx, cob_sdo_tx
+from devices.cia301 import COB_NMT, cob_sdo_rx, cob_sdo_tx
 from devices.config import RigConfig
 from devices.socketcand import SocketcandBus
 
-__all__ = ["BusOpenError", "disconnect", "gateway_filters", "open_bus", "send_frames"]
+__all__ = ["EVERY_HEARTBEAT", "SYNC_AND_EMCY", "BusOpenError", "can_filters", "disconnect", "gateway_filters",
+           "open_bus", "python_can_socketcand_socket", "send_frames", "server_closed"]
+
+#: (COB-id, mask) blocks of :func:`can_filters`: SYNC and EMCY 0x080-0x0FF, heartbeats 0x700-0x77F
+SYNC_AND_EMCY = (0x080, 0x780)
+EVERY_HEARTBEAT = (0x700, 0x780)
 
 _log = logging.getLogger(__name__)
 
@@ -104,11 +112,40 @@ def gateway_filters(rig: RigConfig) -> list[dict]:
     in the kernel and costs the gateway's Python nothing."""
     exact = {p.cob_id for d in rig.devices for p in (*d.tpdos, *d.rpdos)}
     exact |= {c for d in rig.devices for c in (cob_sdo_tx(d.node_id), cob_sdo_rx(d.node_id))}
-    out = [{"can_id": c, "can_mask": 0x7FF, "extended": False} for c in sorted(exact)]
-    out += [{"can_id": 0x000, "can_mask": 0x7FF, "extended": False},
-            {"can_id": 0x080, "can_mask": 0x780, "extended": False},
-            {"can_id": 0x700, "can_mask": 0x780, "extended": False}]
-    return out
+    return can_filters(sorted(exact) + [COB_NMT], (SYNC_AND_EMCY, EVERY_HEARTBEAT))
+
+
+def can_filters(exact: Iterable[int], blocks: Iterable[tuple[int, int]] = ()) -> list[dict]:
+    """python-can's ``can_filters`` for standard frames: each COB-id of ``exact`` alone (in
+    that order), then each ``(COB-id, mask)`` block, e.g. :data:`EVERY_HEARTBEAT`."""
+    out = [{"can_id": c, "can_mask": 0x7FF, "extended": False} for c in exact]
+    return out + [{"can_id": c, "can_mask": m, "extended": False} for c, m in blocks]
+
+
+def python_can_socketcand_socket(bus: can.BusABC) -> socket.socket | None:
+    """The TCP socket of python-can's own socketcand client (``can.interfaces.socketcand``),
+    None for any other bus.
+
+    python-can keeps it private (``__socket``, name-mangled) and reads the server's EOF as "no
+    frame", so a closed connection shows only on the socket itself. This is the one place of
+    the project that reads a private attribute of another package; if python-can renames it,
+    this returns None and a lost server is noticed by the next failed send instead."""
+    return getattr(bus, "_SocketCanDaemonBus__socket", None)
+
+
+def server_closed(bus: can.BusABC) -> bool:
+    """True if ``bus`` is python-can's socketcand client and its server has closed the connection
+    (EOF waiting on the socket) or the socket has failed; False otherwise, without consuming
+    anything."""
+    sock = python_can_socketcand_socket(bus)
+    if sock is None:
+        return False
+    try:
+        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except (BlockingIOError, InterruptedError):
+        return False
+    except OSError:
+        return True
 
 
 def send_frames(bus: can.BusABC, lock: threading.Lock, frames: list[tuple[int, bytes]],

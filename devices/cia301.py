@@ -8,6 +8,7 @@ import struct
 from dataclasses import dataclass
 
 __all__ = [
+    "COB_NMT",
     "EMCY_TEXT",
     "HB_BOOTUP",
     "HB_OPERATIONAL",
@@ -29,7 +30,11 @@ __all__ = [
     "decode_heartbeat",
     "encode_emcy",
     "nmt_frame",
+    "service_cob_ids",
 ]
+
+COB_NMT = 0x000
+"""The NMT command's COB-id (the master's, to every node)."""
 
 NMT_START = 0x01
 NMT_STOP = 0x02
@@ -88,6 +93,11 @@ def cob_sdo_tx(node_id: int) -> int:
 def cob_sdo_rx(node_id: int) -> int:
     """Client -> server (requests to the device)."""
     return 0x600 + node_id
+
+
+def service_cob_ids(node_id: int) -> tuple[int, int, int, int]:
+    """The COB-ids of a node's own services: EMCY, SDO answer, SDO request, heartbeat."""
+    return cob_emcy(node_id), cob_sdo_tx(node_id), cob_sdo_rx(node_id), cob_heartbeat(node_id)
 
 
 def nmt_frame(command: int, node_id: int = 0) -> bytes:

@@ -15,6 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from devices.cia301 import service_cob_ids
 from hil.model.errors import ConfigError, short_repr, unknown_key_message
 from hil.model.signals import REQUIRED_INPUTS, SPOOL_COMMANDS
 from hil.model.values import is_int, is_number
@@ -388,7 +389,7 @@ def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
             raise ConfigError(f"devices.{d.name}.node_id: {d.node_id} is already used by {ids[d.node_id]}")
         ids[d.node_id] = f"devices.{d.name}"
     for other in ids:
-        if gw.sync_cob_id in (0x80 + other, 0x580 + other, 0x600 + other, 0x700 + other):
+        if gw.sync_cob_id in service_cob_ids(other):
             raise ConfigError(f"gateway.sync_cob_id: 0x{gw.sync_cob_id:03X} collides with the EMCY/SDO/heartbeat "
                               f"COB-ids of node {other}")
     cobs: dict[int, str] = {gw.sync_cob_id: "gateway.sync_cob_id"}
@@ -400,7 +401,7 @@ def parse_rig_config(raw: dict[str, Any]) -> RigConfig:
                 if p.cob_id in cobs:
                     raise ConfigError(f"{w}: 0x{p.cob_id:03X} is already used by {cobs[p.cob_id]}")
                 for other in ids:
-                    if p.cob_id in (0x80 + other, 0x580 + other, 0x600 + other, 0x700 + other):
+                    if p.cob_id in service_cob_ids(other):
                         raise ConfigError(f"{w}: 0x{p.cob_id:03X} collides with the EMCY/SDO/heartbeat "
                                           f"COB-ids of node {other}")
                 cobs[p.cob_id] = w

@@ -1,6 +1,6 @@
 """The simulated rig's files for ``hil demo``, its by-hand recipe, the test harness
 (:mod:`simulated_bus.system`) and the benches: the shipped ``devices/data/rig.toml`` moved onto a
-virtual bus's port (or another python-can interface), with the watchdogs of a shared VM, and
+virtual bus's port (or another python-can interface), with the watchdogs of a shared machine, and
 ``hil/data/demo.toml``'s tolerant overrides as tables and as TOML text.
 """
 
@@ -15,21 +15,21 @@ __all__ = ["DEMO_DEVICE_HEARTBEAT", "DEMO_RIG_REPLACEMENTS", "demo_overrides", "
            "to_toml"]
 
 
-#: the valves' watchdogs raised to match demo.toml's tolerance of VM stalls, and the SDO answer
-#: timeout of the start-up (a loaded 2-core machine holds the simulated nodes up for longer than
-#: the product's 0.5 s): rig.toml text replacements
+#: the valves' watchdogs raised to match demo.toml's tolerance of a shared machine's stalls, and
+#: the SDO answer timeout of the start-up (a loaded machine can hold the simulated nodes up for
+#: longer than the product's 0.5 s): rig.toml text replacements
 DEMO_RIG_REPLACEMENTS = {"setpoint_timeout_ms = 100": "setpoint_timeout_ms = 400",
                          "consumer_heartbeat_ms = 200": "consumer_heartbeat_ms = 600",
                          "sdo_timeout_s = 0.5": "sdo_timeout_s = 2.0"}
 
 #: ``hil demo`` and its by-hand recipe also slow the devices' heartbeats from 100 to 200 ms: the
-#: gateway calls a device silent after 3 periods, and 300 ms was seen to pass on a 2-core VM at a
-#: load of 30 (one minute by hand: "devices.pot3: heartbeat silent for more than 300 ms")
+#: gateway calls a device silent after 3 periods, and a loaded shared machine can stall a process
+#: for longer than 3 x 100 ms
 DEMO_DEVICE_HEARTBEAT = (r"(?m)^heartbeat_ms = 100\b", "heartbeat_ms = 200")
 
 
 def demo_overrides() -> dict:
-    """hil/data/demo.toml as override tables (the demo's tolerance of a shared VM)."""
+    """hil/data/demo.toml as override tables (the demo's tolerance of a shared machine's stalls)."""
     return tomllib.loads(resources.files("hil").joinpath("data", "demo.toml").read_text(encoding="utf-8"))
 
 

@@ -1,4 +1,4 @@
-"""MRU fault injection for the Stewart platform simulator (issue 5, "Fault injection").
+"""MRU fault injection for the Stewart platform simulator: what a faulty MRU feed does to its samples.
 
 The platform simulator (simulated_bus.stewart) passes every sample it would publish
 through a :class:`MruFaultInjector`, which turns it into zero or more messages to put

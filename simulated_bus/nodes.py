@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import canopen
 
-from devices.cia301 import HB_OPERATIONAL, cob_heartbeat, encode_emcy
+from devices.cia301 import HB_OPERATIONAL, cob_emcy, cob_heartbeat, encode_emcy
 from devices.config import VALVE_CONTROL_WORD, VALVE_SETPOINT, VALVE_SPOOL_ACTUAL, VALVE_STATUS_WORD, Device, RigConfig
 from devices.deviceset import eds_path, send_frames
 from devices.valve import (
@@ -131,7 +131,7 @@ class SimulatedNode:
     def emcy(self, code: int, register: int = 0x11) -> None:
         """Send an EMCY frame; a bus that refuses it (down, reconnecting) is counted, not raised."""
         try:
-            self.network.send_message(0x80 + self.dev.node_id, encode_emcy(code, register))
+            self.network.send_message(cob_emcy(self.dev.node_id), encode_emcy(code, register))
         except Exception:  # noqa: BLE001 - the bus is down: a real node's frame would be lost too
             self.send_errors += 1
 

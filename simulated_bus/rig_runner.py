@@ -45,6 +45,8 @@ import can
 import canopen
 import numpy as np
 
+from devices.bus import EVERY_HEARTBEAT, can_filters, server_closed
+from devices.cia301 import COB_NMT, cob_sdo_rx
 from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
 from hil.core.clock import WALL, Clock
@@ -65,27 +67,25 @@ thread at a time, and the simulated devices answer SYNC from the bus thread: a m
 catching up (after a stall of the machine, or always on one too slow to keep real time,
 such as the emulated vcan guest) would otherwise hold the interpreter for its whole
 catch-up and take it back in the middle of an answer. Real devices answer SYNC from their
-own CAN controller, whatever their physics does. Here a tick of two steps takes about
-50 us, so only a catch-up longer than about 20 ms is interleaved."""
+own CAN controller, whatever their physics does. A slice holds many ordinary ticks, so only
+a catch-up is interleaved (a tick's cost: docs/benchmarks.md, "Figures behind constants")."""
 
 BASE_TABLE_S = 0.05
 """Span of one table of base motion (s). The table is computed while the model thread
-holds the interpreter, and a SYNC that arrives meanwhile waits for it: 51 samples take
-about 0.25 ms here, 201 samples (0.2 s) took 1.8 ms, longer than a 500 Hz cycle's
-answer window, for no saving (4.7 against 9.2 us a sample)."""
+holds the interpreter, and a SYNC that arrives meanwhile waits for it: the span is kept
+short enough that computing a table stays well inside a 500 Hz cycle's answer window, and a
+longer table saves nothing per sample (docs/benchmarks.md, "Figures behind constants")."""
 
 
 def device_filters(rig: RigConfig) -> list[dict]:
     """The acceptance filters of the simulated devices together (python-can's
     ``can_filters``; applied in the kernel on ``socketcan``): NMT (0x000), SYNC, the
-    valves' RPDOs, each node's SDO requests (0x600 + id) and the heartbeats (0x700-0x77F,
-    the valves consume the master's), standard frames only."""
-    exact = {0x000, rig.gateway.sync_cob_id}
+    valves' RPDOs, each node's SDO requests and the heartbeats (0x700-0x77F, the valves
+    consume the master's), standard frames only."""
+    exact = {COB_NMT, rig.gateway.sync_cob_id}
     exact |= {p.cob_id for d in rig.devices for p in d.rpdos}
-    exact |= {0x600 + d.node_id for d in rig.devices}
-    out = [{"can_id": c, "can_mask": 0x7FF, "extended": False} for c in sorted(exact)]
-    out.append({"can_id": 0x700, "can_mask": 0x780, "extended": False})
-    return out
+    exact |= {cob_sdo_rx(d.node_id) for d in rig.devices}
+    return can_filters(sorted(exact), (EVERY_HEARTBEAT,))
 
 
 class RigRunner:
@@ -197,16 +197,8 @@ class RigRunner:
         if net.notifier is not None and net.notifier.exception is not None:
             return True
         # devices.socketcand's client raises on EOF (the notifier stops with it); python-can's
-        # own socketcand client reads EOF as "no frame", so peek at its socket
-        sock = getattr(self._bus, "_SocketCanDaemonBus__socket", None)
-        if sock is None:
-            return False
-        try:
-            return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
-        except (BlockingIOError, InterruptedError):
-            return False
-        except OSError:
-            return True
+        # own socketcand client reads EOF as "no frame": devices.bus peeks at its socket
+        return server_closed(self._bus)
 
     def _server_listening(self) -> bool:
         opts = self.rig.bus.options

@@ -50,7 +50,7 @@ __all__ = ["PROCESS_ORDER", "SETTLE_HOLD_S", "SETTLE_MM", "SETTLE_TIMEOUT_S", "T
 SETTLE_MM, SETTLE_HOLD_S, SETTLE_TIMEOUT_S = 0.5, 1.0, 20.0   # a settled arm (System.settle): mm, s, s
 VALVE_TPDO_IDS = (0x195, 0x196, 0x197)
 
-#: hil/data/demo.toml's tolerance of VM stalls (see its comment), as override tables.
+#: hil/data/demo.toml's tolerance of a shared machine's stalls (see its comment), as override tables.
 TOLERANT_CONTROL: dict[str, dict[str, Any]] = demo_overrides()
 
 

@@ -1,6 +1,6 @@
-"""Issue 5, CAN side: the fault layer of the simulated rig and the virtual bus
-(simulated_bus.faults), and what of the gateway's designed reaction (docs/faults.md) needs
-real processes to be shown.
+"""Fault injection, CAN side: the fault layer of the virtual bus (simulated_bus.faults) and
+the simulated rig (simulated_bus.rig_faults), and what of the gateway's designed reaction
+(docs/faults.md) needs real processes to be shown.
 
 The reaction to each CAN-side fault (a silent sensor, all TPDOs of an id dropped, a share
 dropped, late TPDOs, a wrong DLC, garbage of the wrong length, an unknown-id flood, a valve

@@ -29,6 +29,7 @@ import time
 import can
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+from devices.bus import python_can_socketcand_socket
 from simulated_bus.vbus import quiet_socketcand_logger
 
 quiet_socketcand_logger()
@@ -46,7 +47,7 @@ def main() -> int:
     except (can.CanError, OSError) as exc:
         out({"error": f"{type(exc).__name__}: {exc}"})
         return 3
-    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+    sock = python_can_socketcand_socket(bus)
     out({"ready": True, "sockname": list(sock.getsockname()) if sock else None})
 
     frames: list[tuple[int, bool, str]] = []

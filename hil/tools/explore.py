@@ -16,7 +16,7 @@ Invariants (:class:`Checker`), every control cycle:
   every valve applies a neutral spool within the fault's bound (with the gateway's bus lost: by
   the valves' own setpoint watchdog), and stays so until reset;
 - ``excursion``: the true tool point's distance from its target, from a latching fault's onset
-  (while compensating steadily) to the safe state, within issue 17's bound for its kind;
+  (while compensating steadily) to the safe state, within the bound of docs/faults.md for its kind;
 - ``recovery``: after the faults end, ``reset`` leaves the safe state within RESET_WAIT_S and an
   accepted ``compensate`` is compensating again ``ramp_s`` + 1 s later, the tool point within
   :data:`RECOVERY_ERROR_M` of its target;
@@ -52,7 +52,7 @@ FIRST_FAULT_S = 5.0          # after the start-up and the compensate ramp
 RECOVERY_ERROR_M = 0.005     # the tool point within this of its target once compensation is back
 MAX_CYCLE_GAP_S = 1.0        # the loop cycles on, whatever its hardware does (virtual s)
 BUS_REOPEN_S = 2.5           # a lost bus is a fault this long for the recovery check: two reopen attempts
-#: issue 17's excursion bounds (mm) from the fault to the safe state, by fault kind (docs/faults.md)
+#: the excursion bounds (mm) from the fault to the safe state, by fault kind (docs/faults.md)
 EXCURSION_MM = {"sensor_silent": 1.0, "tpdo_drop_all": 3.0, "wrong_dlc": 2.0, "valve_emcy": 3.0,
                 "valve_reset": 3.0, "bus_down": 3.0}
 SENSORS = ("encoder1", "encoder2", "pot3", "pressure")
@@ -229,7 +229,8 @@ class Checker:
         self._valve_watchdog_s = max((d.setpoint_timeout_ms for d in rig.devices if d.profile == "cia408"),
                                      default=0) / 1000.0 + 0.002     # + the rig's tick
 
-    def _fail(self, invariant: str, t: float, detail: str) -> None:
+    def fail(self, invariant: str, t: float, detail: str) -> None:
+        """Record a violation of ``invariant`` at ``t`` (the first of each invariant is kept)."""
         if not any(v.invariant == invariant for v in self.violations):
             self.violations.append(Violation(invariant, t, detail))
             if invariant == self.stop_on and self.loop is not None:
@@ -246,10 +247,10 @@ class Checker:
             self.probe = ValveProbe(s.channel, s.rig)
         self.cycles += 1
         if self._t_prev == self._t_prev and t - self._t_prev > MAX_CYCLE_GAP_S:
-            self._fail("cycling", t, f"{t - self._t_prev:.3f} s between two cycles")
+            self.fail("cycling", t, f"{t - self._t_prev:.3f} s between two cycles")
         self._t_prev = t
         if self.probe.bad_count:
-            self._fail("spool_range", t, self.probe.bad[0])
+            self.fail("spool_range", t, self.probe.bad[0])
         # the safe state and neutral valves, from each latching fault on
         if loop.safe or loop.stopped:
             if self._safe_since is None:
@@ -261,7 +262,7 @@ class Checker:
         neutral = all(v.command == 0.0 for v in s.runner.valve_nodes)
         grace = self._valve_watchdog_s + 2e-3 if self._bus_lost_near(t) else 3 * period
         if self._safe_since is not None and t - self._safe_since > grace and not neutral:
-            self._fail("latch", t, f"in the safe state (or stopped) {1e3 * (t - self._safe_since):.1f} ms but "
+            self.fail("latch", t, f"in the safe state (or stopped) {1e3 * (t - self._safe_since):.1f} ms but "
                                    "a valve still applies a spool command")
         point = s.tool_earth_m()
         steady = loop.mode == COMPENSATE and self._comp_since is not None and \
@@ -284,9 +285,9 @@ class Checker:
             reset_between = any(o.onset_s < r <= t for r in self.resets)
             if o.latch_s is not None and not reset_between and o.onset_s + o.latch_s <= t < o.onset_s + o.latch_s + period:
                 if not (loop.safe or loop.stopped):
-                    self._fail("latch", t, f"{o.kind} at {o.onset_s:.3f} s: no safe state {1e3 * o.latch_s:.0f} ms on")
+                    self.fail("latch", t, f"{o.kind} at {o.onset_s:.3f} s: no safe state {1e3 * o.latch_s:.0f} ms on")
                 elif not neutral and (loop.safe or loop.stopped) and o.kind != "bus_down":
-                    self._fail("latch", t, f"{o.kind} at {o.onset_s:.3f} s: valves not neutral "
+                    self.fail("latch", t, f"{o.kind} at {o.onset_s:.3f} s: valves not neutral "
                                            f"{1e3 * o.latch_s:.0f} ms on")
             if o.excursion_mm is not None:
                 if k not in self._open and o.onset_s <= t < o.onset_s + period and steady \
@@ -298,7 +299,7 @@ class Checker:
                     if loop.safe or loop.stopped or t > o.onset_s + (o.latch_s or 0) + period:
                         peak = self._open.pop(k)
                         if 1e3 * peak > o.excursion_mm:
-                            self._fail("excursion", t, f"{o.kind} at {o.onset_s:.3f} s: {1e3 * peak:.3f} mm > "
+                            self.fail("excursion", t, f"{o.kind} at {o.onset_s:.3f} s: {1e3 * peak:.3f} mm > "
                                                        f"{o.excursion_mm} mm to the safe state")
         for item in done:
             self._live.remove(item)
@@ -311,18 +312,18 @@ class Checker:
         for r in self.resets:
             if r + RESET_WAIT_S + 1.0 <= t < r + RESET_WAIT_S + 1.0 + period and not self._active(r, 0.0) \
                     and not self._active(t, 0.0) and not self._faulted_after(r, t) and loop.safe:
-                self._fail("recovery", t, f"reset at {r:.3f} s: still in the safe state {RESET_WAIT_S + 1:g} s on")
+                self.fail("recovery", t, f"reset at {r:.3f} s: still in the safe state {RESET_WAIT_S + 1:g} s on")
         for c in self.compensates:
             due = c + self.cfg.loop.ramp_s + 1.0
             if due <= t < due + period and not self._faulted_after(c - 1.5, t) and self._accepted(s, c):
                 if loop.mode != COMPENSATE or loop.safe:
-                    self._fail("recovery", t, f"compensate at {c:.3f} s: mode {loop.mode}, safe {loop.safe} "
+                    self.fail("recovery", t, f"compensate at {c:.3f} s: mode {loop.mode}, safe {loop.safe} "
                                               f"{self.cfg.loop.ramp_s + 1:g} s on")
                 else:
                     tg = loop.law.target
                     err = math.hypot(point[0] - tg[0], point[1] - tg[1])
                     if err > RECOVERY_ERROR_M:
-                        self._fail("recovery", t, f"compensate at {c:.3f} s: tool point {1e3 * err:.2f} mm from "
+                        self.fail("recovery", t, f"compensate at {c:.3f} s: tool point {1e3 * err:.2f} mm from "
                                                   f"its target {self.cfg.loop.ramp_s + 1:g} s on")
 
     def _bus_lost_near(self, t: float) -> bool:
@@ -348,7 +349,7 @@ class Checker:
         w = ch.wire
         pending = len(w.pending) + len(w.inflight) + ch.delayed_pending
         if ch.sent + ch.injected != ch.delivered + ch.dropped_by_rule + w.drops + pending:
-            self._fail("accounted", s.clock.now_s, f"sent {ch.sent} + injected {ch.injected} != delivered "
+            self.fail("accounted", s.clock.now_s, f"sent {ch.sent} + injected {ch.injected} != delivered "
                                                    f"{ch.delivered} + dropped {ch.dropped_by_rule} + wire drops "
                                                    f"{w.drops} + pending {pending}")
 
@@ -379,7 +380,7 @@ def run_seed(cfg: Config, rig: RigConfig, seed: int, events: list[Event] | None 
         s.run(span_s)
         checker.finish(s)
     except Exception as exc:  # noqa: BLE001 - an exception anywhere is a violation, with its seed
-        checker._fail("cycling", s.clock.now_s, f"{type(exc).__name__}: {exc}")
+        checker.fail("cycling", s.clock.now_s, f"{type(exc).__name__}: {exc}")
     return SeedResult(seed, events, checker.violations, span_s, WALL.perf_counter() - w0, checker.cycles)
 
 
