@@ -97,8 +97,10 @@ def cycle_frames(rig, cfg) -> list[tuple[int, bytes]]:
 
 def frame_lines(frames: list[tuple[int, bytes]], stamp_s: float) -> bytes:
     """The virtual bus's ``< frame ID SECS.USECS HEX >`` lines for ``frames``."""
-    ts = b"%.6f" % stamp_s
-    return b"".join(b" ".join((b"< frame", b"%03X" % c, ts, d.hex().upper().encode(), b">")) for c, d in frames)
+    from simulated_bus.vbus_protocol import frame_line, stamp
+
+    ts = stamp(stamp_s)
+    return b"".join(frame_line(b"%03X" % c, ts, d.hex().upper().encode()) for c, d in frames)
 
 
 # ---------------------------------------------------------------------- the loopback server

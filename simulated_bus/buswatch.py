@@ -31,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from simulated_bus.vbus_client import raw_session
+from simulated_bus.vbus_protocol import parse_frame_line
 
 __all__ = ["BusFrame", "BusWatch"]
 
@@ -47,20 +48,6 @@ class BusFrame:
 def _is_kept(cob_id: int, valve_ids: frozenset[int]) -> bool:
     """EMCY (0x081-0x0FF), heartbeat / boot-up (0x701-0x77F), NMT (0x000) and valve TPDOs."""
     return cob_id == 0 or 0x081 <= cob_id <= 0x0FF or 0x701 <= cob_id <= 0x77F or cob_id in valve_ids
-
-
-def parse_frame_line(line: bytes) -> tuple[int, float, bytes] | None:
-    """``< frame ID SECS.USECS HEX `` (without ``>``) -> (id, t_s, data), or None if malformed."""
-    toks = line.split()
-    if len(toks) < 4 or toks[0] != b"<" or toks[1] != b"frame":
-        return None
-    try:
-        cob = int(toks[2], 16)
-        t_s = float(toks[3])
-        data = bytes.fromhex(toks[4].decode()) if len(toks) > 4 else b""
-    except (ValueError, UnicodeDecodeError):
-        return None
-    return cob, t_s, data
 
 
 class BusWatch:
@@ -176,7 +163,7 @@ class BusWatch:
                 if f is None:
                     bad += 1
                 else:
-                    parsed.append(f)
+                    parsed.append((f[0], f[2], f[3]))       # id, bus time, data
             with self.lock:
                 self.malformed += bad
                 self.frames += len(parsed)
