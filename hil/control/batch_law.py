@@ -18,6 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hil.control.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse, weighted_rates
+from hil.control.reference import reference_from_rotation
 from hil.model.params import Controller, Manipulator
 
 __all__ = ["BatchToolPointLaw", "compensation_references", "tool_points_earth"]
@@ -26,15 +27,7 @@ __all__ = ["BatchToolPointLaw", "compensation_references", "tool_points_earth"]
 def compensation_references(xt_m, yt_m, h_m, hd_m_s, phi_rad, phid_rad_s, e_m: float):
     """:func:`hil.control.reference.compensation_reference` (29)-(33) on arrays (broadcast):
     (x_ref1, x_ref2, x_ref1_dot, x_ref2_dot) in m and m/s, base frame."""
-    c, s = np.cos(phi_rad), np.sin(phi_rad)
-    px = xt_m + e_m * c
-    py = yt_m - h_m + e_m * s
-    pxd = -e_m * s * phid_rad_s
-    pyd = -(hd_m_s - e_m * c * phid_rad_s)
-    return (c * px + s * py,
-            -s * px + c * py,
-            phid_rad_s * (-s * px + c * py) + c * pxd + s * pyd,
-            phid_rad_s * (-c * px - s * py) - s * pxd + c * pyd)
+    return reference_from_rotation(np.cos(phi_rad), np.sin(phi_rad), xt_m, yt_m, h_m, hd_m_s, phid_rad_s, e_m)
 
 
 def tool_points_earth(x1_m, x2_m, h_m, phi_rad, e_m: float):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from math import cos, sin
 
-__all__ = ["compensation_reference"]
+__all__ = ["compensation_reference", "reference_from_rotation"]
 
 
 def compensation_reference(xt_m: float, yt_m: float, h_m: float, hd_m_s: float, phi_rad: float,
@@ -23,7 +23,13 @@ def compensation_reference(xt_m: float, yt_m: float, h_m: float, hd_m_s: float, 
     x_ref = A x_PA,  x_ref_dot = phi_dot B x_PA + A x_PA_dot      (29)-(31)
     Returns (x_ref1, x_ref2, x_ref1_dot, x_ref2_dot) in m and m/s.
     """
-    c, s = cos(phi_rad), sin(phi_rad)
+    return reference_from_rotation(cos(phi_rad), sin(phi_rad), xt_m, yt_m, h_m, hd_m_s, phid_rad_s, e_m)
+
+
+def reference_from_rotation(c, s, xt_m, yt_m, h_m, hd_m_s, phid_rad_s, e_m: float):
+    """:func:`compensation_reference` given ``c, s = cos(phi), sin(phi)``: the one definition of
+    (29)-(33), for Python floats (:mod:`hil.control.law`) and numpy arrays alike
+    (:mod:`hil.control.batch_law`, broadcast)."""
     px = xt_m + e_m * c
     py = yt_m - h_m + e_m * s
     pxd = -e_m * s * phid_rad_s
