@@ -12,13 +12,19 @@ this one instead, for what a control loop needs of its bus:
   without sleeping, which at real-time priority starves the machine);
 - a failed ``send`` raises :class:`can.CanOperationError`, not a bare ``OSError``;
 - frames are parsed as bytes, several per read, and :meth:`send_many` writes a
-  cycle's frames in one TCP write (the protocol allows back-to-back commands).
+  cycle's frames in one TCP write (the protocol allows back-to-back commands);
+- :meth:`SocketcandBus.arm` leaves frames in the virtual bus's transmit mailbox, to be sent
+  by the next SYNC on its wire without a round trip to this process, as a CANopen device's
+  controller sends a TPDO prepared before the SYNC (``hil bus`` only:
+  :mod:`simulated_bus.vbus_wire`); the SYNC that sent them arrives as a :class:`FiredFrame`.
 
 Protocol (socketcand rawmode): server ``< hi >``; client ``< open CH >``; server
 ``< ok >``; client ``< rawmode >``; server ``< ok >``; then the client sends
 ``< send ID DLC b0 b1 ... >`` and receives ``< frame ID SECS.USECS HEXDATA >``
 (an id of more than 3 hex digits is extended). Anything else the server sends
-(``< error ... >``, ``< ok >``) is counted in :attr:`SocketcandBus.other_lines`.
+(``< error ... >``, ``< ok >``) is counted in :attr:`SocketcandBus.other_lines`. The
+virtual bus's extensions: ``< arm TRIG NOT_BEFORE NOT_AFTER ID HEXDATA >``,
+``< disarm TRIG >``, and ``< fired ID SECS.USECS HEXDATA >`` (a frame line).
 """
 
 from __future__ import annotations
@@ -26,18 +32,38 @@ from __future__ import annotations
 import collections
 import select
 import socket
+import threading
 import time
 from collections.abc import Iterable
 
 import can
 
-__all__ = ["SocketcandBus", "format_send"]
+__all__ = ["FiredFrame", "SocketcandBus", "format_send"]
+
+_BYTE_SP = tuple(b"%x " % b for b in range(256))     # a data byte of a send command, and its space
+_new_message = can.Message.__new__
+
+
+class FiredFrame(can.Message):
+    """A received frame (a SYNC) that sent what this client had armed for it (``< fired ... >``)."""
+
+    __slots__ = ()
 
 
 def format_send(arbitration_id: int, data: bytes, extended: bool = False) -> bytes:
     """One ``< send ID DLC b0 ... >`` command (id %03X standard, %08X extended)."""
     ident = b"%08X" % arbitration_id if extended else b"%03X" % arbitration_id
-    return b"< send " + ident + b" %d " % len(data) + b"".join(b"%x " % b for b in data) + b">"
+    return b"< send %s %d %s>" % (ident, len(data), b"".join([_BYTE_SP[b] for b in data]))
+
+
+def _message(cls: type, stamp_s: float, can_id: int, extended: bool, data: bytearray, channel: str) -> can.Message:
+    """A received data frame, without python-can's constructor (its checks and copies cost more
+    than the parse): the fields it would set."""
+    m = _new_message(cls)
+    m.timestamp, m.arbitration_id, m.is_extended_id, m.data, m.dlc = stamp_s, can_id, extended, data, len(data)
+    m.channel, m.is_rx = channel, True
+    m.is_remote_frame = m.is_error_frame = m.is_fd = m.bitrate_switch = m.error_state_indicator = False
+    return m
 
 
 class SocketcandBus(can.BusABC):
@@ -51,12 +77,16 @@ class SocketcandBus(can.BusABC):
         handshake reply (s); a refused connection fails at once
     """
 
+    fired = 0            # frames received as ``< fired ... >``
+    arms = 0             # frames armed (:meth:`arm`)
+
     def __init__(self, channel: str = "vcan0", host: str = "127.0.0.1", port: int = 29536, tcp_tune: bool = True,
                  connect_timeout_s: float = 2.0, **kwargs) -> None:
         self.channel = channel
         self.channel_info = f"socketcand {channel}@{host}:{port}"
         self._where = f"socketcand {host}:{port} {channel}"
         self.other_lines = 0
+        self._send_lock = threading.Lock()   # one command at a time on the socket (heartbeat threads send too)
         self._frames: collections.deque[can.Message] = collections.deque()
         self._buf = b""
         self._closed = False
@@ -97,30 +127,43 @@ class SocketcandBus(can.BusABC):
     # ------------------------------------------------------------------ receive
 
     def _parse(self) -> None:
-        """Move every complete ``< frame ... >`` of the buffer to the frame queue."""
+        """Move every complete ``< frame ... >`` (and ``< fired ... >``) of the buffer to the frame queue."""
         buf = self._buf
-        start = 0
-        while True:
-            end = buf.find(b">", start)
-            if end < 0:
-                break
-            line = buf[start:end]
-            start = end + 1
+        if b">" not in buf:
+            if len(buf) > 4096:              # no '>' in 4 KiB: not the protocol; drop it
+                self.other_lines += 1
+                self._buf = b""
+            return
+        segs = buf.split(b">")
+        rest = segs.pop()
+        frames, channel = self._frames, self.channel
+        bad = 0
+        for line in segs:
             lt = line.find(b"<")
-            parts = line[lt + 1:].split() if lt >= 0 else []
-            if len(parts) < 3 or parts[0] != b"frame":
-                self.other_lines += 1
+            parts = line[lt + 1:].split() if lt >= 0 else ()
+            if len(parts) < 3 or len(parts) > 4:
+                bad += 1
                 continue
+            verb = parts[0]
+            if verb == b"frame":
+                cls = can.Message
+            elif verb == b"fired":
+                cls = FiredFrame
+                self.fired += 1
+            else:
+                bad += 1
+                continue
+            ident = parts[1]
             try:
-                ident = parts[1]
-                self._frames.append(can.Message(
-                    arbitration_id=int(ident, 16), is_extended_id=len(ident) > 3, timestamp=float(parts[2]),
-                    data=bytes.fromhex(parts[3].decode("ascii")) if len(parts) > 3 else b"",
-                    channel=self.channel, check=False))
-            except ValueError:
-                self.other_lines += 1
-        self._buf = buf[start:]
-        if len(self._buf) > 4096:            # no '>' in 4 KiB: not the protocol; drop it
+                frames.append(_message(cls, float(parts[2]), int(ident, 16), len(ident) > 3,
+                                       bytearray.fromhex(parts[3].decode("ascii")) if len(parts) > 3 else bytearray(),
+                                       channel))
+            except (ValueError, UnicodeDecodeError):
+                bad += 1
+        if bad:
+            self.other_lines += bad
+        self._buf = rest
+        if len(rest) > 4096:                 # no '>' in 4 KiB: not the protocol; drop it
             self.other_lines += 1
             self._buf = b""
 
@@ -150,7 +193,8 @@ class SocketcandBus(can.BusABC):
 
     def _write(self, payload: bytes) -> None:
         try:
-            self._sock.sendall(payload)
+            with self._send_lock:
+                self._sock.sendall(payload)
         except (OSError, ValueError) as exc:
             raise can.CanOperationError(f"{self._where}: send failed: {exc}") from exc
 
@@ -159,7 +203,24 @@ class SocketcandBus(can.BusABC):
 
     def send_many(self, frames: Iterable[tuple[int, bytes]]) -> None:
         """Send standard-id frames ``(cob_id, data)`` back to back in one TCP write."""
-        self._write(b"".join(format_send(c, d) for c, d in frames))
+        self._write(b"".join([format_send(c, d) for c, d in frames]))
+
+    def arm(self, trigger_id: int, not_before_s: float, not_after_s: float,
+            frames: Iterable[tuple[int, bytes]]) -> None:
+        """Leave standard frames ``(cob_id, data)`` in the virtual bus's transmit mailbox: the
+        first frame ``trigger_id`` that ends on its wire with a stamp in ``[not_before_s,
+        not_after_s]`` (s since the epoch, the stamps' clock) sends them at that instant, and
+        reaches this client as a :class:`FiredFrame`; they are dropped once the window has
+        passed. One TCP write. Only ``hil bus`` knows the command (another server ignores it or
+        answers with an error line, counted in :attr:`other_lines`)."""
+        head = b"< arm %03X %.6f %.6f " % (trigger_id, not_before_s, not_after_s)
+        lines = [head + b"%03X %s >" % (c, d.hex().encode() if d else b"-") for c, d in frames]
+        self.arms += len(lines)
+        self._write(b"".join(lines))
+
+    def disarm(self, trigger_id: int) -> None:
+        """Empty this client's mailbox for ``trigger_id``."""
+        self._write(b"< disarm %03X >" % trigger_id)
 
     def shutdown(self) -> None:
         if self._closed:

@@ -16,7 +16,7 @@ import time
 from collections.abc import Sequence
 
 from simulated_bus.vbus_client import DEFAULT_BITRATE, DEFAULT_HOST, DEFAULT_PORT, query_stats
-from simulated_bus.vbus_server import DEFAULT_QUEUE_FRAMES, VirtualBusServer
+from simulated_bus.vbus_server import DEFAULT_BURST_HOLD_S, DEFAULT_QUEUE_FRAMES, VirtualBusServer
 from simulated_bus.vbus_stats import format_stats
 
 __all__ = ["DESCRIPTION", "add_arguments", "build_parser", "main", "run"]
@@ -36,6 +36,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--no-wire-time", dest="wire_time", action="store_false",
                     help="deliver frames as fast as the sockets allow, without serialising them at the bitrate "
                          "in arbitration order (throughput tests)")
+    ap.add_argument("--burst-hold-us", type=float, default=DEFAULT_BURST_HOLD_S * 1e6, metavar="US",
+                    help="with wire time, frames back to back on the wire reach each client together when the wire "
+                         "falls idle, the first at most this long after its end (default "
+                         f"{DEFAULT_BURST_HOLD_S * 1e6:g}; 0: each frame at its own end)")
     ap.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
                     help="print the bus statistics every S seconds (default: never)")
     ap.add_argument("--queue-frames", type=int, default=DEFAULT_QUEUE_FRAMES, metavar="N",
@@ -79,7 +83,8 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
             print(note, file=sys.stderr, flush=True)
     try:
         server = VirtualBusServer(host=a.host, port=a.port, channels=a.channels, bitrate=a.bitrate,
-                                  queue_frames=a.queue_frames, wire_time=a.wire_time)
+                                  queue_frames=a.queue_frames, wire_time=a.wire_time,
+                                  burst_hold_s=a.burst_hold_us * 1e-6)
         server.start()
     except (ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)

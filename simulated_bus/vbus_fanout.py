@@ -33,9 +33,11 @@ _STATE_NAMES = {ST_HI: "handshake", ST_OPEN: "open", ST_RAW: "raw", ST_CLOSING: 
 
 
 class Channel:
-    """One channel: its raw clients in join order, its wire, and its running totals."""
+    """One channel: its raw clients in join order, its wire, the frames off the wire not yet
+    delivered, the clients' transmit mailboxes, and its running totals."""
 
-    __slots__ = ("bits", "clients", "frames", "frames_ext", "name", "wire")
+    __slots__ = ("armed", "bits", "clients", "expired", "fired", "frames", "frames_ext", "held", "mailboxes",
+                 "name", "wire")
 
     def __init__(self, name: str, wire: Wire | None = None) -> None:
         self.name = name
@@ -44,6 +46,12 @@ class Channel:
         self.frames = 0
         self.bits = 0                       # worst-case stuffed bits of those frames
         self.frames_ext = 0
+        self.held: list = []                # (t_end, item) off the wire, waiting for the end of their burst
+        # trigger id_hex -> [(client, not_before_s, not_after_s, id_hex, key, length, data_hex)], in arming order
+        self.mailboxes: dict[bytes, list[tuple]] = {}
+        self.fired: dict[int, list[Client]] = {}   # id() of a trigger frame's item -> clients it sent a mailbox of
+        self.armed = 0                      # mailbox frames sent by a trigger
+        self.expired = 0                    # mailbox frames dropped: their window passed
 
 
 class Client:
@@ -129,9 +137,11 @@ class Fanout:
         c.out.append((msg, 0))
         self.dirty.add(c)
 
-    def fanout(self, src: Client | None, ch: Channel, frames: list[bytes], bits: int, n_ext: int) -> None:
+    def fanout(self, src: Client | None, ch: Channel, frames: list[bytes], bits: int, n_ext: int,
+               variants: dict[Client, list[bytes]] | None = None) -> None:
         """Queue the frame lines ``frames`` (``bits`` in total, ``n_ext`` extended) from ``src``
-        (None: the bus itself) for every other raw client of ``ch``, and count them."""
+        (None: the bus itself) for every other raw client of ``ch``, and count them; a client
+        in ``variants`` gets its own lines for the same frames instead."""
         n = len(frames)
         if src is not None:
             src.frames_in += n
@@ -146,9 +156,12 @@ class Fanout:
                 continue
             space = qmax - c.pending
             if space >= n:
-                if blob is None:
-                    blob = b"".join(frames)
-                c.out.append((blob, n))
+                if variants and c in variants:
+                    c.out.append((b"".join(variants[c]), n))
+                else:
+                    if blob is None:
+                        blob = b"".join(frames)
+                    c.out.append((blob, n))
                 c.pending += n
                 c.frames_out += n
             else:

@@ -17,7 +17,11 @@ What python-can 4.6's client does, matched exactly:
   from extended; an empty payload gives two spaces before ``>``.
 * ``< echo >`` is answered with ``< echo >`` (as socketcand does).
 * extensions: ``< stats >`` or ``< fault JSON >`` sent instead of ``< open CH >``
-  is answered with one line of JSON and the server closes the connection.
+  is answered with one line of JSON and the server closes the connection; in raw mode
+  ``< arm TRIG NOT_BEFORE NOT_AFTER ID HEXDATA >`` and ``< disarm TRIG >`` fill and empty the
+  client's transmit mailbox (:mod:`simulated_bus.vbus_wire`), read by :func:`read_arm`, and
+  a trigger that sent the mailbox reaches its client as ``< fired ID SECS.USECS HEXDATA >``
+  (:func:`fired_line`).
 
 The frame line is built by :func:`frame_line` and parsed by :func:`parse_frame_line`, and
 nowhere else in the vbus modules, so the format has one definition. This module knows
@@ -32,7 +36,7 @@ from typing import Any
 from simulated_bus.wire import arbitration_key
 
 __all__ = ["ECHO", "GREETING", "MAX_LINE", "OK", "LineBuffer", "SendReader", "error_line", "fault_request",
-           "frame_line", "json_answer", "parse_frame_line", "split_segment", "stamp"]
+           "fired_line", "frame_line", "json_answer", "parse_frame_line", "read_arm", "split_segment", "stamp"]
 
 MAX_LINE = 512           # longest accepted line, bytes (a full 8-byte send is ~40)
 MAX_CACHED_IDS = 8192    # identifier tokens remembered by a SendReader before it starts afresh
@@ -71,6 +75,12 @@ def frame_line(id_hex: bytes, stamp_field: bytes, data_hex: bytes) -> bytes:
     two spaces before ``>``, as socketcand sends it).
     """
     return b" ".join((b"< frame", id_hex, stamp_field, data_hex, b">"))
+
+
+def fired_line(id_hex: bytes, stamp_field: bytes, data_hex: bytes) -> bytes:
+    """``< fired ID SECS.USECS HEXDATA >``: a frame line for the client whose transmit mailbox
+    this frame sent (:mod:`simulated_bus.vbus_wire`); the fields are :func:`frame_line`'s."""
+    return b" ".join((b"< fired", id_hex, stamp_field, data_hex, b">"))
 
 
 def parse_frame_line(line: bytes) -> tuple[int, bool, float, bytes] | None:
@@ -197,6 +207,27 @@ class SendReader:
         except KeyError:
             return None
         return idt[0], idt[1], idt[2], n, hexb
+
+
+def read_arm(toks: list[bytes]) -> tuple[bytes, float, float, bytes, int, int, bytes] | None:
+    """``toks`` of an ``arm TRIG NOT_BEFORE NOT_AFTER ID HEXDATA`` line -> ``(trigger id_hex,
+    not_before_s, not_after_s, id_hex, arbitration key, length, data_hex)``, or None if
+    malformed (standard ids only; HEXDATA ``-`` for no data, at most 8 bytes)."""
+    if len(toks) != 6:
+        return None
+    trig, ident = _parse_id(toks[1]), _parse_id(toks[4])
+    if trig is None or ident is None or trig[1] or ident[1]:
+        return None
+    try:
+        nb, na = float(toks[2]), float(toks[3])
+    except ValueError:
+        return None
+    hexb = b"" if toks[5] == b"-" else toks[5].upper()
+    if len(hexb) % 2 or len(hexb) > 16 or hexb.strip(_HEX):
+        return None
+    if not nb <= na:
+        return None
+    return trig[0], nb, na, ident[0], ident[2], len(hexb) // 2, hexb
 
 
 # ------------------------------------------------------------------ answers and extensions

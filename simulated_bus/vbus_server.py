@@ -1,9 +1,13 @@
 """The virtual bus server: its connections and the select loop that serves them, handing
 each client's lines to the protocol, the fault rules, the wires and the fan-out.
 
-One ``selectors`` loop in a background thread (no asyncio: less overhead per frame); per
-received chunk it parses every complete line, stamps the batch once and appends the joined
-batch to each receiver's queue, so the cost per frame is a few microseconds. It binds
+One ``select`` loop in a background thread (no asyncio, no ``selectors``: less overhead per
+wake-up); per received chunk it parses every complete line, stamps the batch once and appends
+the joined batch to each receiver's queue, so the cost per frame is a few microseconds. With
+wire time on it wakes only to deliver: a burst of frames back to back on the wire goes to each
+receiver in one write when the wire falls idle (at most ``burst_hold_s`` after the first of
+them ended; :mod:`simulated_bus.vbus_wire`), and a client's transmit mailbox (``< arm ... >``)
+is sent by its trigger's end on the wire without a round trip to the client. It binds
 127.0.0.1 unless told otherwise.
 
 Frames for a new raw client are held ``hold_s`` (default 50 ms) after its rawmode
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import select
 import selectors
 import socket
 import threading
@@ -43,6 +48,7 @@ from simulated_bus.vbus_protocol import (
     fault_request,
     frame_line,
     json_answer,
+    read_arm,
     split_segment,
     stamp,
 )
@@ -50,11 +56,60 @@ from simulated_bus.vbus_stats import SNAPSHOT_S, BusStats
 from simulated_bus.vbus_wire import BITS, advance_wires, next_wire_due, offer
 from simulated_bus.wire import Wire
 
-__all__ = ["DEFAULT_HOLD_S", "DEFAULT_QUEUE_FRAMES", "RECV_BYTES", "VirtualBusServer"]
+__all__ = ["DEFAULT_BURST_HOLD_S", "DEFAULT_HOLD_S", "DEFAULT_QUEUE_FRAMES", "MAILBOX_MAX", "RECV_BYTES",
+           "VirtualBusServer"]
 
 DEFAULT_QUEUE_FRAMES = 32768
 DEFAULT_HOLD_S = 0.05
-RECV_BYTES = 262144      # one recv per readable client per loop turn
+DEFAULT_BURST_HOLD_S = 0.001   # a burst's first frame waits at most this long for the rest (wire time on)
+MAILBOX_MAX = 256              # frames one trigger's mailbox holds on a channel (the oldest expire first)
+RECV_BYTES = 65536       # one recv per readable client per loop turn
+
+
+class _Poller:
+    """What the loop needs of a selector (register, unregister, modify, select), on
+    ``select.select`` with the fd lists kept between calls: ``select(2)`` takes its timeout in
+    microseconds (poll and epoll in whole milliseconds), and the lists are rebuilt only when a
+    socket comes, goes or changes its interest. ``select`` returns ``(data, mask)`` pairs."""
+
+    def __init__(self) -> None:
+        self._keys: dict[int, tuple[Any, int, Any]] = {}    # fd -> (file object, events, data)
+        self._r: list[int] = []
+        self._w: list[int] = []
+        self._dirty = False
+
+    def register(self, fileobj: Any, events: int, data: Any) -> None:
+        self._keys[fileobj.fileno()] = (fileobj, events, data)
+        self._dirty = True
+
+    def modify(self, fileobj: Any, events: int, data: Any) -> None:
+        self.register(fileobj, events, data)
+
+    def unregister(self, fileobj: Any) -> None:
+        fd = fileobj.fileno()
+        if fd < 0:                             # closed already: find it by its object
+            fd = next((k for k, v in self._keys.items() if v[0] is fileobj), -1)
+        self._keys.pop(fd, None)
+        self._dirty = True
+
+    def select(self, timeout: float) -> list[tuple[Any, int]]:
+        if self._dirty:
+            self._r = [fd for fd, (_f, ev, _d) in self._keys.items() if ev & selectors.EVENT_READ]
+            self._w = [fd for fd, (_f, ev, _d) in self._keys.items() if ev & selectors.EVENT_WRITE]
+            self._dirty = False
+        r, w, _ = select.select(self._r, self._w, (), timeout)
+        keys = self._keys
+        if not w:
+            return [(keys[fd][2], selectors.EVENT_READ) for fd in r if fd in keys]
+        out: dict[int, int] = {}
+        for fd in r:
+            out[fd] = selectors.EVENT_READ
+        for fd in w:
+            out[fd] = out.get(fd, 0) | selectors.EVENT_WRITE
+        return [(keys[fd][2], m) for fd, m in out.items() if fd in keys]
+
+    def close(self) -> None:
+        self._keys.clear()
 
 _QUICKACK = getattr(socket, "TCP_QUICKACK", None)   # Linux
 
@@ -85,7 +140,10 @@ class VirtualBusServer:
     ``wire_time`` (default on): each channel serialises its frames at ``bitrate`` in
     arbitration order and delivers each at the end of its time on the wire
     (:mod:`simulated_bus.wire`); ``queue_frames`` also bounds the frames waiting for the
-    wire (beyond it they are dropped and counted). Off, frames are delivered as fast as
+    wire (beyond it they are dropped and counted). Frames back to back on the wire are
+    delivered together when the wire falls idle, the first at most ``burst_hold_s`` after its
+    end (0: each at its own end); a client's transmit mailbox goes on the wire at its trigger's
+    end (:mod:`simulated_bus.vbus_wire`). Off, frames are delivered as fast as
     the sockets allow (throughput tests).
     Use as a context manager, or :meth:`start` / :meth:`stop`.
     """
@@ -93,7 +151,8 @@ class VirtualBusServer:
     def __init__(self, host: str = DEFAULT_HOST, port: int = 0,
                  channels: Sequence[str] | str = ("vcan0",), bitrate: int = DEFAULT_BITRATE,
                  queue_frames: int = DEFAULT_QUEUE_FRAMES, hold_s: float = DEFAULT_HOLD_S,
-                 sndbuf: int | None = None, max_clients: int = 64, wire_time: bool = True) -> None:
+                 sndbuf: int | None = None, max_clients: int = 64, wire_time: bool = True,
+                 burst_hold_s: float = DEFAULT_BURST_HOLD_S) -> None:
         if isinstance(channels, str):
             channels = [c for c in channels.split(",")]
         channels = [c.strip() for c in channels]
@@ -105,6 +164,8 @@ class VirtualBusServer:
             raise ValueError(f"bitrate {bitrate} must be > 0")
         if queue_frames < 1:
             raise ValueError(f"queue_frames {queue_frames} must be >= 1")
+        if not 0.0 <= burst_hold_s <= 1.0:
+            raise ValueError(f"burst_hold_s {burst_hold_s} must be in 0..1 s")
         self.host = host
         self.port = port
         self.channel_names = tuple(channels)
@@ -114,6 +175,7 @@ class VirtualBusServer:
         self.sndbuf = sndbuf
         self.max_clients = int(max_clients)
         self.wire_time = bool(wire_time)
+        self.burst_hold_s = float(burst_hold_s)
         self._wall_off = time.time() - time.monotonic()   # monotonic -> wall clock, for frame stamps
         self._lsock: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -164,6 +226,9 @@ class VirtualBusServer:
         t0 = time.monotonic()
         self._channels = {n.encode(): Channel(n, Wire(self.bitrate, self.queue_frames) if self.wire_time else None)
                           for n in self.channel_names}
+        for ch in self._channels.values():
+            if ch.wire is not None:
+                ch.wire.on_end = lambda t_end, item, ch=ch: self._on_wire_end(ch, t_end, item)
         self._stats.restart(t0, self.channel_names)
         self._wall_off = time.time() - time.monotonic()
         self._stopping = False
@@ -219,11 +284,16 @@ class VirtualBusServer:
             clients = [c.info() for c in self._clients.values()]
             closed = list(self._stats.closed_info)
             chans = self._stats.channels(now, window_s, self._channels.values(), self.bitrate)
-        return self._stats.report(
+        out = self._stats.report(
             now, window_s, host=self.host, port=self.port, bitrate=self.bitrate, wire_time=self.wire_time,
             queue_frames=self.queue_frames, chans=chans, clients=clients, closed=closed,
             wire_drops=sum(ch.wire.drops for ch in self._channels.values() if ch.wire is not None),
             faults=self._release.counters())
+        out["mailboxes"] = {ch.name: {"sent": ch.armed, "expired": ch.expired,
+                                      "waiting": sum(len(b) for b in ch.mailboxes.values())}
+                            for ch in self._channels.values()}
+        out["burst_hold_us"] = round(self.burst_hold_s * 1e6, 1)
+        return out
 
     # ----------------------------------------------------------------- the loop
     def _run(self) -> None:
@@ -232,7 +302,7 @@ class VirtualBusServer:
         # wire's frames at the end of their time on the wire. The kernel's default timer
         # slack (50 us for a normal thread) would add up to that to every wake-up: 1 us here.
         _set_timer_slack_ns(1000)
-        sel = selectors.SelectSelector()
+        sel = _Poller()
         self._sel = sel
         sel.register(self._lsock, selectors.EVENT_READ, None)
         sel.register(self._wake_r, selectors.EVENT_READ, False)
@@ -242,6 +312,8 @@ class VirtualBusServer:
         release = self._release
         deliver = self._out.fanout
         next_snap = time.monotonic() + SNAPSHOT_S
+        hold = self.burst_hold_s
+        channels = list(self._channels.values())
         try:
             while not self._stopping:
                 now = time.monotonic()
@@ -250,10 +322,9 @@ class VirtualBusServer:
                     timeout = min(timeout, min(c.hold_until for c in held) - now)
                 timeout = release.next_due_s(now, timeout)
                 if self.wire_time:
-                    timeout = next_wire_due(self._channels.values(), now, timeout)
+                    timeout = next_wire_due(channels, now, timeout, hold)
                 events = sel.select(max(timeout, 0.0))
-                for key, mask in events:
-                    c = key.data
+                for c, mask in events:
                     if c is None:
                         try:
                             self._accept()
@@ -275,7 +346,7 @@ class VirtualBusServer:
                 if release.busy:
                     release.release(now, self._channels.values(), deliver)
                 if self.wire_time:
-                    advance_wires(self._channels.values(), time.monotonic(), self._wall_off, deliver)
+                    advance_wires(channels, time.monotonic(), self._wall_off, deliver, hold)
                 if held:
                     for c in [c for c in held if c.hold_until <= now]:
                         held.remove(c)
@@ -355,6 +426,12 @@ class VirtualBusServer:
             self._stats.client_closed(c)
         if c in self._held:
             self._held.remove(c)
+        ch = c.channel
+        if ch is not None and ch.mailboxes:    # its mailboxes go with it
+            for trig in list(ch.mailboxes):
+                ch.mailboxes[trig] = [e for e in ch.mailboxes[trig] if e[0] is not c]
+                if not ch.mailboxes[trig]:
+                    del ch.mailboxes[trig]
         c.discard_queue()
         if count:
             self._stats.disconnects += 1
@@ -478,6 +555,24 @@ class VirtualBusServer:
                 self._held.append(c)
                 with self._lock:
                     ch.clients.append(c)
+            elif cmd == b"arm" and c.state == ST_RAW:
+                r = read_arm(toks)
+                if r is None:
+                    c.malformed += 1
+                elif wire is not None:         # without wire time there is no trigger's end: nothing fires
+                    box = ch.mailboxes.setdefault(r[0], [])
+                    box.append((c, *r[1:]))
+                    if len(box) > MAILBOX_MAX:
+                        ch.expired += 1
+                        del box[0]
+            elif cmd == b"disarm" and c.state == ST_RAW and len(toks) == 2:
+                try:
+                    box = ch.mailboxes.get(b"%03X" % int(toks[1], 16))
+                except ValueError:
+                    c.malformed += 1
+                    box = None
+                if box:
+                    box[:] = [e for e in box if e[0] is not c]
             elif cmd == b"bcmmode" and len(toks) == 1 and c.state == ST_OPEN:
                 self._out.reply(c, OK)
             elif cmd == b"echo" and len(toks) == 1:
@@ -488,6 +583,40 @@ class VirtualBusServer:
                     self._out.reply(c, error_line(b"unknown command"))
         if frames:
             self._out.fanout(c, ch, frames, bits, n_ext)
+
+    def _on_wire_end(self, ch: Channel, t_end: float, item: tuple) -> None:
+        """A frame's last bit on ``ch``'s wire at monotonic ``t_end``: the mailboxes it
+        triggers send what is armed for this instant (:mod:`simulated_bus.vbus_wire`)."""
+        src, idb, _hexb, _n, ext = item
+        box = ch.mailboxes.get(idb) if not ext else None
+        if not box:
+            return
+        t_stamp = t_end + self._wall_off
+        release = self._release
+        keep, who = [], []
+        for e in box:
+            c, nb, na, fid, key, _n, hexb = e
+            if c.state == ST_CLOSING:
+                continue
+            if na < t_stamp:
+                ch.expired += 1
+                continue
+            if nb > t_stamp:
+                keep.append(e)
+                continue
+            if release.faults.active:
+                hexb = release.filter(ch, c, fid, hexb, t_end)
+            if hexb is not None:
+                offer(ch.wire, t_end, key, c, fid, hexb, len(hexb) // 2, 0)
+            ch.armed += 1
+            if c is not src and c not in who:
+                who.append(c)
+        if keep:
+            ch.mailboxes[idb] = keep
+        else:
+            del ch.mailboxes[idb]
+        if who:
+            ch.fired[id(item)] = who
 
     def _fault_command(self, obj: Any) -> dict[str, Any]:
         with self._lock:

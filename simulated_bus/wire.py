@@ -41,23 +41,34 @@ def arbitration_key(can_id: int, extended: bool) -> int:
 
 
 class Wire:
-    """One CAN channel's wire: a queue in arbitration order, and the frames on the wire.
+    """One CAN channel's wire: the frames waiting for it, in arbitration order, and the frames on it.
 
-    :meth:`offer` a frame when it arrives (monotonic time ``t_s``). :meth:`advance` to
-    ``now_s`` then starts every frame whose turn has come and returns those whose last bit
-    has been sent, in wire order, each as ``(t_end_s, item)``. :meth:`next_due_s` is the
-    next time at which :meth:`advance` has something to do.
+    :meth:`offer` a frame when it arrives (monotonic time ``t_s``, in the order of arrival).
+    :meth:`advance` to ``now_s`` then runs the wire up to ``now_s``: at each instant the wire
+    falls free it starts the frame with the lowest key among those that had arrived by then,
+    and it returns those whose last bit has been sent, in wire order, each as
+    ``(t_end_s, item)``. The result does not depend on how often it is called: called late
+    (once for a whole burst), it starts each frame at the instant it would have started had it
+    been called at every frame boundary (what had arrived by each boundary competes there).
+    :meth:`next_due_s` is the next time at which :meth:`advance` has something to do;
+    :meth:`idle_at_s` the time the wire falls idle if nothing else arrives.
+
+    ``on_end(t_end_s, item)``, if set, is called as each frame's last bit is sent, before the
+    wire arbitrates the next one, and may :meth:`offer` frames that arrive at that instant
+    (a device's transmit mailbox that a SYNC on the wire sends, as a CAN controller does).
     """
 
-    __slots__ = ("bit_s", "busy_s", "busy_until_s", "delivered", "drops", "inflight", "max_queue",
-                 "max_queue_seen", "max_wait_s", "pending", "queued", "seq")
+    __slots__ = ("_end_due", "_waiting_bits", "arrivals", "bit_s", "busy_s", "busy_until_s", "delivered", "drops",
+                 "inflight", "max_queue", "max_queue_seen", "max_wait_s", "on_end", "pending", "queued", "seq")
 
     def __init__(self, bitrate: int, max_queue: int) -> None:
         if bitrate <= 0:
             raise ValueError(f"bitrate {bitrate} must be > 0")
         self.bit_s = 1.0 / bitrate
         self.max_queue = int(max_queue)
-        self.pending: list[tuple[int, int, float, int, Any]] = []    # (key, seq, t_arrival, bits, item)
+        self.pending: list[tuple[int, int, float, int, Any]] = []    # (key, seq, t_arrival, bits, item): arrived
+        #                                                              by the wire's last boundary, by key
+        self.arrivals: deque[tuple[float, int, int, int, Any]] = deque()   # (t_arrival, key, seq, bits, item), after it
         self.inflight: deque[tuple[float, Any]] = deque()             # (t_end, item), in wire order
         self.busy_until_s = 0.0
         self.seq = 0
@@ -67,27 +78,67 @@ class Wire:
         self.max_wait_s = 0.0
         self.max_queue_seen = 0
         self.drops = 0             # frames refused because max_queue were waiting
+        self.on_end = None         # (t_end_s, item) -> None, as each frame ends (see the class docstring)
+        self._end_due = None       # the item on the wire whose end has not been handed to on_end yet
+        self._waiting_bits = 0     # bits of the frames waiting (pending and arrivals)
+
+    @property
+    def waiting(self) -> int:
+        """Frames waiting for the wire."""
+        return len(self.pending) + len(self.arrivals)
 
     def offer(self, t_s: float, key: int, bits: int, item: Any) -> bool:
         """Queue a frame that arrived at ``t_s``; False (and counted) if the queue is full."""
-        if len(self.pending) >= self.max_queue:
+        arrivals = self.arrivals
+        n = len(self.pending) + len(arrivals)
+        if n >= self.max_queue:
             self.drops += 1
             return False
         self.seq += 1
-        heapq.heappush(self.pending, (key, self.seq, t_s, bits, item))
-        if len(self.pending) > self.max_queue_seen:
-            self.max_queue_seen = len(self.pending)
+        entry = (t_s, key, self.seq, bits, item)
+        if arrivals and t_s < arrivals[-1][0]:       # out of order (a caller's own times): keep them sorted
+            k = len(arrivals)
+            while k and arrivals[k - 1][0] > t_s:
+                k -= 1
+            arrivals.insert(k, entry)
+        else:
+            arrivals.append(entry)
+        self._waiting_bits += bits
+        if n + 1 > self.max_queue_seen:
+            self.max_queue_seen = n + 1
         return True
 
+    def _admit(self, t_s: float) -> None:
+        """Every frame arrived by ``t_s`` competes from now on."""
+        arrivals, pending = self.arrivals, self.pending
+        while arrivals and arrivals[0][0] <= t_s:
+            t_arr, key, seq, bits, item = arrivals.popleft()
+            heapq.heappush(pending, (key, seq, t_arr, bits, item))
+
     def advance(self, now_s: float) -> list[tuple[float, Any]]:
-        """Start the frames whose turn has come by ``now_s``; return the finished ones."""
-        pending, inflight = self.pending, self.inflight
-        while pending:
-            key, _seq, t_arr, bits, item = pending[0]
-            start = t_arr if t_arr > self.busy_until_s else self.busy_until_s
-            if start > now_s:
+        """Run the wire up to ``now_s``: start the frames whose turn has come, in turn; return
+        the finished ones."""
+        pending, arrivals, inflight = self.pending, self.arrivals, self.inflight
+        while True:
+            b = self.busy_until_s
+            if self._end_due is not None:            # the frame on the wire ends at b
+                if b > now_s:
+                    break
+                item, self._end_due = self._end_due, None
+                if self.on_end is not None:
+                    self.on_end(b, item)
+            self._admit(b)
+            if pending:
+                start = b                          # the wire is free at b and frames wait
+            elif arrivals:
+                start = arrivals[0][0]             # idle until the next arrival
+                if start > now_s:
+                    break
+                self._admit(start)
+            else:
                 break
-            heapq.heappop(pending)
+            key, _seq, t_arr, bits, item = heapq.heappop(pending)
+            self._waiting_bits -= bits
             dur = bits * self.bit_s
             end = start + dur
             self.busy_until_s = end
@@ -98,6 +149,8 @@ class Wire:
                 if wait > self.max_wait_s:
                     self.max_wait_s = wait
             inflight.append((end, item))
+            self._end_due = item
+        self._admit(now_s)                         # what came by now competes when the wire falls free
         out: list[tuple[float, Any]] = []
         while inflight and inflight[0][0] <= now_s:
             out.append(inflight.popleft())
@@ -110,11 +163,23 @@ class Wire:
         if self.inflight:
             return self.inflight[0][0]
         if self.pending:
-            t_arr = self.pending[0][2]
+            return self.busy_until_s
+        if self.arrivals:
+            t_arr = self.arrivals[0][0]
             return t_arr if t_arr > self.busy_until_s else self.busy_until_s
         return None
 
+    def idle_at_s(self) -> float | None:
+        """When the wire falls idle if nothing else arrives (the end of the frames on it and of
+        those waiting, back to back); None if it is idle and nothing waits."""
+        if not self.inflight and not self.pending and not self.arrivals:
+            return None
+        t = self.busy_until_s
+        if self.arrivals and self.arrivals[0][0] > t and not self.pending:
+            t = self.arrivals[0][0]
+        return t + self._waiting_bits * self.bit_s
+
     def stats(self) -> dict[str, Any]:
         return {"busy_s": round(self.busy_s, 6), "delivered": self.delivered, "queued": self.queued,
-                "waiting": len(self.pending), "max_waiting": self.max_queue_seen,
+                "waiting": self.waiting, "max_waiting": self.max_queue_seen,
                 "max_wait_us": round(self.max_wait_s * 1e6, 1), "drops": self.drops}

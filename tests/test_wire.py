@@ -77,6 +77,70 @@ def test_a_channel_carries_no_more_than_its_bitrate_and_the_excess_waits_or_is_c
     assert [k for _t, k in got] == sorted(k for _t, k in got)      # one id: first come, first served
 
 
+def _random_offers(seed: int, n: int = 300) -> list[tuple[float, int, int, int]]:
+    """(arrival s, id, bits, item) in arrival order: bursts of a few frames, gaps, ties."""
+    import random
+
+    rng = random.Random(seed)
+    t, out = 0.0, []
+    for k in range(n):
+        t += rng.choice((0.0, 0.0, 20e-6, 60e-6, 400e-6))
+        out.append((t, rng.randrange(0x000, 0x800), frame_bits(rng.randrange(9)), k))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_advancing_late_starts_every_frame_when_advancing_at_every_boundary_would(seed: int) -> None:
+    offers = _random_offers(seed)
+    exact = Wire(1_000_000, max_queue=10_000)       # advanced at every arrival and every boundary
+    late = Wire(1_000_000, max_queue=10_000)        # advanced only now and then
+    got_exact, got_late = [], []
+    import random
+
+    rng = random.Random(seed + 100)
+    for k, (t_arr, cid, bits, item) in enumerate(offers):
+        while (due := exact.next_due_s()) is not None and due < t_arr:   # a frame arriving at a boundary competes there
+            got_exact += exact.advance(due)
+        exact.offer(t_arr, arbitration_key(cid, False), bits, item)
+        late.offer(t_arr, arbitration_key(cid, False), bits, item)
+        if k + 1 == len(offers) or offers[k + 1][0] > t_arr:             # frames arriving together compete together
+            got_exact += exact.advance(t_arr)
+            if rng.random() < 0.1:
+                got_late += late.advance(t_arr)
+    got_exact += drain(exact, offers[-1][0])
+    got_late += drain(late, offers[-1][0])
+    assert got_late == got_exact and len(got_exact) == len(offers)
+
+
+def test_a_frame_ending_can_make_frames_arrive_that_compete_at_that_instant() -> None:
+    w = Wire(1_000_000, max_queue=100)
+    fired = []
+
+    def on_end(t_end: float, item: object) -> None:
+        if item == "sync":
+            fired.append(t_end)
+            w.offer(t_end, arbitration_key(0x181, False), frame_bits(8), "tpdo")
+
+    w.on_end = on_end
+    w.offer(0.0, arbitration_key(0x080, False), frame_bits(0), "sync")
+    w.offer(0.0, arbitration_key(0x701, False), frame_bits(1), "heartbeat")
+    out = drain(w, 0.0)                                  # one late call: the mailbox still wins at the SYNC's end
+    t_sync = frame_bits(0) * 1e-6
+    assert fired == [pytest.approx(t_sync)]
+    assert [x for _t, x in out] == ["sync", "tpdo", "heartbeat"]
+    assert out[1][0] == pytest.approx(t_sync + frame_bits(8) * 1e-6)
+    assert w.idle_at_s() is None
+
+
+def test_the_wire_says_when_it_falls_idle() -> None:
+    w = Wire(1_000_000, max_queue=100)
+    for cid in (0x181, 0x182, 0x183):
+        w.offer(1.0, arbitration_key(cid, False), frame_bits(8), cid)
+    assert w.idle_at_s() == pytest.approx(1.0 + 3 * frame_bits(8) * 1e-6)
+    w.advance(1.0)
+    assert w.idle_at_s() == pytest.approx(1.0 + 3 * frame_bits(8) * 1e-6)
+
+
 # --------------------------------------------------------------------------- the server
 def raw_client(port: int) -> socket.socket:
     s = socket.create_connection(("127.0.0.1", port), timeout=10)

@@ -1,0 +1,125 @@
+"""The virtual bus's transmit mailboxes and burst delivery (simulated_bus.vbus_wire): frames a
+client arms for a SYNC go on the wire at the SYNC's end, without a round trip to the client,
+and that client hears the SYNC as ``fired``; a window that has passed sends nothing; frames back
+to back on the wire keep their own end stamps when they are delivered together. Judged by the
+stamps the bus puts on the frames (exact whatever the machine's load); no assertion bounds a
+duration."""
+
+from __future__ import annotations
+
+import time
+
+import can
+import pytest
+
+from devices.busload import frame_bits
+from devices.socketcand import FiredFrame, SocketcandBus
+from simulated_bus.vbus import VirtualBusServer
+from simulated_bus.vbus_client import raw_session
+
+BITRATE = 1_000_000
+
+
+@pytest.fixture
+def bus_and_clients():
+    with VirtualBusServer(port=0, hold_s=0.0, bitrate=BITRATE) as srv:
+        buses = [SocketcandBus("vcan0", port=srv.port) for _ in range(3)]     # master, rig, listener
+        time.sleep(0.05)
+        try:
+            yield srv, buses
+        finally:
+            for b in buses:
+                b.shutdown()
+
+
+def recv_n(bus: can.BusABC, n: int, timeout_s: float = 10.0) -> list[can.Message]:
+    out, end = [], time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < end:
+        m = bus.recv(0.2)
+        if m is not None:
+            out.append(m)
+    assert len(out) == n, f"{len(out)} of {n} frames in {timeout_s} s: {out}"
+    return out
+
+
+def test_armed_frames_leave_at_the_sync_s_end_and_the_armer_hears_it_fired(bus_and_clients) -> None:
+    srv, (master, rig, listener) = bus_and_clients
+    now = time.time()
+    tpdos = [(0x18B, bytes(range(8))), (0x18C, b"\x01\x02"), (0x28B, b"")]
+    rig.arm(0x080, now - 1.0, now + 30.0, tpdos)
+    time.sleep(0.05)                                  # the arm is in before the SYNC
+    master.send_many([(0x080, b"")])
+    got = recv_n(listener, 4)
+    assert [m.arbitration_id for m in got] == [0x080, 0x18B, 0x18C, 0x28B]
+    assert [bytes(m.data) for m in got[1:]] == [d for _c, d in tpdos]
+    t = got[0].timestamp
+    for m, (_c, d) in zip(got[1:], tpdos):            # back to back from the SYNC's end: no round trip
+        t += frame_bits(len(d)) / BITRATE
+        assert m.timestamp == pytest.approx(t, abs=2e-6)
+    assert [m.arbitration_id for m in recv_n(master, 3)] == [0x18B, 0x18C, 0x28B]
+    sync = recv_n(rig, 1)[0]
+    assert isinstance(sync, FiredFrame) and sync.arbitration_id == 0x080 and sync.timestamp == got[0].timestamp
+    assert not isinstance(got[0], FiredFrame)
+    master.send_many([(0x080, b"")])                  # the mailbox is empty again: a plain SYNC
+    assert [m.arbitration_id for m in recv_n(listener, 1)] == [0x080]
+    again = recv_n(rig, 1)[0]
+    assert again.arbitration_id == 0x080 and not isinstance(again, FiredFrame)
+    mb = srv.stats()["mailboxes"]["vcan0"]
+    assert (mb["sent"], mb["expired"], mb["waiting"]) == (3, 0, 0)
+
+
+def test_a_window_that_has_passed_sends_nothing_and_one_ahead_waits(bus_and_clients) -> None:
+    srv, (master, rig, listener) = bus_and_clients
+    now = time.time()
+    rig.arm(0x080, now - 2.0, now - 1.0, [(0x18B, b"\x01")])          # passed
+    rig.arm(0x080, now + 3600.0, now + 3601.0, [(0x18C, b"\x02")])    # an hour ahead
+    time.sleep(0.05)
+    master.send_many([(0x080, b""), (0x215, b"\x0f\x00\x00\x00")])
+    got = recv_n(listener, 2)
+    assert [m.arbitration_id for m in got] == [0x080, 0x215]
+    assert listener.recv(0.2) is None
+    plain = recv_n(rig, 2)
+    assert not any(isinstance(m, FiredFrame) for m in plain)
+    mb = srv.stats()["mailboxes"]["vcan0"]
+    assert (mb["sent"], mb["expired"], mb["waiting"]) == (0, 1, 1)
+    rig.disarm(0x080)
+    time.sleep(0.05)
+    assert srv.stats()["mailboxes"]["vcan0"]["waiting"] == 0
+
+
+def test_a_burst_delivered_together_keeps_each_frame_s_own_end_stamp(bus_and_clients) -> None:
+    _srv, (master, rig, listener) = bus_and_clients
+    burst = [(0x180 + k, bytes(8)) for k in range(8)]
+    rig.send_many(burst)
+    got = recv_n(listener, 8)
+    assert [m.arbitration_id for m in got] == [c for c, _ in burst]
+    gaps = [b.timestamp - a.timestamp for a, b in zip(got, got[1:])]
+    assert gaps == pytest.approx([frame_bits(8) / BITRATE] * 7, abs=2e-6)
+
+
+def test_malformed_arm_lines_are_counted_and_python_can_clients_never_see_fired(bus_and_clients) -> None:
+    srv, (master, rig, _listener) = bus_and_clients
+    raw = raw_session("127.0.0.1", srv.port, "vcan0")
+    try:
+        raw.sendall(b"< arm 080 1 2 18B 0 >< arm 080 2 1 18B 00 >< arm 88888 1 2 18B 00 >< arm 080 x 2 18B 00 >")
+        time.sleep(0.1)
+        me = [c for c in srv.stats()["clients"] if c["state"] == "raw" and c["malformed"]]
+        assert len(me) == 1 and me[0]["malformed"] == 4
+    finally:
+        raw.close()
+    pc = can.Bus(interface="socketcand", host="127.0.0.1", port=srv.port, channel="vcan0")
+    try:
+        time.sleep(0.1)
+        now = time.time()
+        rig.arm(0x080, now - 1.0, now + 30.0, [(0x18B, b"\x01")])
+        time.sleep(0.05)
+        master.send_many([(0x080, b"")])
+        seen = []
+        end = time.monotonic() + 5.0
+        while len(seen) < 2 and time.monotonic() < end:
+            m = pc.recv(0.2)
+            if m is not None:
+                seen.append(m.arbitration_id)
+        assert seen == [0x080, 0x18B]
+    finally:
+        pc.shutdown()
