@@ -172,13 +172,17 @@ class ReceivePath:
                 if self.got == self.n_slots:
                     self.complete.set()
 
+    def bad_frame(self, node: int, exc: FrameError) -> None:
+        """Count a heartbeat or EMCY frame of ``node`` that does not decode (never fatal)."""
+        self.stats.bad_frames += 1
+        self.stats.last_bad = f"node {node} {exc}"
+
     def on_heartbeat(self, cob_id: int, data: bytearray, timestamp: float) -> None:
-        node = cob_id - 0x700
+        node = cob_id - cob_heartbeat(0)
         try:
             state = decode_heartbeat(bytes(data))
         except FrameError as exc:
-            self.stats.bad_frames += 1
-            self.stats.last_bad = f"node {node} {exc}"
+            self.bad_frame(node, exc)
             return
         with self.lock:
             self.hb_last[node] = self.clock.monotonic()
@@ -189,12 +193,11 @@ class ReceivePath:
                 self.faults.append(Fault(name, FaultKind.NMT_STATE, what, self.clock.time()))
 
     def on_emcy(self, cob_id: int, data: bytearray, timestamp: float) -> None:
-        node = cob_id - 0x80
+        node = cob_id - cob_emcy(0)
         try:
             e = decode_emcy(bytes(data))
         except FrameError as exc:
-            self.stats.bad_frames += 1
-            self.stats.last_bad = f"node {node} {exc}"
+            self.bad_frame(node, exc)
             return
         self.stats.emcy += 1
         if e.code == 0x0000:  # error reset

@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Self
 
 import zenoh
 
@@ -309,7 +309,26 @@ class SampleInfo:
     rx_monotonic_s: float
 
 
-class Subscriber:
+class _Declared:
+    """What a subscriber-like object shares: ``close()`` undeclares its Zenoh subscriber
+    (``_sub``; an error from a closed session is ignored), and it is a context manager."""
+
+    _sub: Any
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:
+            pass
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Subscriber(_Declared):
     """A Zenoh subscriber on ``key`` calling ``callback(payload: dict, info: SampleInfo)``
     for every valid JSON-object sample (see :func:`decode_json`).
 
@@ -361,18 +380,6 @@ class Subscriber:
                 self.callback_errors += 1
                 self.last_callback_error = f"{type(exc).__name__}: {exc}"
 
-    def close(self) -> None:
-        try:
-            self._sub.undeclare()
-        except zenoh.ZError:
-            pass
-
-    def __enter__(self) -> Subscriber:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 # --------------------------------------------------------------------------- liveliness
 def declare_alive(session: zenoh.Session, keys: Keys) -> zenoh.LivelinessToken:
@@ -390,7 +397,7 @@ def declare_alive(session: zenoh.Session, keys: Keys) -> zenoh.LivelinessToken:
     return session.liveliness().declare_token(keys.alive)
 
 
-class AliveWatch:
+class AliveWatch(_Declared):
     """Calls ``on_change(alive: bool)`` when the gateway's token appears or disappears.
 
     ``alive`` starts False and is not reported until the token is first seen; a token
@@ -416,17 +423,6 @@ class AliveWatch:
             with self._lock:
                 self.callback_errors += 1
 
-    def close(self) -> None:
-        try:
-            self._sub.undeclare()
-        except zenoh.ZError:
-            pass
-
-    def __enter__(self) -> AliveWatch:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def watch_alive(session: zenoh.Session, keys: Keys, on_change: Callable[[bool], Any]) -> AliveWatch:
