@@ -83,3 +83,15 @@ def test_cli_json_and_out_dir_agree(tmp_path):
     assert json.loads((out / "summary.json").read_text()) == summary
     for name in ("fig7_wave.png", "fig9_pressures.png", "fig10_joints.png", "fig11_error.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_hil_sim_runs_the_gateways_loop_its_checks_and_safe_state_included():
+    """hil sim is the product's ControlLoop: a joint inside the loop's limit margin is the
+    gateway's fault, the safe state (valves neutral from that cycle on), named in the summary."""
+    cfg = load_config(overrides={"sim": {"duration_s": 1.0, "seed": 3}, "loop": {"limit_margin": [0.02, 0.02, 0.05]}})
+    r = run_sim(cfg)                                 # q3 = 0.04 m starts inside the 0.05 m margin
+    assert r.summary["safe_state"].startswith("joint 3: q = ")
+    u = r.data[:, COLUMNS.index("u1_cmd"):COLUMNS.index("u3_cmd") + 1]
+    assert np.all(u == 0.0)                          # the first cycle is already safe
+    healthy = run_sim(load_config(overrides={"sim": {"duration_s": 1.0, "seed": 3}}))
+    assert healthy.summary["safe_state"] is None and np.any(healthy.data[:, COLUMNS.index("u1_cmd")] != 0.0)

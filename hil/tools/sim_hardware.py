@@ -70,6 +70,8 @@ class SimHardware:
         self._table_k0 = -1                        # first cycle of the motion table
         self._table: list[tuple] = []
         self._wrote = False                        # this cycle's rig step is done
+        self._mot_t = math.nan                     # the last time motion() was asked for, and its answer
+        self._mot: tuple = ()
 
     @property
     def t_s(self) -> float:
@@ -79,6 +81,13 @@ class SimHardware:
     def motion(self, t_s: float):
         """((h, h_dot, phi, phi_dot), (phi, phi_dot, phi_ddot, a_x, a_y)) at time ``t_s``: the MRU's
         view and the base motion the rig feels (SI)."""
+        if t_s == self._mot_t:
+            return self._mot
+        self._mot_t = t_s
+        self._mot = self._motion(t_s)
+        return self._mot
+
+    def _motion(self, t_s: float):
         k = round(t_s / self.period_s)
         if k >= 0 and abs(t_s - k * self.period_s) < 1e-9:
             if not self._table_k0 <= k < self._table_k0 + len(self._table):
