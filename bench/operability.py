@@ -14,7 +14,7 @@
 
     python bench/operability.py [--workers 2] [--out DIR] [--hs ... --period ... --seeds N --duration S]
 
---out DIR keeps the grid's operability.csv/.json/.png (the README's docs/operability.png is the PNG of
+--out DIR keeps the grid's operability.csv/.json/.png (docs/tools.md's docs/operability.png is the PNG of
 the default grid). The grid is one long measurement (about 10 minutes): run it once.
 """
 
