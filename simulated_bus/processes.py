@@ -6,6 +6,7 @@ that says it is ready: the one definition ``hil demo`` and the test harness
     bus       hil bus      --port BP                                 (the virtual CAN bus)
     rig       hil rig      --rig F --platform --epoch E --tracker    (simulated CANopen devices)
     platform  hil platform --epoch E                                 (MRU samples on Zenoh)
+    (bridge)  hil mru-bridge --format F --udp H:P    (with platform --format F --udp H:P: a real MRU's stream)
     gateway   hil run      --rig F --json --start-mode M             (the product)
 
 Every process but the bus gets the router's port and the rig name; the rig, the platform and
@@ -72,9 +73,17 @@ class Loopback:
         return self._device("rig", "--rig", str(rig_file), "--platform", "--epoch", repr(epoch_s), "--tracker",
                             "--config", str(self.config), *self._zenoh(), ready=r"hil rig: \d+ simulated")
 
-    def platform(self, epoch_s: float) -> Launch:
-        return self._device("platform", "--epoch", repr(epoch_s), "--config", str(self.config), *self._zenoh(),
-                            ready=r"hil platform: publishing")
+    def platform(self, epoch_s: float, *extra: str) -> Launch:
+        """``hil platform``, with ``extra`` arguments (``--format F --udp HOST:PORT``: a real MRU's stream)."""
+        return self._device("platform", "--epoch", repr(epoch_s), "--config", str(self.config), *extra,
+                            *self._zenoh(), ready=r"hil platform: publishing")
+
+    def mru_bridge(self, fmt: str, udp: str) -> Launch:
+        """``hil mru-bridge --format F --udp HOST:PORT --json``: the platform's stream in that format
+        in, MRU samples on Zenoh out (between ``platform(epoch, "--format", F, "--udp", HOST:PORT)``
+        and the gateway); at the devices' priority, as the MRU it stands for."""
+        return self._device("mru-bridge", "--format", fmt, "--udp", udp, "--json", "--config", str(self.config),
+                            *self._zenoh(), ready=r"hil mru-bridge: reading")
 
     def gateway(self, rig_file: str | Path, start_mode: str, *extra: str) -> Launch:
         """``hil run --json`` in ``start_mode``, with ``extra`` arguments (``--duration S``,

@@ -12,7 +12,9 @@ publisher (``stewart-<pid>`` unless given).
 Every sample passes through a fault injector (simulated_bus.mru_faults) before it
 is put on the key; faults are switched at run time through the queryable
 ``hil/<rig>/sim/mru_fault`` (``fault_control=True``, the default). With no fault set
-the output is the sample as computed.
+the output is the sample as computed. With a ``sink`` (``hil platform --format F --udp``,
+simulated_bus.mru_udp) each sample goes to it instead, in a real MRU's format, and nothing is
+put on Zenoh (no fault injection either).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -55,8 +58,10 @@ class StewartSimulator:
     def __init__(self, session, keys: zl.Keys, sea: SeaState, base_offset_m: float, seed: int, epoch_s: float,
                  rate_hz: float = 100.0, latency_s: float = 0.0,
                  noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0), *,
-                 fault_control: bool = True, source: str | None = None) -> None:
+                 fault_control: bool = True, source: str | None = None,
+                 sink: Callable[[dict], None] | None = None) -> None:
         self.motion = PlatformMotion(sea, base_offset_m, seed)
+        self._sink = sink                 # instead of Zenoh: each sample to sink (simulated_bus.mru_udp)
         self.session = session
         self.keys = keys
         self.epoch_s = epoch_s
@@ -66,12 +71,13 @@ class StewartSimulator:
         self.source = source if source is not None else f"stewart-{os.getpid()}"
         self.rng = np.random.default_rng(seed + 7) if any(n > 0 for n in noise) else None
         self.faults = MruFaultInjector(rate_hz)
-        self._pubs = [self._declare()]
+        self._pubs = [self._declare()] if sink is None else []
         self.seq = 0
         self.put_errors = 0
         self.fault_requests = self.fault_refused = 0
         self._stop = threading.Event()
-        self._queryable = session.declare_queryable(fault_key(keys.prefix), self._on_fault) if fault_control else None
+        self._queryable = (session.declare_queryable(fault_key(keys.prefix), self._on_fault)
+                           if fault_control and sink is None else None)
 
     def _declare(self):
         return self.session.declare_publisher(self.keys.mru, encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
@@ -138,8 +144,11 @@ class StewartSimulator:
                 self.seq += 1
                 sample = mru_sample(self.motion, t_motion, self.epoch_s, self.seq, self.noise, self.rng)
                 sample["source"] = self.source
-                for e in self.faults.apply(sample):
-                    self._put(e)
+                if self._sink is not None:
+                    self._sink(sample)
+                else:
+                    for e in self.faults.apply(sample):
+                        self._put(e)
                 next_t += self.period_s
                 delay = next_t - time.time()
                 if delay > 0:

@@ -151,6 +151,10 @@ NEGATIVE_OK = {"geometry.base_offset_m", "lever.joint1.psi0_rad", "lever.joint2.
                "controller.qd_min", "sea.pitch_scale_rad_s_m", "oil.cavitation_pa"}
 # integers that may be as large as TOML allows
 HUGE_OK = {"sim.seed"}
+# [mru_bridge]: the lever arm is a signed offset, zero where the MRU reports at the base frame itself
+_MRU_LEVER = {"mru_bridge.lever_forward_m", "mru_bridge.lever_starboard_m", "mru_bridge.lever_down_m"}
+ZERO_OK |= _MRU_LEVER
+NEGATIVE_OK |= _MRU_LEVER
 
 
 def _param_error(user: dict) -> str:

@@ -26,7 +26,7 @@ TEST_ONLY_EXTRAS = ("test",)
 #: import name -> distribution, for modules whose distribution is named otherwise and may not be installed
 KNOWN_DISTRIBUTIONS = {"can": "python-can", "zenoh": "eclipse-zenoh", "foxglove": "foxglove-sdk",
                        "dask": "dask", "distributed": "distributed", "mcap": "mcap",
-                       "websockets": "websockets", "playwright": "playwright"}
+                       "websockets": "websockets", "playwright": "playwright", "serial": "pyserial"}
 
 
 def normalise(name: str) -> str:

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.model.errors import ConfigError, unknown_key_message
+from hil.model.mru_bridge_config import MruBridgeSettings, parse_mru_bridge
 from hil.model.toml_tables import merge_into, raw_defaults, read_toml
 from hil.model.values import is_int
 
@@ -200,6 +201,7 @@ class Config:
     sim: SimSettings
     loop: LoopSettings
     mru: MruLimits
+    mru_bridge: MruBridgeSettings = MruBridgeSettings()   # [mru_bridge] (hil.model.mru_bridge_config)
 
 
 # --------------------------------------------------------------------------- validation
@@ -433,7 +435,7 @@ def build_config(raw: dict[str, Any]) -> Config:
             raise ConfigError(
                 f"loop.limit_margin[{i}]: {loop.limit_margin[i]} on both ends leaves nothing of the joint range "
                 f"geometry.q_min[{i}]..q_max[{i}] = {manip.q_min[i]}..{manip.q_max[i]}")
-    return Config(manip, ctrl, _sea(raw), sim, loop, _mru(raw))
+    return Config(manip, ctrl, _sea(raw), sim, loop, _mru(raw), parse_mru_bridge(raw["mru_bridge"]))
 
 
 def check_live(cfg: Config, rate_hz: float, rate_field: str = "controller.rate_hz") -> None:

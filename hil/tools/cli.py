@@ -5,6 +5,7 @@
     hil bus                the virtual CAN bus (socketcand protocol) on 127.0.0.1
     hil rig                the simulated rig (model + CANopen devices) on a CAN bus, in real time
     hil platform           the Stewart platform simulator: MRU samples on Zenoh
+    hil mru-bridge         a real MRU's stream (UDP or serial) in, MRU samples on Zenoh out
     hil run                the control process: devices over CAN, MRU over Zenoh, the law at a fixed rate
     hil demo               all of the above on loopback, each its own process, with a summary and plots
     hil monitor            a live terminal view of a running gateway over Zenoh
@@ -61,6 +62,8 @@ COMMANDS: tuple[Command, ...] = (
     Command("rig", "simulated rig with its CANopen devices on a CAN bus, in real time", "hil.tools.commands.rig"),
     Command("platform", "Stewart platform simulator: MRU samples on Zenoh in real time",
             "hil.tools.commands.platform"),
+    Command("mru-bridge", "a real MRU's stream (UDP or serial, six formats) in, MRU samples on Zenoh out",
+            "hil.tools.commands.mru_bridge"),
     Command("demo", "the closed-loop demo: bus, rig, platform and gateway processes on loopback",
             "hil.tools.commands.demo"),
     Command("tune", "tune the controller's gains on the rig model over sea states and seeds",

@@ -36,6 +36,7 @@ from hil.link import zenoh_link as zl
 from hil.link.rt import SIM_PRIORITY
 from hil.link.zenoh_session import free_tcp_port, make_config
 from hil.model.params import ConfigError, load_config
+from hil.tools.demo_mru import mru_feed_line, mru_feed_summary, start_mru_feed
 from hil.tools.progress import ProgressBar
 from hil.tools.recording import (
     TIMESERIES_COLUMNS,
@@ -168,7 +169,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
              config: str | None = None, *, interface: str = "socketcand", channel: str = "vcan0",
              rate_hz: float | None = None, bus_port: int | None = None, zenoh_port: int | None = None,
              announce: Callable[[DemoEndpoints], None] | None = None, dashboard_port: int | None = None,
-             on_dashboard: Callable[[str], None] | None = None) -> dict:
+             on_dashboard: Callable[[str], None] | None = None, mru_format: str | None = None) -> dict:
     """Run the demo (module docstring); ``announce(endpoints)`` is called once the router
     and the bus are up, before the rig and the gateway start. Returns the summary.
     Telemetry goes to ``telemetry.jsonl`` and, with the same samples, ``telemetry.mcap``
@@ -219,7 +220,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             if on_dashboard is not None:
                 on_dashboard(dash.url)
         stack.enter_context(procs.rig(rig_toml, epoch).run())
-        stack.enter_context(procs.platform(epoch).run())
+        bridge = start_mru_feed(stack, procs, epoch, mru_format)      # mru_format: through hil mru-bridge
         gw = stack.enter_context(procs.gateway(rig_toml, "compensate", "--duration", repr(duration_s)).run())
         bar = ProgressBar(f"hil demo {duration_s:g} s", enabled=progress)
         t0 = time.monotonic()
@@ -258,6 +259,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     summary["bus"] = {"interface": interface, "channel": channel, **(summary.get("bus") or {})}
     summary["endpoints"] = {"bus_port": bport, "zenoh_port": zport, "rate_hz": rate_hz}
     summary["out_dir"] = str(out)
+    summary.update(mru_feed_summary(mru_format, bridge, gw_stats))
     data = to_timeseries(rec)
     if len(data):
         from hil.tools.report import write_csv, write_plots
@@ -307,6 +309,8 @@ def format_demo_summary(s: dict) -> str:
     if s.get("stages_us"):
         lines.append("cycle stages p50/p99   " + ", ".join(f"{k} {v['p50']:.0f}/{v['p99']:.0f}"
                                                           for k, v in s["stages_us"].items()) + " us")
+    if mru_feed_line(s):
+        lines.append(mru_feed_line(s))
     lines.append(f"written to             {s['out_dir']}")
     return "\n".join(lines)
 
@@ -314,7 +318,7 @@ def format_demo_summary(s: dict) -> str:
 def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config: str | None, *,
               interface: str = "socketcand", channel: str = "vcan0", rate_hz: float | None = None,
               bus_port: int | None = None, zenoh_port: int | None = None, write_config: str | None = None,
-              dashboard_port: int | None = None) -> int:
+              dashboard_port: int | None = None, mru_format: str | None = None) -> int:
     if write_config is not None:
         print(write_by_hand(write_config, bus_port or 29536, zenoh_port or 7447, config, interface, channel, rate_hz))
         return 0
@@ -324,7 +328,8 @@ def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config:
 
     s = run_demo(duration_s, out_dir, progress, config, interface=interface, channel=channel, rate_hz=rate_hz,
                  bus_port=bus_port, zenoh_port=zenoh_port, announce=announce, dashboard_port=dashboard_port,
-                 on_dashboard=lambda url: print(f"hil demo: dashboard {url}", file=sys.stderr, flush=True))
+                 on_dashboard=lambda url: print(f"hil demo: dashboard {url}", file=sys.stderr, flush=True),
+                 mru_format=mru_format)
     print(json.dumps(s) if as_json else format_demo_summary(s))
     if "error" in s:
         print("hil demo: the gateway never compensated long enough to measure it", file=sys.stderr)

@@ -4,12 +4,14 @@ a first-order low-pass.
     raw_k  = (x_k - x_{k-1}) / (t_k - t_{k-1})
     rate_k = rate_{k-1} + a (raw_k - rate_{k-1}),   a = 1 - exp(-2 pi f_c (t_k - t_{k-1}))
 
-(the low-pass discretised exactly for the actual spacing, so an uneven stream is filtered by
-its real intervals). The difference is the slope at the middle of the interval: it lags by half
-a sample period T; the low-pass adds a group delay of 1 / (2 pi f_c) at frequencies well below
-f_c. At 100 Hz and f_c = 5 Hz that is 5 + 32 = 37 ms; at a wave period of 8 s (0.125 Hz) it is a
-phase lag of 1.7 deg and an amplitude error below 0.1 %. A lower f_c smooths a coarse format's
-steps (1 cm of heave at 100 Hz is a 1 m/s raw step) at the price of lag: 80 ms at 2 Hz.
+(the low-pass discretised for the actual spacing, so an uneven stream is filtered by its real
+intervals). The difference is the slope at the middle of the interval, half a sample period T
+late; this filter, fed the newest difference, runs half a sample ahead of the continuous one, so
+the two cancel and the rate lags the true one by 1 / (2 pi f_c) at frequencies well below f_c,
+with an amplitude of 1 / sqrt(1 + (f / f_c)^2). At f_c = 5 Hz: 32 ms; at a wave period of 8 s
+(0.125 Hz) a phase lag of 1.4 deg and an amplitude 0.03 % low. A lower f_c smooths a coarse
+format's steps (1 cm of heave at 100 Hz is a 1 m/s raw step) at the price of lag: at 1 Hz,
+159 ms, 5.7 deg and 0.8 % at 8 s.
 
 The first sample (and the first after a gap longer than ``max_gap_s``, or a time going back) has
 no rate yet: 0, and the filter starts from the next raw difference. Samples closer than
@@ -37,9 +39,10 @@ class RateEstimator:
         self._primed = False
         self.restarts = 0
 
-    def lag_s(self, period_s: float) -> float:
-        """The delay this adds at low frequency for samples ``period_s`` apart (s)."""
-        return period_s / 2.0 + 1.0 / (2.0 * math.pi * self.cutoff_hz)
+    @property
+    def lag_s(self) -> float:
+        """The delay of the rate at frequencies well below the cut-off (s; module docstring)."""
+        return 1.0 / (2.0 * math.pi * self.cutoff_hz)
 
     def update(self, t_s: float, x: float) -> float:
         """The rate after the sample ``x`` at ``t_s``."""

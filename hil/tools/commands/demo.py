@@ -28,6 +28,11 @@ def add_arguments(de: argparse.ArgumentParser) -> None:
     de.add_argument("--write-config", metavar="DIR",
                     help="do not run: write the demo's rig.toml and config.toml (its tolerance of a busy "
                          "machine) to DIR and print the by-hand commands that use them")
+    from hil.link.mru_formats import FORMATS
+
+    de.add_argument("--mru-format", choices=list(FORMATS), metavar="F",
+                    help=f"the platform sends its motion as a real MRU does, in format F ({', '.join(FORMATS)}), "
+                         "over UDP on 127.0.0.1 to hil mru-bridge, which publishes the MRU samples")
     de.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
                     help="serve the operator's page on http://127.0.0.1:PORT/ for the run (default port 8080; "
                          "0: a free one) and print its URL")
@@ -38,4 +43,4 @@ def run(a: argparse.Namespace) -> int:
 
     return main_demo(a.duration, a.out, a.json, not a.no_progress, a.config, interface=a.interface,
                      channel=a.channel, rate_hz=a.rate, bus_port=a.bus_port, zenoh_port=a.zenoh_port,
-                     write_config=a.write_config, dashboard_port=a.dashboard)
+                     write_config=a.write_config, dashboard_port=a.dashboard, mru_format=a.mru_format)

@@ -1,7 +1,8 @@
 """``hil platform``: the Stewart platform simulator, MRU samples on Zenoh in real time.
 
 Its line ``hil platform: publishing ...`` on stderr is the readiness line that hil demo
-and the tests wait for."""
+and the tests wait for. ``--format F --udp HOST:PORT`` sends the same motion as a real MRU
+does, in format F, to a ``hil mru-bridge`` (simulated_bus.mru_udp), instead of on Zenoh."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import argparse
 import sys
 
 from hil.link.rt import add_rt_argument
+from hil.model.errors import ConfigError
 from hil.tools.commands.common import add_zenoh_args, zenoh_config
 
 DESCRIPTION = ("Publishes MRU samples (heave, pitch and their rates) on hil/<rig>/mru from "
@@ -23,6 +25,12 @@ def add_arguments(pf: argparse.ArgumentParser) -> None:
     pf.add_argument("--noise", type=float, nargs=4, default=[0.0, 0.0, 0.0, 0.0],
                     metavar=("H_M", "HD_M_S", "PHI_RAD", "PHID_RAD_S"), help="Gaussian noise std per field")
     pf.add_argument("--duration", type=float, metavar="S")
+    from hil.link.mru_formats import FORMATS
+
+    pf.add_argument("--format", choices=list(FORMATS),
+                    help="send the motion as a real MRU does, in this format, to --udp (not on Zenoh)")
+    pf.add_argument("--udp", metavar="HOST:PORT", help="where --format sends its datagrams (hil mru-bridge --udp)")
+    pf.add_argument("--allow-non-loopback", action="store_true", help="let --udp be a non-loopback address")
     add_zenoh_args(pf)
     add_rt_argument(pf)
 
@@ -39,19 +47,38 @@ def run(a: argparse.Namespace) -> int:
     from simulated_bus.stewart import StewartSimulator
 
     params = load_config(a.config)
-    session = zenoh.open(zenoh_config(a))
+    sink = _udp_sink(a, params)                  # --format F --udp HOST:PORT: a real MRU's datagrams instead
+    session = zenoh.open(zenoh_config(a)) if sink is None else None
     try:
         sim = StewartSimulator(session, zl.Keys(a.rig_name), params.sea, params.manipulator.base_offset_m,
                                params.sim.seed, a.epoch if a.epoch is not None else time.time(), a.rate,
-                               a.latency_ms / 1000.0, tuple(a.noise))
+                               a.latency_ms / 1000.0, tuple(a.noise), sink=sink)
         stop = threading.Event()
         th = threading.Thread(target=lambda: (stop.wait(), sim.stop()), daemon=True)
         th.start()
-        print(f"hil platform: publishing {zl.Keys(a.rig_name).mru} at {a.rate:g} Hz", file=sys.stderr, flush=True)
+        where = zl.Keys(a.rig_name).mru if sink is None else f"{a.format} to udp {a.udp}"
+        print(f"hil platform: publishing {where} at {a.rate:g} Hz", file=sys.stderr, flush=True)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
         n = sim.run(a.duration)
         print(f"hil platform: {n} samples", file=sys.stderr)
     finally:
-        session.close()
+        if session is not None:
+            session.close()
+        if sink is not None:
+            sink.close()
     return 0
+
+
+def _udp_sink(a: argparse.Namespace, params):
+    """The MRU format sender of ``--format`` and ``--udp`` (both or neither; ConfigError otherwise)."""
+    if a.format is None and a.udp is None:
+        return None
+    if a.format is None or a.udp is None:
+        raise ConfigError("--format and --udp go together (a real MRU's datagrams to hil mru-bridge --udp)")
+    from hil.link.mru_formats import format_named
+    from hil.link.mru_input import parse_udp_endpoint
+    from simulated_bus.mru_udp import MruUdpSender
+
+    host, port = parse_udp_endpoint(a.udp, a.allow_non_loopback)
+    return MruUdpSender(format_named(a.format), host, port, params.mru_bridge)
