@@ -28,6 +28,12 @@ timestamp, comes back after ``resync_s`` instead of never. ``on_event(dict)``
 hears of each re-synchronisation, each new intruding source and, at most once a
 second, of samples being rejected (with the reason and count), so a bad feed is
 visible before it turns stale.
+
+Conditioning (``limits.conditioning.enabled``; hil.gateway.mru_conditioning): each accepted
+sample also feeds a Kalman filter on oscillators across the wave band, and the loop's
+prediction comes from it instead: the feed's noise filtered, and the motion predicted across
+its configured latency as well as the sample's age. A re-synchronisation starts it afresh;
+its settings and state are in :meth:`MruFilter.counters` (``conditioning``).
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from hil.core.clock import WALL, Clock
+from hil.gateway.mru_conditioning import MruConditioner
 from hil.model.params import MruLimits
 from hil.model.values import is_int, is_number
 
@@ -81,6 +88,8 @@ class MruFilter:
         self.nonfinite_fields: Counter[str] = Counter()   # samples rejected as non-finite, by field
         self._on_event = on_event
         self._last_rejecting_event = -math.inf
+        cond = getattr(limits, "conditioning", None)
+        self.conditioner = MruConditioner(cond) if cond is not None and cond.enabled else None
 
     def _event(self, event: str, **kw) -> None:
         if self._on_event is not None:
@@ -102,7 +111,8 @@ class MruFilter:
         samples by field (for telemetry)."""
         return {"accepted": self.accepted, "rejected": dict(self.rejected), "last_reason": self.last_reason,
                 "resyncs": self.resyncs, "source": self.source, "intruders": dict(self.intruders),
-                "nonfinite_fields": dict(self.nonfinite_fields)}
+                "nonfinite_fields": dict(self.nonfinite_fields),
+                "conditioning": self.conditioner.state() if self.conditioner is not None else {"enabled": False}}
 
     def offer(self, d: object, rx_s: float) -> tuple[bool, str]:
         """Validate a decoded payload; returns (accepted, reason)."""
@@ -137,6 +147,8 @@ class MruFilter:
             self._event("mru_resync", detail=f"nothing accepted for {rx_s - last.rx_s:.2f} s: feed taken afresh "
                                              f"(seq {last.seq} -> {s.seq}, source {self.source!r} -> {source!r})")
             last = None
+            if self.conditioner is not None:
+                self.conditioner.reset()
         if last is not None:
             if source != self.source:
                 self.intruders[source] += 1
@@ -158,6 +170,8 @@ class MruFilter:
         self.source = source
         self.last = s
         self.accepted += 1
+        if self.conditioner is not None:
+            self.conditioner.update(s.t_s, s.rx_s, s.heave_m, s.heave_rate_m_s, s.pitch_rad, s.pitch_rate_rad_s)
         return True, ""
 
     def age(self, now_s: float, now_rx_s: float) -> float:
@@ -166,19 +180,31 @@ class MruFilter:
         s = self.last
         if s is None:
             return math.inf
-        a = now_s - s.t_s
-        if a < 0.0 or a > 1.0:
-            a = now_rx_s - s.rx_s
-        return a
+        return _age(now_s, now_rx_s, s.t_s, s.rx_s)
 
     def stale(self, now_s: float, now_rx_s: float) -> bool:
         return self.age(now_s, now_rx_s) > self.limits.stale_s
 
     def predict(self, now_s: float, now_rx_s: float) -> tuple[float, float, float, float]:
-        """(h m, h_dot m/s, phi rad, phi_dot rad/s) predicted to now; zeros if no sample."""
+        """(h m, h_dot m/s, phi rad, phi_dot rad/s) predicted to now; zeros if no sample. With
+        conditioning, the filter's state predicted across the sample's age and the latency."""
         s = self.last
         if s is None:
             return 0.0, 0.0, 0.0, 0.0
+        cond = self.conditioner
+        if cond is not None:
+            snap = cond.snapshot
+            if snap is not None:
+                return snap.at(min(_age(now_s, now_rx_s, snap.t_s, snap.rx_s), self.limits.max_predict_s)
+                               + snap.latency_s)
         dt = min(self.age(now_s, now_rx_s), self.limits.max_predict_s)
         return (s.heave_m + s.heave_rate_m_s * dt, s.heave_rate_m_s,
                 s.pitch_rad + s.pitch_rate_rad_s * dt, s.pitch_rate_rad_s)
+
+
+def _age(now_s: float, now_rx_s: float, t_s: float, rx_s: float) -> float:
+    """A sample's age (s): on the shared clock, or on the local receive clock if they disagree."""
+    a = now_s - t_s
+    if a < 0.0 or a > 1.0:
+        a = now_rx_s - rx_s
+    return a

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil.model.conditioning import MruConditioning, conditioning_from_table
 from hil.model.errors import ConfigError, unknown_key_message
 from hil.model.mru_bridge_config import MruBridgeSettings, parse_mru_bridge
 from hil.model.toml_tables import merge_into, raw_defaults, read_toml
@@ -44,7 +45,7 @@ __all__ = [
 
 @dataclass(frozen=True, slots=True)
 class MruLimits:
-    """Plausibility bounds (SI)."""
+    """Plausibility bounds (SI) and the feed's conditioning."""
 
     heave_max_m: float = 0.5
     heave_rate_max_m_s: float = 1.0
@@ -55,6 +56,7 @@ class MruLimits:
     stale_s: float = 0.05
     max_predict_s: float = 0.1        # never extrapolate further than this
     resync_s: float = 1.0             # nothing accepted for this long: accept afresh (seq, time, source)
+    conditioning: MruConditioning = MruConditioning()   # [mru.conditioning] (hil.model.conditioning)
 
 
 @dataclass(frozen=True, slots=True)
@@ -411,7 +413,8 @@ def _loop(raw: dict[str, Any]) -> LoopSettings:
 
 def _mru(raw: dict[str, Any]) -> MruLimits:
     t = raw["mru"]
-    lim = MruLimits(**{k: _pos(t, "mru", k) for k in t})
+    lim = MruLimits(**{k: _pos(t, "mru", k) for k in t if k != "conditioning"},
+                    conditioning=conditioning_from_table(t["conditioning"]))
     if hasattr(lim, "resync_s") and not lim.resync_s > lim.stale_s:
         raise ConfigError(f"mru.resync_s: {lim.resync_s:g} must be > mru.stale_s = {lim.stale_s:g} (a feed is "
                           "taken afresh only after it has gone stale)")
