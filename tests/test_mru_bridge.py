@@ -11,6 +11,7 @@ import dataclasses
 import math
 import os
 import socket
+import sys
 import threading
 from functools import reduce
 
@@ -36,7 +37,10 @@ def nmea(body: str) -> bytes:
     return f"${body}*{reduce(lambda a, c: a ^ c, body.encode(), 0):02X}\r\n".encode()
 
 
-def bridge(name: str, settings: MruBridgeSettings = MruBridgeSettings(), events=None):
+DEFAULT = MruBridgeSettings()
+
+
+def bridge(name: str, settings: MruBridgeSettings = DEFAULT, events=None):
     out: list[dict] = []
     b = MruBridge(FORMATS[name], settings, CFG.mru, out.append, source="test-mru",
                   on_event=None if events is None else events.append)
@@ -284,7 +288,9 @@ def test_udp_reader_on_loopback_hands_whole_datagrams_with_their_arrival_time():
         r.close()
     assert not th.is_alive()
     assert [g[0] for g in got] == [b"datagram 0", b"datagram 1", b"datagram 2"] and all(g[2] for g in got)
-    assert all(abs(g[1] - T0) < 1e10 and g[1] > 1e9 for g in got)        # UNIX seconds
+    assert all(g[1] > 1e9 for g in got)                                  # UNIX seconds
+    if sys.platform.startswith("linux"):
+        assert r.kernel_stamps and r.stamped == 3                        # the kernel's arrival stamps
 
 
 def test_udp_reader_refuses_a_taken_port():
@@ -296,8 +302,6 @@ def test_udp_reader_refuses_a_taken_port():
 
 
 def test_serial_without_pyserial_is_a_config_error(monkeypatch):
-    import sys
-
     monkeypatch.setitem(sys.modules, "serial", None)           # import serial -> ImportError
     with pytest.raises(ConfigError) as exc:
         SerialReader("/dev/ttyUSB0", 115200)

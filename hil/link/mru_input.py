@@ -85,6 +85,7 @@ class UdpReader:
                 self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
                 self.kernel_stamps = True
         self.datagrams = 0
+        self.stamped = 0                   # datagrams dated by the kernel's stamp (the rest: the read's time)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -112,6 +113,7 @@ class UdpReader:
                 raise
             t = self._stamp(ancdata) if ancdata else None
             self.datagrams += 1
+            self.stamped += t is not None
             on_bytes(data, t if t is not None else time.time(), 0.0, True)
 
     def close(self) -> None:
