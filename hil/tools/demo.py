@@ -18,7 +18,7 @@ ports (default: free ones). With ``interface="socketcan"``, ``channel="vcan0"`` 
 rig and the gateway use kernel SocketCAN instead of ``hil bus`` (no bus process),
 and ``rate_hz`` sets the SYNC rate (e.g. 20 Hz in a slow QEMU guest).
 :func:`write_by_hand` writes the demo's rig file and configuration for the
-README's by-hand recipe and returns its commands.
+by-hand recipe of docs/demo.md and returns its commands.
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ class DemoEndpoints:
 
 def write_by_hand(out_dir: str | Path, bus_port: int = 29536, zenoh_port: int = 7447, config: str | None = None,
                   interface: str = "socketcand", channel: str = "vcan0", rate_hz: float | None = None) -> str:
-    """The README's by-hand recipe with the demo's tolerances: writes ``out_dir``/rig.toml
+    """The by-hand recipe of docs/demo.md with the demo's tolerances: writes ``out_dir``/rig.toml
     (the valves' watchdogs of :data:`simulated_bus.demo_config.DEMO_RIG_REPLACEMENTS`) and ``out_dir``/config.toml
     (hil/data/demo.toml, and ``config`` over it) and returns the commands, one a line."""
     _check_rate(rate_hz)
