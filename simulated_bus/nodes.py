@@ -79,6 +79,7 @@ class SimulatedNode:
         self.silent_heartbeat = False
         self.send_errors = 0               # frames the bus refused (e.g. while it is down)
         self.resets = 0
+        self.on_change: Callable[[], None] | None = None   # what it would answer the next SYNC changed
 
     def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
         if 0x1400 <= index <= 0x1BFF or index in (0x1016, 0x2000):
@@ -144,11 +145,16 @@ class SimulatedNode:
         if not self.silent_heartbeat and self.node.nmt.state != "INITIALISING":
             self.node.nmt.start_heartbeat(self.heartbeat_ms())
 
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            self.on_change()
+
     def set_silent(self, pdo: bool, heartbeat: bool) -> None:
         """Fault injection: stop (or resume) the TPDOs and the heartbeat. A silenced node
         still answers SDO requests (its start-up by the master restarts no heartbeat)."""
         self.silent = pdo
         self.silent_heartbeat = heartbeat
+        self._changed()
         if heartbeat:
             self.node.nmt.stop_heartbeat()
         else:
@@ -168,6 +174,7 @@ class SimulatedNode:
         self._dirty = True
         self._reset_application()
         self.resets += 1
+        self._changed()
         try:
             self.node.nmt.send_command(0x81)   # reset: state INITIALISING, boot-up message
             self.node.nmt.send_command(0x80)   # -> PRE-OPERATIONAL, heartbeat from 0x1017
@@ -243,6 +250,7 @@ class SimulatedValve(SimulatedNode):
         (neutral spool), EMCY with ``code``; cleared by the control word's reset bit."""
         with self._lock:
             self._fault(code)
+        self._changed()
 
     # --- configuration read back from the OD
     def refresh_maps(self) -> None:
@@ -273,15 +281,25 @@ class SimulatedValve(SimulatedNode):
         if len(data) == 1 and data[0] & 0x7F == HB_OPERATIONAL:
             self._master_last = self.clock.monotonic()
 
-    def before_command(self) -> None:
-        """Called before a new setpoint takes effect (the rig runner brings its model up to
-        this instant on a simulated clock, so the old command holds exactly until now)."""
+    def before_command(self, timestamp: float) -> None:
+        """Called before a new setpoint takes effect, with its frame's stamp (s since the
+        epoch): the rig runner brings its model up to this instant, so the old command holds
+        exactly until the RPDO's end on the wire."""
+
+    on_command: Callable[[SimulatedValve], None] | None = None
+    """Called after a new setpoint took effect (the rig runner prepares the next SYNC's answer
+    once every valve has its command)."""
+
+    @property
+    def takes_rpdo(self) -> bool:
+        """OPERATIONAL with an RPDO mapped: a command is expected every cycle."""
+        return self._rpdo is not None and self.operational
 
     def on_rpdo(self, can_id: int, data, timestamp: float) -> None:
         m = self._rpdo
         if m is None or len(data) != m[1].size or not self.operational:
             return
-        self.before_command()
+        self.before_command(timestamp)
         vals = dict(zip(m[2], m[1].unpack(bytes(data))))
         cw = vals.get(VALVE_CONTROL_WORD, 0)
         sp = vals.get(VALVE_SETPOINT, 0)
@@ -290,6 +308,8 @@ class SimulatedValve(SimulatedNode):
             self._apply_control_word(cw)
             self.setpoint_frac = sp / SPOOL_FULL_SCALE
             self._last_cw = cw
+        if self.on_command is not None:
+            self.on_command(self)
 
     def _apply_control_word(self, cw: int) -> None:
         if self.state == STATE_FAULT_HOLD:
@@ -410,14 +430,31 @@ class SyncResponder:
         self.answer_delay_s = answer_delay_s
         self.answering = False         # an answer is being packed and sent (the rig's model thread yields)
         self.ledger = SyncLedger()
+        self.answered_by_mailbox = False   # this SYNC already sent the answer armed for it (see pack)
         network.subscribe(sync_cob_id, self.on_sync)
 
+    def pack(self) -> tuple[list, list[tuple[int, bytes]]]:
+        """Every node's answer to a SYNC now (the nodes that answer, their frames), without
+        sending it: the rig runner arms it in the bus's transmit mailbox for the next SYNC."""
+        out: list[tuple[int, bytes]] = []
+        senders = []
+        for n in self.nodes:
+            k = len(out)
+            n.on_sync(out)
+            if len(out) > k:
+                senders.append(n)
+        return senders, out
+
     def on_sync(self, can_id: int, data, timestamp: float) -> None:
-        self.answering = True
-        try:
-            sent = self._answer() if self.answer_delay_s is None else self._answer_later()
-        finally:
-            self.answering = False
+        if self.answered_by_mailbox:         # the bus sent the armed answer at the SYNC's end
+            self.answered_by_mailbox = False
+            sent: bool | None = True
+        else:
+            self.answering = True
+            try:
+                sent = self._answer() if self.answer_delay_s is None else self._answer_later()
+            finally:
+                self.answering = False
         led = self.ledger._replace(syncs=self.ledger.syncs + 1, last_sync_stamp_s=timestamp)
         if sent:
             led = led._replace(answers=led.answers + 1, last_answer_s=self.clock.time())
@@ -428,13 +465,7 @@ class SyncResponder:
     def _answer(self) -> bool | None:
         """Send this SYNC's answer: True if the bus took it, False if it refused it, None if
         there was nothing to send."""
-        out: list[tuple[int, bytes]] = []
-        senders = []
-        for n in self.nodes:
-            k = len(out)
-            n.on_sync(out)
-            if len(out) > k:
-                senders.append(n)
+        senders, out = self.pack()
         if not out:
             return None
         return self._send(senders, out)

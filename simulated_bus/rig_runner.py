@@ -4,16 +4,42 @@
     runner.start(); ...; runner.stop()
 or from the command line: ``hil rig [--rig FILE] [--config FILE] [--duration S]``.
 
-A background thread advances the model by whole fixed steps to keep up with the
-wall clock (ticks of ``tick_s``): the valves' spool commands (from their RPDOs,
-neutral unless ACTIVE) go in, a snapshot of raw sensor readings comes out for the
-nodes to send on the next SYNC. If the thread falls more than ``max_lag_s``
-behind (a stalled machine), the lag is dropped and counted, never caught up in a
-burst. It steps in turns (:data:`MODEL_SLICE_S`) and takes no step while a SYNC
-answer is being sent, so that the bus thread answers SYNC whatever the physics does.
-The platform motion, if given, drives the base: at the simulation time, or, with
-``epoch_s``, at the wall-clock time since that epoch, the clock the Stewart platform
-simulator publishes its MRU samples on.
+On the machine's clock the model moves with the cycle, and the SYNC answer is ready before
+the SYNC comes (a CANopen device's controller sends a synchronous TPDO it prepared, in a
+fraction of a millisecond, whatever its firmware does meanwhile):
+
+- each valve's RPDO first brings the model up to the RPDO's end on the wire (its stamp) with
+  the commands held until then, then takes effect;
+- once every valve that takes RPDOs has this cycle's, the model is stepped ahead to the next
+  SYNC (the last SYNC's stamp plus the period), the sensors are sampled there and every
+  node's TPDOs are packed and armed in the bus's transmit mailbox
+  (:meth:`devices.socketcand.SocketcandBus.arm`, ``hil bus`` only), valid for half a period
+  either side; the bus sends them at that SYNC's end on its wire, with no round trip to
+  this process, and the SYNC arrives as a :class:`devices.socketcand.FiredFrame`;
+- a SYNC that comes without its armed answer (none armed: the first, one after a missed
+  RPDO, a bus that has no mailbox such as kernel vcan or a real socketcand daemon; or armed
+  too late, outside its window) is answered at once, as before, sampled at its stamp, and
+  the next answer is armed right after it with the commands as they stand (a cycle's RPDOs
+  that come later take effect from the next SYNC): one late cycle does not make the next
+  one late too;
+- a background thread keeps the model on real time while no cycle steps it (ticks of
+  ``tick_s``, :data:`WATCH_S` while the cycle runs) and runs the valves' watchdogs. If the
+  model falls more than ``max_lag_s`` behind (a stalled machine), the lag is dropped and
+  counted, never caught up in a burst; a catch-up steps in turns (:data:`MODEL_SLICE_S`)
+  and takes no step while a SYNC answer is being sent.
+
+When the rig cannot keep up (the median delay between a frame's end on the wire and its
+handling here above a period, or model lag dropped) it says so, once and again whenever it
+doubles: "simulated rig 120 ms behind real time: the machine is too slow for 500 Hz; use
+--rate" (``report``, else a warning on this module's logger). A node whose answer changes
+(silenced, reset, an internal fault) and any NMT command empty the mailbox: the next SYNC is
+answered live. The platform motion, if given, drives the base: at the simulation time, or,
+with ``epoch_s``, at the wall-clock time since that epoch (the step's own time), the clock
+the Stewart platform simulator publishes its MRU samples on.
+
+On a simulated clock (:class:`hil.core.clock.SimClock`) none of this: the model advances
+in ticks and to each SYNC and RPDO instant, and each node answers ``answer_delay_s`` after
+the SYNC (:class:`simulated_bus.nodes.SyncResponder`).
 
 The bus link is watched (every ``link_check_s``): when the bus goes away (the
 virtual bus server killed or restarted) the runner tears its side down and
@@ -37,8 +63,11 @@ PRE-OPERATIONAL).
 from __future__ import annotations
 
 import contextlib
+import logging
 import socket
+import statistics
 import threading
+from collections import deque
 from collections.abc import Callable
 
 import can
@@ -49,16 +78,31 @@ from devices.bus import EVERY_HEARTBEAT, can_filters, server_closed
 from devices.cia301 import COB_NMT, cob_sdo_rx
 from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
+from devices.socketcand import FiredFrame
 from hil.core.clock import WALL, Clock
 from hil.model.params import Config
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import REST, RigModel
-from simulated_bus.sensors import SensorModel
+from simulated_bus.sensors import SENSOR_SEED_OFFSET, SensorModel
 
 __all__ = ["RigRunner", "device_filters"]
 
+_log = logging.getLogger(__name__)
+
 _NMT_RESETS = (0x81, 0x82)     # NMT reset node, reset communication
+
+WATCH_S = 0.005
+"""The model thread's tick while the cycle steps the model (s): it only runs the valves'
+watchdogs then (their timeouts are 100 ms and more)."""
+
+BEHIND_WINDOW = 250
+"""Frames over which the rig's handling delay is judged (their median), and judged again every
+fifth of that."""
+
+UNFIRED_GIVE_UP = 50
+"""Armed SYNCs in a row that came without their answer sent, with none ever sent, after which
+the rig stops arming (the bus has no transmit mailbox)."""
 
 MODEL_SLICE_S, MODEL_YIELD_S = 0.0005, 0.0002
 """The model thread's turns (s): it steps for at most MODEL_SLICE_S, and while a SYNC
@@ -95,13 +139,14 @@ class RigRunner:
                  platform: PlatformMotion | None = None, epoch_s: float | None = None,
                  tick_s: float = 0.001, max_lag_s: float = 0.05, link_check_s: float = 0.05,
                  reconnect_s: float = 0.1, clock: Clock = WALL,
-                 answer_delay_s: Callable[[object], float] | None = None) -> None:
+                 answer_delay_s: Callable[[object], float] | None = None,
+                 report: Callable[[str], None] | None = None) -> None:
         self.rig = rig
         self.clock = clock
         self.params = params
         self.model = RigModel(params.manipulator, params.sim.rig_step_s)
         self.x = self.model.equilibrium_state(params.sim.q0)
-        self.sensors = SensorModel(params.manipulator, seed=params.sim.seed + 1_000_003)
+        self.sensors = SensorModel(params.manipulator, seed=params.sim.seed + SENSOR_SEED_OFFSET)
         self.platform = platform
         self.epoch_s = epoch_s
         self._base_table = None
@@ -110,14 +155,40 @@ class RigRunner:
         self._bus = bus
         self._own_bus = bus is None
         self.network = canopen.Network()
-        self._raw = self._read_raw()
+        self._raw = self._read_raw()       # the readings the next answer packs
         raw = self._raw_now if clock.simulated else (lambda: self._raw)
         self.sensor_nodes, self.valve_nodes, self.responder = build_nodes(
             rig, self.network, raw, lambda i: self.x[12 + i], clock, answer_delay_s)
         self._raw_at = -1                  # model step of the snapshot in _raw (simulated clock)
+        self.period_s = 1.0 / rig.gateway.rate_hz
+        self.sync_id = rig.gateway.sync_cob_id
+        self.report = report
+        self._lock = threading.Lock()      # the model (state, steps, t0): the bus thread and the model thread step it
+        self._arm_lock = threading.Lock()  # arming and emptying the mailbox, one at a time
+        self._wall_off = clock.time() - clock.monotonic()   # monotonic -> the stamps' clock
+        self.arming = False                # the bus has a transmit mailbox and it works (start())
+        self.arms = 0                      # answers armed
+        self.fired = 0                     # SYNCs that came with their armed answer sent
+        self.missed = 0                    # SYNCs armed for that came without it (answered live)
+        self.live = 0                      # SYNCs answered live
+        self._unfired = 0
+        self._armed_for: float | None = None     # the SYNC stamp the mailbox's answer is for
+        self._last_sync: float | None = None     # stamp of the last SYNC
+        self._commanded: set = set()             # valves with their command since that SYNC
+        self._last_cmd = -1e9                    # clock.monotonic() of the last valve command
+        self._delays: deque[float] = deque(maxlen=BEHIND_WINDOW)
+        self._delay_n = 0
+        self.behind_s = 0.0                # the worst delay behind real time reported
+        self.reports: list[str] = []
         if clock.simulated:
             for v in self.valve_nodes:
-                v.before_command = lambda: self._advance_model(self.clock.monotonic())
+                v.before_command = lambda _stamp: self._advance_model(self.clock.monotonic())
+        else:
+            for v in self.valve_nodes:
+                v.before_command = self._before_command
+                v.on_command = self._on_command
+            for n in (*self.sensor_nodes, *self.valve_nodes):
+                n.on_change = self._disarm
         self.sim_time_s = 0.0
         self.lag_drops = 0
         self.steps = 0
@@ -168,6 +239,10 @@ class RigRunner:
             self._bus = open_bus(self.rig, can_filters=device_filters(self.rig))
         self.network.bus = self._bus
         self.network.subscribe(0x000, self._on_nmt)
+        if not self.clock.simulated:       # sees each SYNC before canopen routes it, and after
+            self.network.listeners.insert(0, _Front(self))
+            self.network.listeners.append(_Back(self))
+            self.arming = callable(getattr(self._bus, "arm", None))
         self.network.notifier = self.clock.listen(self._bus, self.network.listeners)   # canopen's connect()
         for n in self.nodes:
             n.node.nmt.send_command(0x81)   # reset: boot-up message
@@ -183,7 +258,10 @@ class RigRunner:
 
     def _on_nmt(self, cob_id: int, data: bytearray, timestamp: float) -> None:
         """An NMT reset from the bus (canopen's NMT slave only changes the state): the
-        addressed node (or every node, id 0) resets as a real device does."""
+        addressed node (or every node, id 0) resets as a real device does. Any NMT command
+        empties the mailbox (a node's state may change what it answers)."""
+        if not self.clock.simulated:
+            self._disarm()
         if len(data) < 2 or data[0] not in _NMT_RESETS:
             return
         for n in self.nodes:
@@ -230,6 +308,7 @@ class RigRunner:
                         bus = None
                     if bus is not None:
                         self._bus = bus
+                        self._armed_for = None
                         self.network.bus = bus
                         self.network.notifier = self.clock.listen(bus, self.network.listeners)
                         for n in self.nodes:
@@ -251,12 +330,17 @@ class RigRunner:
             nodes[n.dev.name] = d
         return {"nodes": nodes, "link_up": self.link_up, "link_losses": self.link_losses,
                 "reconnects": self.reconnects, "sim_time_s": self.sim_time_s, "lag_drops": self.lag_drops,
-                "sync": self.responder.ledger._asdict()}
+                "sync": self.responder.ledger._asdict(),
+                "mailbox": {"arming": self.arming, "armed": self.arms, "fired": self.fired, "missed": self.missed,
+                            "live": self.live},
+                "behind_ms": round(self.behind_s * 1e3, 1)}
 
     def _base(self, t_s: float):
         """The base motion for a model step at clock time ``t_s`` (REST without a platform)."""
         if self.platform is None:
             return REST
+        if not self.clock.simulated and self.epoch_s is not None:     # the step's own time, ahead or not
+            return self._base_at(t_s + self._wall_off - self.epoch_s)
         return self._base_at(t_s - self._t0 if self.epoch_s is None else self.clock.time() - self.epoch_s)
 
     def _sim_tick(self) -> None:
@@ -268,10 +352,17 @@ class RigRunner:
             v.tick(now)
 
     def _advance_model(self, now: float) -> None:
-        """Whole model steps up to clock time ``now``, the valves' commands held."""
+        """Whole model steps up to clock time ``now``, the valves' commands held (on the
+        machine's clock: under ``_lock``; a lag beyond ``max_lag_s`` is dropped and counted)."""
         dt = self.model.dt_s
         target = int((now - self._t0) / dt + 1e-9)
         done = self.steps
+        if target > done and not self.clock.simulated and (target - done) * dt > self.max_lag_s:
+            lag = (target - done) * dt
+            self.lag_drops += 1
+            self._t0 += lag                    # the model goes on from here: the lag is not caught up
+            self._behind(lag)
+            return
         if target > done:
             u = tuple(v.command for v in self.valve_nodes)
             base = self._base(self._t0 + done * dt)
@@ -281,43 +372,127 @@ class RigRunner:
             self.steps = target
             self.sim_time_s = target * dt
 
+    # ------------------------------------------------------------------ the machine's clock
+    def _mono(self, stamp_s: float) -> float:
+        """A frame's stamp (s since the epoch) on the monotonic clock, never later than now."""
+        t = stamp_s - self._wall_off
+        now = self.clock.monotonic()
+        return t if t < now else now
+
+    def _on_sync_frame(self, msg: can.Message) -> None:
+        """A SYNC, before the responder sees it: sent by the mailbox, or to be answered live
+        (the sensors sampled at its stamp)."""
+        stamp = msg.timestamp
+        armed_for, self._armed_for = self._armed_for, None
+        self._commanded.clear()
+        if isinstance(msg, FiredFrame):
+            self.fired += 1
+            self._unfired = 0
+            self.responder.answered_by_mailbox = True
+        else:
+            self.note_delay(self.clock.time() - stamp)
+            self.live += 1
+            if armed_for is not None:
+                self.missed += 1
+                self._unfired += 1
+                if self._unfired >= UNFIRED_GIVE_UP and not self.fired:
+                    self.arming = False
+                    _log.info("rig: %d armed SYNC answers never sent by the bus: answering every SYNC live",
+                              self._unfired)
+            with self._lock:
+                self._advance_model(self._mono(stamp))
+                self._raw = self._read_raw()
+        self._last_sync = stamp
+
+    def _before_command(self, stamp_s: float) -> None:
+        """A valve's RPDO: the model up to the RPDO's end on the wire, the old commands held."""
+        self.note_delay(self.clock.time() - stamp_s)
+        with self._lock:
+            self._advance_model(self._mono(stamp_s))
+
+    def _on_command(self, valve) -> None:
+        """A valve took its command: once every valve has this cycle's, arm the next answer."""
+        self._commanded.add(valve)
+        self._last_cmd = self.clock.monotonic()
+        if not self.arming or self._last_sync is None or self._armed_for is not None:
+            return
+        if all(v in self._commanded for v in self.valve_nodes if v.takes_rpdo):
+            self._arm_next()
+
+    def _arm_next(self) -> None:
+        """The model to the next SYNC, the sensors sampled there, every node's TPDOs armed."""
+        nxt = self._last_sync + self.period_s
+        t = nxt - self._wall_off
+        if t <= self.clock.monotonic():        # too late: that SYNC is answered live
+            return
+        with self._arm_lock:
+            with self._lock:
+                self._advance_model(t)
+                self._raw = self._read_raw()
+                _senders, out = self.responder.pack()
+            if not out:
+                return
+            half = 0.5 * self.period_s
+            try:
+                self._bus.arm(self.sync_id, nxt - half, nxt + half, out)
+            except Exception:  # noqa: BLE001 - the bus is down: that SYNC (if any) is answered live
+                return
+            self._armed_for = nxt
+            self.arms += 1
+
+    def _disarm(self) -> None:
+        """Empty the mailbox: what a node would answer changed (the next SYNC is answered live)."""
+        with self._arm_lock:
+            if self._armed_for is None or self._bus is None:
+                return
+            self._armed_for = None
+            with contextlib.suppress(Exception):
+                self._bus.disarm(self.sync_id)
+
+    def note_delay(self, delay_s: float) -> None:
+        """How late a frame is handled here after its end on the wire; their median over the
+        last :data:`BEHIND_WINDOW` above a period (and 2 ms) says the rig is behind real time."""
+        d = self._delays
+        d.append(delay_s)
+        self._delay_n += 1
+        if len(d) == d.maxlen and self._delay_n % (BEHIND_WINDOW // 5) == 0:
+            med = statistics.median(d)
+            if med > max(self.period_s, 0.002):
+                self._behind(med)
+
+    def _behind(self, lag_s: float) -> None:
+        if lag_s < 2.0 * self.behind_s:
+            return
+        self.behind_s = lag_s
+        text = (f"simulated rig {lag_s * 1e3:.0f} ms behind real time: the machine is too slow for "
+                f"{self.rig.gateway.rate_hz:g} Hz; use --rate")
+        self.reports.append(text)
+        if self.report is not None:
+            self.report(text)
+        else:
+            _log.warning("%s", text)
+
     def _run(self) -> None:
+        """The model thread (machine's clock): real time while no cycle steps the model, the
+        valves' watchdogs, the monotonic-to-stamp offset."""
         clock = self.clock
+        dt = self.model.dt_s
         try:
-            dt = self.model.dt_s
-            t0 = clock.monotonic()
-            done = 0
-            next_tick = t0
+            next_tick = clock.monotonic()
             while not self._stop.is_set():
                 now = clock.monotonic()
-                target = int((now - t0) / dt)
-                if (target - done) * dt > self.max_lag_s:
-                    self.lag_drops += 1
-                    t0 += (target - done) * dt
-                    target = done
-                u = tuple(v.command for v in self.valve_nodes)
-                base = REST
-                if self.platform is not None and target > done:
-                    base = self._base_at(done * dt if self.epoch_s is None else clock.time() - self.epoch_s)
-                x = self.x
-                step = self.model.step
-                responder = self.responder
-                slice_end = clock.monotonic() + MODEL_SLICE_S
-                while done < target:
-                    step(x, u, base)
-                    done += 1
-                    if responder.answering or clock.monotonic() >= slice_end:
-                        while True:                # the bus thread's turn (a SYNC answer first)
-                            clock.sleep(MODEL_YIELD_S)
-                            if not responder.answering:
-                                break
-                        slice_end = clock.monotonic() + MODEL_SLICE_S
-                self.steps = done
-                self.sim_time_s = done * dt
-                self._raw = self._read_raw()
+                self._wall_off = clock.time() - now
+                if now - (self._t0 + self.steps * dt) > self.max_lag_s:
+                    with self._lock:               # too far behind: the lag is dropped, not caught up
+                        self._advance_model(now)
+                while self._t0 + (self.steps + 1) * dt <= now - self.tick_s and not self._stop.is_set():
+                    with self._lock:               # a catch-up, in turns
+                        self._advance_model(min(now, self._t0 + self.steps * dt + MODEL_SLICE_S))
+                    while self.responder.answering:
+                        clock.sleep(MODEL_YIELD_S)
                 for v in self.valve_nodes:
                     v.tick(now)
-                next_tick += self.tick_s
+                next_tick += WATCH_S if now - self._last_cmd < 0.1 else self.tick_s
                 delay = next_tick - clock.monotonic()
                 if delay > 0:
                     self._stop.wait(delay)
@@ -349,3 +524,30 @@ class RigRunner:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class _Back(can.Listener):
+    """After canopen has routed a SYNC answered live: arm the next answer at once."""
+
+    def __init__(self, runner: RigRunner) -> None:
+        self.runner = runner
+        self.sync_id = runner.sync_id
+
+    def on_message_received(self, msg: can.Message) -> None:
+        r = self.runner
+        if (msg.arbitration_id == self.sync_id and not msg.is_extended_id and not isinstance(msg, FiredFrame)
+                and r.arming and r._armed_for is None and r._last_sync == msg.timestamp):
+            r._arm_next()
+
+
+class _Front(can.Listener):
+    """The rig runner's look at each frame before canopen routes it (machine's clock): a SYNC
+    goes to :meth:`RigRunner._on_sync_frame` first."""
+
+    def __init__(self, runner: RigRunner) -> None:
+        self.runner = runner
+        self.sync_id = runner.sync_id
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self.sync_id and not msg.is_extended_id:
+            self.runner._on_sync_frame(msg)

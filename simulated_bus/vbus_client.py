@@ -1,5 +1,5 @@
 """Clients of a running virtual bus (:mod:`simulated_bus.vbus`): one control command over its
-TCP port (``< stats >``, ``< fault {...} >``), its statistics, a bare rawmode session (a socket
+TCP port (``< stats >``, ``< fault {...} >``, ``< probe {...} >``), its statistics, a bare rawmode session (a socket
 for benches and passive listeners that read the frame lines themselves, with
 :func:`simulated_bus.vbus_protocol.parse_frame_line`), the server as a child process for tests
 and benches, and quieting python-can's socketcand client logger. The server's defaults live
@@ -25,7 +25,8 @@ from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.vbus_protocol import GREETING, OK
 
 __all__ = ["DEFAULT_BITRATE", "DEFAULT_HOST", "DEFAULT_PORT", "GREETING", "SOCKETCAND_LOGGER", "ServerProcess",
-           "control_request", "query_stats", "quiet_socketcand_logger", "raw_session", "run_server_process"]
+           "control_request", "query_stats", "quiet_socketcand_logger", "raw_session", "run_server_process",
+           "start_probe"]
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 29536
@@ -96,6 +97,16 @@ def control_request(host: str, port: int, request: bytes, timeout: float = 5.0) 
             if time.monotonic() > deadline:
                 raise TimeoutError(f"{request[:20]!r} to {host}:{port} timed out")
     return buf
+
+
+def start_probe(host: str, port: int, channel: str, probe: Any, timeout: float = 5.0) -> dict[str, Any]:
+    """Have the running server measure SYNC -> first RPDO on ``channel`` from its own stamps, as
+    ``probe`` (a :class:`devices.busload.SyncToRpdo`, e.g. ``cycle_budget(rig).latency_probe()``)
+    would from every frame: ``< probe JSON >``. Its figures are then under ``probes[channel]``
+    of :func:`query_stats` (``percentiles_us()``'s keys). Returns the answer."""
+    req = {"channel": channel, "sync_id": probe.sync_id, "rpdo_ids": sorted(probe.rpdo_ids),
+           "sync_duration_s": probe.sync_duration_s, "durations_s": {str(k): v for k, v in probe.durations_s.items()}}
+    return json.loads(control_request(host, port, b"< probe " + json.dumps(req).encode() + b" >", timeout))
 
 
 def query_stats(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout: float = 5.0) -> dict[str, Any]:

@@ -37,7 +37,7 @@ class Channel:
     delivered, the clients' transmit mailboxes, and its running totals."""
 
     __slots__ = ("armed", "bits", "clients", "expired", "fired", "frames", "frames_ext", "held", "mailboxes",
-                 "name", "wire")
+                 "name", "probe", "wire")
 
     def __init__(self, name: str, wire: Wire | None = None) -> None:
         self.name = name
@@ -52,6 +52,7 @@ class Channel:
         self.fired: dict[int, list[Client]] = {}   # id() of a trigger frame's item -> clients it sent a mailbox of
         self.armed = 0                      # mailbox frames sent by a trigger
         self.expired = 0                    # mailbox frames dropped: their window passed
+        self.probe = None                   # a devices.busload.SyncToRpdo fed every delivered frame (< probe >)
 
 
 class Client:

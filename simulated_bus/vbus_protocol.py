@@ -17,7 +17,8 @@ What python-can 4.6's client does, matched exactly:
   from extended; an empty payload gives two spaces before ``>``.
 * ``< echo >`` is answered with ``< echo >`` (as socketcand does).
 * extensions: ``< stats >`` or ``< fault JSON >`` sent instead of ``< open CH >``
-  is answered with one line of JSON and the server closes the connection; in raw mode
+  is answered with one line of JSON and the server closes the connection (so is ``< probe JSON >``,
+  the SYNC -> RPDO latency measured by the bus itself); in raw mode
   ``< arm TRIG NOT_BEFORE NOT_AFTER ID HEXDATA >`` and ``< disarm TRIG >`` fill and empty the
   client's transmit mailbox (:mod:`simulated_bus.vbus_wire`), read by :func:`read_arm`, and
   a trigger that sent the mailbox reaches its client as ``< fired ID SECS.USECS HEXDATA >``
@@ -36,7 +37,8 @@ from typing import Any
 from simulated_bus.wire import arbitration_key
 
 __all__ = ["ECHO", "GREETING", "MAX_LINE", "OK", "LineBuffer", "SendReader", "error_line", "fault_request",
-           "fired_line", "frame_line", "json_answer", "parse_frame_line", "read_arm", "split_segment", "stamp"]
+           "fired_line", "frame_line", "json_answer", "json_request", "parse_frame_line", "read_arm", "split_segment",
+           "stamp"]
 
 MAX_LINE = 512           # longest accepted line, bytes (a full 8-byte send is ~40)
 MAX_CACHED_IDS = 8192    # identifier tokens remembered by a SendReader before it starts afresh
@@ -240,6 +242,12 @@ def fault_request(p: bytes) -> Any:
     """The JSON object of a ``< fault JSON`` segment; raises ValueError (or
     UnicodeDecodeError) when it is not JSON."""
     return json.loads(p[p.find(b"fault") + 5:].strip().decode("utf-8"))
+
+
+def json_request(p: bytes, word: bytes) -> Any:
+    """The JSON object of a ``< WORD JSON`` segment (``< probe {...} >``); raises ValueError (or
+    UnicodeDecodeError) when it is not JSON."""
+    return json.loads(p[p.find(word) + len(word):].strip().decode("utf-8"))
 
 
 def json_answer(obj: Any) -> bytes:

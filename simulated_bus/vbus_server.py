@@ -48,6 +48,7 @@ from simulated_bus.vbus_protocol import (
     fault_request,
     frame_line,
     json_answer,
+    json_request,
     read_arm,
     split_segment,
     stamp,
@@ -64,6 +65,17 @@ DEFAULT_HOLD_S = 0.05
 DEFAULT_BURST_HOLD_S = 0.001   # a burst's first frame waits at most this long for the rest (wire time on)
 MAILBOX_MAX = 256              # frames one trigger's mailbox holds on a channel (the oldest expire first)
 RECV_BYTES = 65536       # one recv per readable client per loop turn
+
+
+def _percentiles(probe: Any) -> dict[str, Any]:
+    """A probe's figures, read from another thread than the loop's (a deque changing under the
+    copy is read again)."""
+    for _ in range(5):
+        try:
+            return probe.percentiles_us()
+        except RuntimeError:
+            continue
+    return {}
 
 
 class _Poller:
@@ -289,6 +301,7 @@ class VirtualBusServer:
             queue_frames=self.queue_frames, chans=chans, clients=clients, closed=closed,
             wire_drops=sum(ch.wire.drops for ch in self._channels.values() if ch.wire is not None),
             faults=self._release.counters())
+        out["probes"] = {ch.name: _percentiles(ch.probe) for ch in self._channels.values() if ch.probe is not None}
         out["mailboxes"] = {ch.name: {"sent": ch.armed, "expired": ch.expired,
                                       "waiting": sum(len(b) for b in ch.mailboxes.values())}
                             for ch in self._channels.values()}
@@ -490,6 +503,15 @@ class VirtualBusServer:
             self._out.flush(c)
         elif cmd == b"echo" and len(toks) == 1:
             self._out.reply(c, ECHO)
+        elif cmd == b"probe" and len(toks) >= 2:
+            try:
+                ans = self._set_probe(json_request(p, b"probe"))
+            except (ValueError, UnicodeDecodeError, TypeError, KeyError) as exc:
+                ans = {"ok": False, "error": f"probe: {exc}"}
+            self._out.reply(c, json_answer(ans))
+            c.close_after_flush = True
+            c.lines.clear()
+            self._out.flush(c)
         elif cmd == b"fault" and len(toks) >= 2:
             try:
                 obj = fault_request(p)
@@ -538,7 +560,10 @@ class VirtualBusServer:
                     offer(wire, t_arr, key, c, idb, hexb, n, ext)
                     continue
                 if not ts:
-                    ts = stamp(time.time())
+                    t_now = time.time()
+                    ts = stamp(t_now)
+                if ch.probe is not None and not ext:
+                    ch.probe.feed(int(idb, 16), t_now)
                 frames.append(frame_line(idb, ts, hexb))
                 bits += BITS[ext][n]
                 n_ext += ext
@@ -583,6 +608,21 @@ class VirtualBusServer:
                     self._out.reply(c, error_line(b"unknown command"))
         if frames:
             self._out.fanout(c, ch, frames, bits, n_ext)
+
+    def _set_probe(self, obj: Any) -> dict[str, Any]:
+        """``< probe {"channel", "sync_id", "rpdo_ids", "sync_duration_s", "durations_s"} >``: the
+        SYNC -> first RPDO latency of that channel from the bus's own stamps, for every frame
+        delivered from now on (:class:`devices.busload.SyncToRpdo`); ``stats()`` reports it under
+        ``probes``. A listener that would read every frame for it is not needed."""
+        from devices.busload import SyncToRpdo
+
+        ch = self._channels.get(str(obj["channel"]).encode())
+        if ch is None:
+            return {"ok": False, "error": f"probe: unknown channel {obj['channel']!r}"}
+        ch.probe = SyncToRpdo(int(obj["sync_id"]), [int(x) for x in obj["rpdo_ids"]],
+                              float(obj.get("sync_duration_s", 0.0)),
+                              durations_s={int(k): float(v) for k, v in obj.get("durations_s", {}).items()})
+        return {"ok": True, "channel": ch.name}
 
     def _on_wire_end(self, ch: Channel, t_end: float, item: tuple) -> None:
         """A frame's last bit on ``ch``'s wire at monotonic ``t_end``: the mailboxes it

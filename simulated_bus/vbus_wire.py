@@ -95,6 +95,7 @@ def advance_wires(channels: Iterable[Channel], now: float, wall_off_s: float, de
             continue                           # the burst goes on: delivered when the wire falls idle
         ch.held = []
         fired = ch.fired
+        probe = ch.probe
         src = held[0][1][0]
         frames: list[bytes] = []
         variants: dict[Client, list[bytes]] | None = None
@@ -106,6 +107,8 @@ def advance_wires(channels: Iterable[Channel], now: float, wall_off_s: float, de
                 src, frames, bits, n_ext, variants = c, [], 0, 0, None
             ts = stamp(t_end + wall_off_s)
             line = frame_line(idb, ts, hexb)
+            if probe is not None and not ext:
+                probe.feed(int(idb, 16), t_end + wall_off_s)
             who = fired.pop(id(item), None) if fired else None
             if who:                            # their mailbox answered this frame: they hear it as fired
                 alt = fired_line(idb, ts, hexb)

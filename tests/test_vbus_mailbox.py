@@ -123,3 +123,25 @@ def test_malformed_arm_lines_are_counted_and_python_can_clients_never_see_fired(
         assert seen == [0x080, 0x18B]
     finally:
         pc.shutdown()
+
+
+def test_the_bus_measures_sync_to_first_rpdo_from_its_own_stamps(bus_and_clients) -> None:
+    from devices.busload import SyncToRpdo
+    from simulated_bus.vbus_client import query_stats, start_probe
+
+    srv, (master, rig, listener) = bus_and_clients
+    sync_s = frame_bits(0) / BITRATE
+    probe = SyncToRpdo(0x080, (0x215,), sync_s, durations_s={0x18B: frame_bits(8) / BITRATE,
+                                                              0x215: frame_bits(4) / BITRATE})
+    assert start_probe("127.0.0.1", srv.port, "vcan0", probe)["ok"]
+    master.send_many([(0x080, b"")])
+    sync = recv_n(rig, 1)[0]
+    rig.send_many([(0x18B, bytes(8))])
+    recv_n(master, 1)
+    time.sleep(0.01)                                 # no longer back to back with the SYNC
+    master.send_many([(0x215, b"\x0f\x00\x00\x00")])
+    got = recv_n(listener, 3)
+    assert [m.arbitration_id for m in got] == [0x080, 0x18B, 0x215]
+    figs = query_stats("127.0.0.1", srv.port)["probes"]["vcan0"]
+    assert figs["sync_to_rpdo_cycles"] == 1 and figs["sync_unanswered"] == 0
+    assert figs["sync_to_rpdo_p50_us"] == pytest.approx((got[2].timestamp - sync.timestamp + sync_s) * 1e6, abs=2.0)

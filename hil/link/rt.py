@@ -42,20 +42,44 @@ def sched_fifo(priority: int) -> str | None:
     return None
 
 
+class _WakeEstimate:
+    """How late this machine's sleeps wake (s), about their 90th percentile, learnt from the
+    sleeps themselves: up by a tenth of an overshoot above it, down by a hundredth of one
+    below it."""
+
+    __slots__ = ("late_s",)
+
+    def __init__(self) -> None:
+        self.late_s = 0.0
+
+    def learn(self, over_s: float) -> None:
+        e = self.late_s
+        self.late_s = e + (0.1 if over_s > e else 0.01) * (over_s - e)
+
+
+_WAKE = _WakeEstimate()
+
+
 def sleep_until(deadline_s: float, spin_s: float, clock: Clock = WALL) -> None:
-    """The loop's timing rule, first half: sleep until ``spin_s`` before ``deadline_s``
+    """The loop's timing rule, first half: sleep until shortly before ``deadline_s``
     (``clock.monotonic()``, s), then spin to it (a wake-up from sleep is late by the timer's
-    slack and the scheduler; the spin is not). A simulated clock sleeps to the deadline at
-    once: virtual time has no slack to spin out."""
+    slack and the scheduler; the spin is not). The sleep ends as far ahead of the deadline
+    as this machine's sleeps are late (:class:`_WakeEstimate`, learnt as it goes), at most
+    ``spin_s``: the spin covers the wake-up's own lateness and no more, instead of burning
+    ``spin_s`` of CPU every cycle on a machine that wakes sooner. A simulated clock sleeps to
+    the deadline at once: virtual time has no slack to spin out."""
     if clock.simulated:
         clock.sleep(deadline_s - clock.monotonic())
         return
-    while True:
-        rem = deadline_s - clock.monotonic()
-        if rem <= 0.0:
-            return
-        if rem > spin_s:
-            clock.sleep(rem - spin_s)
+    wake = _WAKE
+    lead = wake.late_s if wake.late_s < spin_s else spin_s
+    rem = deadline_s - clock.monotonic()
+    if rem > lead:
+        target = deadline_s - lead
+        clock.sleep(rem - lead)
+        wake.learn(clock.monotonic() - target)
+    while clock.monotonic() < deadline_s:
+        pass
 
 
 def missed_deadlines(deadline_s: float, period_s: float, now_s: float) -> int:

@@ -51,6 +51,7 @@ from simulated_bus.processes import Loopback
 __all__ = ["DemoEndpoints", "format_demo_summary", "run_demo", "write_by_hand"]
 
 RIG_NAME = "demo"
+RIG_BEHIND = "behind real time"       # in the simulated rig's line when the machine is too slow for it
 
 
 def _free_port() -> int:
@@ -169,12 +170,15 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
              config: str | None = None, *, interface: str = "socketcand", channel: str = "vcan0",
              rate_hz: float | None = None, bus_port: int | None = None, zenoh_port: int | None = None,
              announce: Callable[[DemoEndpoints], None] | None = None, dashboard_port: int | None = None,
-             on_dashboard: Callable[[str], None] | None = None, mru_format: str | None = None) -> dict:
+             on_dashboard: Callable[[str], None] | None = None, mru_format: str | None = None,
+             on_rig_trouble: Callable[[str], None] | None = None) -> dict:
     """Run the demo (module docstring); ``announce(endpoints)`` is called once the router
     and the bus are up, before the rig and the gateway start. Returns the summary.
     Telemetry goes to ``telemetry.jsonl`` and, with the same samples, ``telemetry.mcap``
     (hil.tools.mcap_io). With ``dashboard_port`` (0: a free one) the operator's page
-    (hil.tools.dashboard) is served on 127.0.0.1 for the run; ``on_dashboard(url)`` hears where."""
+    (hil.tools.dashboard) is served on 127.0.0.1 for the run; ``on_dashboard(url)`` hears where.
+    ``on_rig_trouble(line)`` hears, as it comes, the simulated rig's line saying that it falls
+    behind real time (:mod:`simulated_bus.rig_runner`; also ``rig_behind`` in the summary)."""
     _check_rate(rate_hz)
     socketcand = interface == "socketcand"
     zport = _port_or_free(zenoh_port, "--zenoh-port")
@@ -190,7 +194,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     epoch = time.time() + 3.0
     recording = out / "telemetry.jsonl"
     gw_lines: list[str] = []
+    rig_behind: list[str] = []
     bus_stats: dict = {}
+    probed: dict | None = None
     from devices.busload import cycle_budget
     from devices.config import load_rig_config
 
@@ -200,9 +206,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
         stack.enter_context(procs.router().run())
         if socketcand:
             stack.enter_context(procs.bus(bport).run())
-            from simulated_bus.buswatch import BusWatch  # SYNC -> RPDO from the bus's own stamps
+            from simulated_bus.vbus_client import query_stats, start_probe
 
-            stack.enter_context(BusWatch("127.0.0.1", bport, channel, keep_max=0, probe=latency.feed))
+            start_probe("127.0.0.1", bport, channel, latency)    # SYNC -> RPDO measured by the bus, from its stamps
         if announce is not None:
             announce(endpoints)
         import zenoh
@@ -219,7 +225,8 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             stack.callback(dash.close)
             if on_dashboard is not None:
                 on_dashboard(dash.url)
-        stack.enter_context(procs.rig(rig_toml, epoch).run())
+        rig = stack.enter_context(procs.rig(rig_toml, epoch).run())
+        rig_seen = 0
         bridge = start_mru_feed(stack, procs, epoch, mru_format)      # mru_format: through hil mru-bridge
         gw = stack.enter_context(procs.gateway(rig_toml, "compensate", "--duration", repr(duration_s)).run())
         bar = ProgressBar(f"hil demo {duration_s:g} s", enabled=progress)
@@ -228,10 +235,14 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             while gw.alive() and time.monotonic() - t0 < duration_s + 20.0:
                 el = time.monotonic() - t0
                 bar(min(1.0, el / duration_s))
+                for line in rig.lines[rig_seen:]:          # the rig says when it cannot keep up
+                    rig_seen += 1
+                    if RIG_BEHIND in line:
+                        rig_behind.append(line.strip())
+                        if on_rig_trouble is not None:
+                            on_rig_trouble(line.strip())
                 if socketcand and not bus_stats and el > 0.8 * duration_s:
                     with contextlib.suppress(OSError, ValueError):
-                        from simulated_bus.vbus_client import query_stats
-
                         bus_stats = query_stats("127.0.0.1", bport)
                 time.sleep(0.1)
         finally:
@@ -239,6 +250,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             bar.close()
         gw.stop(10.0)
         gw_lines = list(gw.lines)
+        if socketcand:
+            with contextlib.suppress(OSError, ValueError):            # the whole run's SYNC -> RPDO
+                probed = query_stats("127.0.0.1", bport).get("probes", {}).get(channel)
     rec = load_recording(recording)
     m = cfg.manipulator
     summary = summarize(rec, m.q_min, m.q_max, cfg.loop.ramp_s)
@@ -252,13 +266,15 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
             summary[k] = gw_stats.get(k)
     summary["wire_floor_us"] = round(budget.wire_floor_s * 1e6, 1)
     if socketcand:
-        summary.update(latency.percentiles_us())
+        summary.update(probed or latency.percentiles_us())
     ch = bus_stats.get("channels", {}).get(channel) if bus_stats else None
     summary["bus_load_frac"] = ch["load_pct"] / 100.0 if ch else float("nan")
     summary["bus_frames_s"] = ch["frames_s"] if ch else float("nan")
     summary["bus"] = {"interface": interface, "channel": channel, **(summary.get("bus") or {})}
     summary["endpoints"] = {"bus_port": bport, "zenoh_port": zport, "rate_hz": rate_hz}
     summary["out_dir"] = str(out)
+    if rig_behind:
+        summary["rig_behind"] = rig_behind
     summary.update(mru_feed_summary(mru_format, bridge, gw_stats))
     data = to_timeseries(rec)
     if len(data):
@@ -329,9 +345,11 @@ def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config:
     s = run_demo(duration_s, out_dir, progress, config, interface=interface, channel=channel, rate_hz=rate_hz,
                  bus_port=bus_port, zenoh_port=zenoh_port, announce=announce, dashboard_port=dashboard_port,
                  on_dashboard=lambda url: print(f"hil demo: dashboard {url}", file=sys.stderr, flush=True),
-                 mru_format=mru_format)
+                 mru_format=mru_format,
+                 on_rig_trouble=lambda line: print(f"hil demo: {line}", file=sys.stderr, flush=True))
     print(json.dumps(s) if as_json else format_demo_summary(s))
     if "error" in s:
-        print("hil demo: the gateway never compensated long enough to measure it", file=sys.stderr)
+        behind = f" ({s['rig_behind'][0]})" if s.get("rig_behind") else ""
+        print(f"hil demo: the gateway never compensated long enough to measure it{behind}", file=sys.stderr)
         return 1
     return 0
