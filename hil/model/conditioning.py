@@ -8,11 +8,11 @@ commissioning), and the wave motion's band and size, which the oscillator bank s
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 from hil.model.errors import ConfigError
+from hil.model.values import is_int, is_number
 
 __all__ = ["MruConditioning", "conditioning_from_table"]
 
@@ -39,7 +39,7 @@ class MruConditioning:
 def _num(t: dict[str, Any], key: str, lo: float, hi: float, lo_open: bool = False) -> float:
     v = t[key]
     where = f"mru.conditioning.{key}"
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    if not is_number(v, finite=True):
         raise ConfigError(f"{where}: {v!r} must be a finite number")
     v = float(v)
     if (lo_open and not v > lo) or (not lo_open and not v >= lo) or not v <= hi:
@@ -63,7 +63,7 @@ def conditioning_from_table(t: dict[str, Any]) -> MruConditioning:
     if not hi > lo:
         raise ConfigError(f"mru.conditioning.band_rad_s: [{lo:g}, {hi:g}] must rise (low edge first)")
     n = t["oscillators"]
-    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 64:
+    if not is_int(n) or not 1 <= n <= 64:
         raise ConfigError(f"mru.conditioning.oscillators: {n!r} must be an integer in [1, 64]")
     return MruConditioning(
         enabled=t["enabled"],

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from hil.model.errors import ConfigError, short_repr
+from hil.model.values import is_number
 
 __all__ = ["LEVER_MAX_M", "X1_DIRECTIONS", "MruBridgeSettings", "parse_mru_bridge"]
 
@@ -54,7 +55,7 @@ class MruBridgeSettings:
 
 def _number(t: dict[str, Any], key: str) -> float:
     v = t[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
+    if not is_number(v):
         raise ConfigError(f"mru_bridge.{key}: {short_repr(v)} must be a number")
     v = float(v)
     if not math.isfinite(v):
