@@ -87,7 +87,7 @@ def test_hil_run_help_loads_only_its_own_command_module():
 def test_hil_help_lists_every_command_and_imports_no_command_module():
     rc, modules, out, _ = _main_in_fresh_process(["--help"])
     assert rc == 0 and out.startswith("usage: hil ")
-    listed = re.findall(r"^    (\w+) ", out, flags=re.M)
+    listed = re.findall(r"^    ([\w-]+) ", out, flags=re.M)
     assert listed == [c.name for c in COMMANDS]
     assert " ".join(out.split()).count(COMMANDS[0].help) == 1
     assert _loaded(modules, ("hil.tools",)) == ["hil.tools", "hil.tools.cli", "hil.tools.commands",
