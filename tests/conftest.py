@@ -2,7 +2,8 @@
 
 - hypothesis runs derandomized (the same examples every run);
 - ``--reverse`` (or ``HIL_TEST_ORDER=reverse``) runs the collected tests in reversed
-  order, to show that no test relies on what an earlier one left;
+  order, to show that no test relies on what an earlier one left; the longest files start
+  first either way (LONGEST_FIRST), so that two workers end together;
 - ``rig_and_gateway``: the simulated rig and a device set on a python-can `virtual` channel.
 
 Helpers that are not fixtures: tests/helpers.py.
@@ -43,9 +44,15 @@ def pytest_report_header(config):
     return f"test order: {_order(config)}"
 
 
+#: the longest files (virtual-time runs of the whole system) go first, one to each worker
+#: (pytest-xdist, --dist loadfile): what is left over when they end is short
+LONGEST_FIRST = ("test_sim_faults.py", "test_explore.py")
+
+
 def pytest_collection_modifyitems(session, config, items):
     if _order(config) == "reverse":
         items.reverse()
+    items.sort(key=lambda it: it.path.name not in LONGEST_FIRST)      # stable: the order within stays
 
 
 @pytest.fixture

@@ -6,8 +6,8 @@ rig, the wire at 1 Mbit/s and the MRU feed. Nothing here depends on the machine'
 expectations are exact: the cycle at which the fault is detected (counted from the cycle in
 which it starts), the wire time from which every valve RPDO carries neutral, and the fault
 record. Excursions (the true tool point's largest distance from its target between the fault
-and the safe state) are held to issue 17's bounds (docs/faults.md). Seed 11, fault at t = 8 s
-(compensating since 0.1 s, the ramp over by 3.1 s).
+and the safe state) are held to issue 17's bounds (docs/faults.md). Seed 11, fault at t = 5.5 s
+(compensating since 0.1 s, the loop's ramp over by 3.1 s, the platform's ramp-in by 5 s).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from hil.tools.sim_system import SimSystem
 from devices.config import default_rig_config
 
 N = CFG.loop.missing_cycles_fault          # 50 cycles: a silent input is a fault
-ONSET, RUN = 8.0, 9.0
+ONSET, RUN = 5.5, 6.5
 ENC2, POT3, PRESS2 = 0x18C, 0x18D, 0x28E
 
 

@@ -135,12 +135,21 @@ class MruFilter:
         if not isinstance(source, str) or len(source) > 64:
             return self._reject("malformed", f"mru.source: {str(source)[:70]!r} is not a string of <= 64 "
                                              "characters", rx_s)
-        for f, bound in (("heave_m", lim.heave_max_m), ("heave_rate_m_s", lim.heave_rate_max_m_s),
-                         ("pitch_rad", lim.pitch_max_rad), ("pitch_rate_rad_s", lim.pitch_rate_max_rad_s)):
-            if abs(vals[f]) > bound:
-                return self._reject("range", f"mru.{f}: {vals[f]:.4g} is beyond +-{bound:g}", rx_s)
-        s = MruSample(float(vals["t_s"]), vals["seq"], float(vals["heave_m"]), float(vals["heave_rate_m_s"]),
-                      float(vals["pitch_rad"]), float(vals["pitch_rate_rad_s"]), rx_s)
+        return self.accept(MruSample(float(vals["t_s"]), vals["seq"], float(vals["heave_m"]),
+                                     float(vals["heave_rate_m_s"]), float(vals["pitch_rad"]),
+                                     float(vals["pitch_rate_rad_s"]), rx_s), source)
+
+    def accept(self, s: MruSample, source: str = "") -> tuple[bool, str]:
+        """Validate a sample already typed (every field a finite float, ``seq`` an int, ``source``
+        a string of at most 64 characters: what :meth:`offer` decodes, or an in-process feed):
+        ranges, source, sequence, time and jumps; returns (accepted, reason)."""
+        lim, rx_s = self.limits, s.rx_s
+        for f, v, bound in (("heave_m", s.heave_m, lim.heave_max_m),
+                            ("heave_rate_m_s", s.heave_rate_m_s, lim.heave_rate_max_m_s),
+                            ("pitch_rad", s.pitch_rad, lim.pitch_max_rad),
+                            ("pitch_rate_rad_s", s.pitch_rate_rad_s, lim.pitch_rate_max_rad_s)):
+            if abs(v) > bound:
+                return self._reject("range", f"mru.{f}: {v:.4g} is beyond +-{bound:g}", rx_s)
         last = self.last
         if last is not None and rx_s - last.rx_s > lim.resync_s:
             self.resyncs += 1

@@ -26,7 +26,7 @@ import numpy as np
 from hil.control.law import COMPENSATE
 from hil.core.clock import SimClock
 from hil.gateway.loop import ControlLoop
-from hil.gateway.mru import MruFilter
+from hil.gateway.mru import MruFilter, MruSample
 from hil.model.kinematics import forward_kinematics, tool_point_earth
 from hil.model.params import Config
 from hil.tools.sim_hardware import SimHardware
@@ -114,8 +114,7 @@ class _Recorder(SimHardware):
     def offer_mru(self, t_s: float) -> None:
         (h, hd, ph, phd), _ = self.motion(t_s)
         self._seq += 1
-        self.loop.mru.offer({"t_s": t_s, "seq": self._seq, "heave_m": h, "heave_rate_m_s": hd, "pitch_rad": ph,
-                             "pitch_rate_rad_s": phd}, self.clock.monotonic())
+        self.loop.mru.accept(MruSample(t_s, self._seq, h, hd, ph, phd, self.clock.monotonic()))
 
     def start_cycle(self) -> None:
         super().start_cycle()
