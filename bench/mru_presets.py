@@ -82,7 +82,7 @@ def main() -> int:
             ratio = [e / math.hypot(f, o) for e, f, o in zip(err, floor, own)]
             literal = [e / f if f > 0 else math.inf for e, f in zip(err, floor)]
             onoff = [runs[(name, True, s)]["error_rms_mm"] / runs[(name, False, s)]["error_rms_mm"] for s in seeds]
-            if cond:
+            if cond and name != "ideal":              # ideal's ratio is err / own: 1 by definition
                 worst = max(worst, statistics.median(ratio))
             print(f"{name:9s} {'on' if cond else 'off':4s} {_med(err):>22s} {_med(floor):>22s} {_med(ratio):>19s} "
                   f"{_med(literal):>19s} {_med(onoff) if cond else '':>19s}")
@@ -95,7 +95,8 @@ def main() -> int:
         print(f"  --mru ideal, conditioning {'on ' if cond else 'off'}: {_med(eh)}  "
               f"{'within' if inside else 'outside'} today's spread"
               f"{'' if inside or statistics.median(eh) > max(eh_today) else ' (below it)'}")
-    print(f"worst median ratio with conditioning: {worst:.3f} ({'<= 1.0' if worst <= 1.0 else '> 1.0'})")
+    print(f"worst median ratio with conditioning, presets other than ideal: {worst:.3f} "
+          f"({'<= 1.0' if worst <= 1.0 else '> 1.0'})")
     return 0
 
 

@@ -33,10 +33,13 @@ from simulated_bus.heave_filter import BUTTERWORTH_ZETA, HighPass2
 from simulated_bus.mru_presets import MruPreset
 from simulated_bus.platform import PlatformMotion
 
-__all__ = ["BLOCK", "MruModel", "MruOutput"]
+__all__ = ["BLOCK", "MRU_SEED_OFFSET", "MruModel", "MruOutput"]
 
 BLOCK = 512
 """Measurements computed (true motion, random draws) per block."""
+MRU_SEED_OFFSET = 3_000_017
+"""Callers seed the model with ``sim.seed + MRU_SEED_OFFSET`` (hil platform --mru, hil sim --mru):
+a stream independent of the sea's and the sensors'."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,9 @@ is put on the key; faults are switched at run time through the queryable
 ``hil/<rig>/sim/mru_fault`` (``fault_control=True``, the default). With no fault set
 the output is the sample as computed. With a ``sink`` (``hil platform --format F --udp``,
 simulated_bus.mru_udp) each sample goes to it instead, in a real MRU's format, and nothing is
-put on Zenoh (no fault injection either).
+put on Zenoh (no fault injection either). With ``mru`` (a preset of simulated_bus.mru_presets,
+``hil platform --mru``) the samples are that unit's outputs instead (simulated_bus.mru_model:
+its heave filter, noise, bias, latency and dropouts), stamped with their send time.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ import zenoh
 from hil.link import zenoh_link as zl
 from hil.model.params import SeaState
 from simulated_bus.mru_faults import Emit, MruFaultInjector, fault_key, parse_fault
+from simulated_bus.mru_model import MRU_SEED_OFFSET, MruModel
+from simulated_bus.mru_presets import MruPreset
 from simulated_bus.platform import PlatformMotion
 
 __all__ = ["StewartSimulator", "mru_sample"]
@@ -59,8 +63,10 @@ class StewartSimulator:
                  rate_hz: float = 100.0, latency_s: float = 0.0,
                  noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0), *,
                  fault_control: bool = True, source: str | None = None,
-                 sink: Callable[[dict], None] | None = None) -> None:
+                 sink: Callable[[dict], None] | None = None, mru: MruPreset | None = None) -> None:
         self.motion = PlatformMotion(sea, base_offset_m, seed)
+        # a datasheet MRU's outputs instead of the exact motion (simulated_bus.mru_model)
+        self.model = MruModel(mru, self.motion, seed + MRU_SEED_OFFSET, rate_hz) if mru is not None else None
         self._sink = sink                 # instead of Zenoh: each sample to sink (simulated_bus.mru_udp)
         self.session = session
         self.keys = keys
@@ -142,13 +148,18 @@ class StewartSimulator:
                     break
                 t_motion = now - self.latency_s - self.epoch_s
                 self.seq += 1
-                sample = mru_sample(self.motion, t_motion, self.epoch_s, self.seq, self.noise, self.rng)
-                sample["source"] = self.source
-                if self._sink is not None:
-                    self._sink(sample)
+                if self.model is None:
+                    batch = [mru_sample(self.motion, t_motion, self.epoch_s, self.seq, self.noise, self.rng)]
                 else:
-                    for e in self.faults.apply(sample):
-                        self._put(e)
+                    batch = [o.payload(self.epoch_s, "") for o in self.model.due(now - self.epoch_s)]
+                    self.seq = self.model.measured
+                for sample in batch:
+                    sample["source"] = self.source
+                    if self._sink is not None:
+                        self._sink(sample)
+                    else:
+                        for e in self.faults.apply(sample):
+                            self._put(e)
                 next_t += self.period_s
                 delay = next_t - time.time()
                 if delay > 0:

@@ -81,42 +81,51 @@ class WaveKalman:
         self.P = np.diag(self.p0)
 
     def advance(self, dt_s: float) -> None:
-        """The model's prediction over dt (s): phasors rotated, covariance grown."""
+        """The model's prediction over dt (s): phasors rotated, covariance grown (the rotation is
+        block-diagonal: applied to the (c, s) rows and columns directly)."""
         if dt_s <= 0.0:
             return
         cw, sw = np.cos(self.w * dt_s), np.sin(self.w * dt_s)
-        f = np.eye(self.n)
-        ic, is_ = self._ic, self._is
-        f[ic, ic] = cw
-        f[ic, is_] = -sw
-        f[is_, ic] = sw
-        f[is_, is_] = cw
-        self.x = f @ self.x
-        self.P = f @ self.P @ f.T
+        x = self.x.copy()
+        c, s = self.x[1::2], self.x[2::2]
+        x[1::2], x[2::2] = cw * c - sw * s, sw * c + cw * s
+        self.x = x
+        P = self.P.copy()
+        pc, ps = self.P[1::2, :], self.P[2::2, :]
+        P[1::2, :], P[2::2, :] = cw[:, None] * pc - sw[:, None] * ps, sw[:, None] * pc + cw[:, None] * ps
+        pc, ps = P[:, 1::2].copy(), P[:, 2::2].copy()
+        P[:, 1::2], P[:, 2::2] = pc * cw - ps * sw, pc * sw + ps * cw
         # the noise drives each oscillator's rate (s); over dt it is rotated into c as well:
         # Q = q int_0^dt (-sin w t, cos w t)^T (-sin w t, cos w t) dt  (exact)
+        ic, is_ = self._ic, self._is
         w2 = 2.0 * self.w
         sin2, cos2 = np.sin(w2 * dt_s), np.cos(w2 * dt_s)
         q = self.q[1::2]
-        self.P[0, 0] += self.q[0] * dt_s
-        self.P[ic, ic] += q * (0.5 * dt_s - sin2 / (2.0 * w2))
-        self.P[is_, is_] += q * (0.5 * dt_s + sin2 / (2.0 * w2))
+        P[0, 0] += self.q[0] * dt_s
+        P[ic, ic] += q * (0.5 * dt_s - sin2 / (2.0 * w2))
+        P[is_, is_] += q * (0.5 * dt_s + sin2 / (2.0 * w2))
         cross = -q * (1.0 - cos2) / (2.0 * w2)
-        self.P[ic, is_] += cross
-        self.P[is_, ic] += cross
+        P[ic, is_] += cross
+        P[is_, ic] += cross
+        self.P = P
 
     def update(self, y: float, y_dot: float) -> float:
         """Take one sample (value, rate); returns the value's innovation (before the update)."""
-        h, P = self.h, self.P
-        v = np.array([y, y_dot]) - h @ self.x
-        ph = P @ h.T
-        s = h @ ph + self.r
-        k = ph @ np.linalg.inv(s)
-        self.x = self.x + k @ v
-        a = np.eye(self.n) - k @ h
-        self.P = a @ P @ a.T + k @ self.r @ k.T     # Joseph form: stays symmetric positive definite
-        self.innovation_ms += _INNOV_ALPHA * (v[0] * v[0] - self.innovation_ms)
-        return float(v[0])
+        h, P, x = self.h, self.P, self.x
+        v0 = y - (x[0] + x[1::2].sum())
+        v1 = y_dot + float(self.w @ x[2::2])
+        ph = P @ h.T                                 # n x 2
+        s00, s01 = ph[0, 0] + ph[1::2, 0].sum() + self.r[0, 0], ph[0, 1] + ph[1::2, 1].sum()
+        s11 = -float(self.w @ ph[2::2, 1]) + self.r[1, 1]
+        det = s00 * s11 - s01 * s01
+        if not det > 0.0:
+            raise np.linalg.LinAlgError("innovation covariance not positive definite")
+        k = ph @ np.array([[s11, -s01], [-s01, s00]]) / det
+        self.x = x + k[:, 0] * v0 + k[:, 1] * v1
+        P = P - k @ ph.T                             # P - K S K^T, K S = P H^T
+        self.P = 0.5 * (P + P.T)
+        self.innovation_ms += _INNOV_ALPHA * (v0 * v0 - self.innovation_ms)
+        return float(v0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -35,7 +35,7 @@ from hil.gateway.mru import MruFilter
 from hil.model.conditioning import MruConditioning
 from hil.model.kinematics import forward_kinematics, tool_point_earth
 from hil.model.params import Config
-from simulated_bus.mru_model import MruModel, MruOutput
+from simulated_bus.mru_model import MRU_SEED_OFFSET, MruModel, MruOutput
 from simulated_bus.mru_presets import MruPreset, preset
 
 try:                                               # the rig model behind the loop's hardware calls
@@ -43,11 +43,8 @@ try:                                               # the rig model behind the lo
 except ImportError:                                # pragma: no cover - before it moved out of hil.tools.sim
     from hil.tools.sim import SimHardware  # type: ignore[attr-defined,no-redef]
 
-__all__ = ["MRU_SEED_OFFSET", "SOURCE", "conditioning_for", "run_mru", "with_conditioning"]
+__all__ = ["SOURCE", "conditioning_for", "print_summary", "run_mru", "with_conditioning"]
 
-MRU_SEED_OFFSET = 3_000_017
-"""The MRU model's noise is seeded with ``sim.seed + MRU_SEED_OFFSET`` (independent of the sea's
-and the sensors' streams)."""
 SOURCE = "mru-model"
 
 
@@ -158,3 +155,16 @@ def run_mru(cfg: Config, mru: str | MruPreset = "ideal", conditioning: bool = Fa
         "target_earth_m": list(target), "captured_target_earth_m": list(loop.law.target),
         "window": win, "points": points,
     }
+
+
+def print_summary(summary: dict[str, Any], as_json: bool = False) -> int:
+    """``hil sim --mru``'s output: the summary without its arrays, as JSON or one key a line."""
+    import json
+
+    out = {k: v for k, v in summary.items() if k not in ("points", "window")}
+    if as_json:
+        print(json.dumps(out, default=str))
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    return 0

@@ -19,12 +19,17 @@ DESCRIPTION = ("Publishes MRU samples (heave, pitch and their rates) on hil/<rig
 
 def add_arguments(pf: argparse.ArgumentParser) -> None:
     pf.add_argument("--config", metavar="FILE", help="sea state etc. over the defaults")
-    pf.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="MRU rate (default 100 Hz)")
+    pf.add_argument("--rate", type=float, metavar="HZ", help="MRU rate (default 100 Hz; with --mru the unit's)")
     pf.add_argument("--epoch", type=float, metavar="UNIX_S", help="platform time 0 (default: now)")
     pf.add_argument("--latency-ms", type=float, default=0.0, help="publish each sample this late (default 0)")
     pf.add_argument("--noise", type=float, nargs=4, default=[0.0, 0.0, 0.0, 0.0],
                     metavar=("H_M", "HD_M_S", "PHI_RAD", "PHID_RAD_S"), help="Gaussian noise std per field")
     pf.add_argument("--duration", type=float, metavar="S")
+    from simulated_bus.mru_presets import PRESETS
+
+    pf.add_argument("--mru", choices=list(PRESETS), default="ideal",
+                    help="the unit whose outputs are sent: its datasheet's heave filter, noise, pitch bias, latency "
+                         "and dropouts (docs/mru.md, 'The MRU model'); ideal (default): the exact motion")
     from hil.link.mru_formats import FORMATS
 
     pf.add_argument("--format", choices=list(FORMATS),
@@ -47,17 +52,18 @@ def run(a: argparse.Namespace) -> int:
     from simulated_bus.stewart import StewartSimulator
 
     params = load_config(a.config)
+    mru, rate = _mru_preset(a)
     sink = _udp_sink(a, params)                  # --format F --udp HOST:PORT: a real MRU's datagrams instead
     session = zenoh.open(zenoh_config(a)) if sink is None else None
     try:
         sim = StewartSimulator(session, zl.Keys(a.rig_name), params.sea, params.manipulator.base_offset_m,
-                               params.sim.seed, a.epoch if a.epoch is not None else time.time(), a.rate,
-                               a.latency_ms / 1000.0, tuple(a.noise), sink=sink)
+                               params.sim.seed, a.epoch if a.epoch is not None else time.time(), rate,
+                               a.latency_ms / 1000.0, tuple(a.noise), sink=sink, mru=mru)
         stop = threading.Event()
         th = threading.Thread(target=lambda: (stop.wait(), sim.stop()), daemon=True)
         th.start()
         where = zl.Keys(a.rig_name).mru if sink is None else f"{a.format} to udp {a.udp}"
-        print(f"hil platform: publishing {where} at {a.rate:g} Hz", file=sys.stderr, flush=True)
+        print(f"hil platform: publishing {where} at {rate:g} Hz", file=sys.stderr, flush=True)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
         n = sim.run(a.duration)
@@ -82,3 +88,17 @@ def _udp_sink(a: argparse.Namespace, params):
 
     host, port = parse_udp_endpoint(a.udp, a.allow_non_loopback)
     return MruUdpSender(format_named(a.format), host, port, params.mru_bridge)
+
+
+def _mru_preset(a: argparse.Namespace):
+    """(the --mru preset or None for ideal, the rate in Hz); ConfigError if --latency-ms or --noise
+    would add to a preset's own latency and noise."""
+    from simulated_bus.mru_presets import preset
+
+    if a.mru == "ideal":
+        return None, a.rate if a.rate is not None else 100.0
+    if a.latency_ms != 0.0 or any(a.noise):
+        raise ConfigError(f"--mru {a.mru}: the preset has its own latency and noise (leave --latency-ms and --noise "
+                          "out)")
+    p = preset(a.mru)
+    return p, a.rate if a.rate is not None else p.rate_hz

@@ -53,6 +53,13 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--rig", metavar="FILE", help="rig file for --can (default: the shipped devices/data/rig.toml)")
     s.add_argument("--faults", metavar="FILE", help="with --can: a TOML schedule of [[event]] tables "
                    "(t_s and one of bus, rig, mru, operator; see hil/tools/fault_schedule.py)")
+    from simulated_bus.mru_presets import PRESETS
+
+    s.add_argument("--mru", choices=list(PRESETS), help="feed the loop a datasheet MRU's outputs (hil.tools.mru_sim: "
+                   "the operator's way, compensating from t = 2 s; the summary adds the MRU's own error at the tool "
+                   "point, floor_rms_mm)")
+    s.add_argument("--mru-conditioning", action="store_true",
+                   help="with --mru: the gateway's [mru.conditioning] on, with the preset's figures")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("--out", metavar="DIR", help="write timeseries.csv, summary.json and PNG plots here")
     s.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -110,6 +117,10 @@ def run(a: argparse.Namespace) -> int:
         raise ConfigError("--faults: needs --can (the schedule acts on the bus, the devices and the feed)")
     if a.can:
         return _run_can(a, cfg)
+    if a.mru is not None:
+        from hil.tools.mru_sim import print_summary, run_mru
+
+        return print_summary(run_mru(cfg, a.mru, a.mru_conditioning), a.json)
     bar = ProgressBar(f"hil sim {cfg.sim.duration_s:g} s", enabled=not a.no_progress)
     try:
         result = run_sim(cfg, progress=bar)
