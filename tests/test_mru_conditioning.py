@@ -183,3 +183,15 @@ def test_a_datasheet_mru_conditioned_stays_below_its_own_floor():
     on = run_mru(SHORT, "mru5", True, **RUN)
     assert on["safe_state"] is None
     assert on["error_rms_mm"] < on["floor_rms_mm"]
+
+
+def test_hil_sim_mru_runs_the_fed_loop_and_measures_a_short_run_after_the_ramp(capsys):
+    import json
+
+    from hil.tools.cli import main
+
+    assert main(["sim", "--mru", "stewart", "--mru-conditioning", "--duration", "6", "--seed", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mru"] == "stewart" and out["conditioning"] is True and out["safe_state"] is None
+    assert out["measured_from_s"] == 2.0 + SHORT.loop.ramp_s                 # after the loop's ramp, not inside it
+    assert out["conditioner"]["enabled"] and out["floor_rms_mm"] < out["error_rms_mm"] < 1.0

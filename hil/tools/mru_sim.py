@@ -101,12 +101,17 @@ def run_mru(cfg: Config, mru: str | MruPreset = "ideal", conditioning: bool = Fa
             rate_hz: float | None = None, todays_feed: bool = False) -> dict[str, Any]:
     """One closed-loop run fed by preset ``mru``; ``conditioning`` on: the gateway conditioned
     with :func:`conditioning_for` the preset (off: ``cfg``'s own ``[mru.conditioning]``). The
-    summary (see the module docstring); ``duration_s`` defaults to ``cfg.sim.duration_s``.
+    summary (see the module docstring); ``duration_s`` defaults to ``cfg.sim.duration_s``; a run
+    that ends before ``measure_from_s`` is measured from the end of the loop's ramp into
+    compensation (``loop.ramp_s``).
     ``todays_feed``: the samples as ``hil platform`` sends them without ``--mru`` instead."""
     p = preset(mru) if isinstance(mru, str) else mru
     if conditioning:
         cfg = with_conditioning(cfg, conditioning_for(p, cfg))
     duration = cfg.sim.duration_s if duration_s is None else duration_s
+    if not compensate_at_s < measure_from_s < duration:    # a short run: from the end of the loop's ramp
+        after_ramp = compensate_at_s + cfg.loop.ramp_s
+        measure_from_s = after_ramp if after_ramp < duration else compensate_at_s
     hw = SimHardware(cfg)
     clock = hw.clock
     filt = MruFilter(cfg.mru, clock=clock)
@@ -145,6 +150,7 @@ def run_mru(cfg: Config, mru: str | MruPreset = "ideal", conditioning: bool = Fa
     heave_rms = float(np.sqrt(np.mean(heave[win] ** 2))) if err.size else math.nan
     return {
         "mru": "today" if todays_feed else p.name, "conditioning": conditioning, "seed": cfg.sim.seed, "duration_s": duration,
+        "measured_from_s": measure_from_s,
         "error_rms_mm": 1e3 * err_rms, "heave_rms_mm": 1e3 * heave_rms,
         "error_ratio": err_rms / heave_rms if heave_rms > 0 else math.inf,
         "floor_rms_mm": 1e3 * float(np.sqrt(np.mean(np.square(floor)))) if floor else math.nan,
