@@ -16,7 +16,7 @@ preallocated ring buffers (no allocation in the cycle); telemetry is handed to a
 non-blocking publisher every ``1 / telemetry_hz``, the sample of one cycle at the
 start of the next, while the wire carries its TPDOs (:data:`STAGES`).
 
-The hardware is anything with the :class:`Hardware` methods: the CANopen device
+The hardware is anything with the :class:`Hardware` methods (hil.gateway.hardware): the CANopen device
 set (``hil.gateway.process``), or a mock. The law never sees it.
 
 Faults are :class:`hil.link.faults.Fault` records (source, kind, detail, time): the
@@ -56,20 +56,17 @@ from __future__ import annotations
 import math
 import queue
 import threading
-from array import array
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
-
-import numpy as np
 
 from hil.control.estimator import VelocityEstimator
 from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
 from hil.core.clock import WALL, Clock
+from hil.gateway.hardware import Hardware, Measurement
+from hil.gateway.loop_stats import COMPUTE_FROM, COMPUTE_TO, STAGES, LoopStats
 from hil.gateway.mru import MruFilter
+from hil.gateway.telemetry import state_sample
 from hil.link.faults import Fault, FaultKind
 from hil.link.rt import missed_deadlines, sleep_until
-from hil.model.kinematics import tool_point_earth
 from hil.model.params import Config
 from hil.model.signals import INPUTS
 
@@ -93,135 +90,6 @@ RESET_WAIT_S = 5.0          # a reset waits this long for a fault-free cycle (va
 MAX_PREDICT_STEP_S = 0.1    # the time a cycle may stand for (s): the step of the PI integrators and the blend,
                             # of a degraded joint's prediction and of the velocity estimate; longer (a clock
                             # jump) counts as one period
-
-
-@dataclass(slots=True)
-class Measurement:
-    """One cycle's inputs in SI units."""
-
-    q: tuple[float, float, float]
-    pa: tuple[float, float, float]
-    pb: tuple[float, float, float]
-    ps_pa: float
-    spool: tuple[float, float, float]          # valves' reported spool positions (fraction)
-    missing: dict[str, float]                  # frames not arrived this cycle -> seconds since their last one
-    faults: tuple[Fault, ...]                  # device faults (EMCY, heartbeat, valve fault states, the bus)
-    valves_neutral: bool                       # every valve reports a neutral state and spool
-    stale: tuple[str, ...] = ()                # inputs (INPUTS names) whose value is not this cycle's
-
-
-class Hardware(Protocol):
-    """Every call the loop makes on its hardware, all from the loop's thread."""
-
-    def start_cycle(self) -> None:
-        """Start a cycle (SYNC out)."""
-
-    def wait_inputs(self, timeout_s: float) -> bool:
-        """Wait at most ``timeout_s`` (s) for this cycle's inputs; True if all came."""
-
-    def read(self) -> Measurement:
-        """This cycle's inputs (SI), what is missing or stale, and the device faults."""
-
-    def write(self, u: tuple[float, float, float], active: bool) -> None:
-        """Spool commands (fraction of stroke); ``active`` False: valves held neutral."""
-
-    def reset_faults(self) -> str:
-        """The operator's reset in the safe state: clear the devices' faults (valve fault
-        reset, re-initialisation); returns what was done, for the health event."""
-
-
-#: the stages of one cycle, in order, each timed every cycle (LoopStats.stage):
-#: sync = start_cycle (SYNC and master heartbeat out), telemetry = the state sample of the
-#: cycle before built, encoded and handed to the publisher (every telemetry_hz-th cycle, 0
-#: otherwise), wait = waiting for the cycle's inputs, read = receive and decode, checks =
-#: conditioning, velocity estimate, commands and fault checks, law = the tool-point law,
-#: write = encode and send the valve commands.
-#: The sample goes out right after SYNC because the cycle's TPDOs need the wire for at least
-#: its floor (``hil busload``: 855 us for SYNC and the TPDOs of the shipped layout at 1 Mbit/s)
-#: before they can all be in: there it costs the cycle nothing, where after ``write`` it came
-#: on top of the cycle, and often past the next deadline.
-STAGES = ("sync", "telemetry", "wait", "read", "checks", "law", "write")
-COMPUTE_FROM, COMPUTE_TO = STAGES.index("read"), STAGES.index("write") + 1
-"""The cycle's compute is ``ts[COMPUTE_TO] - ts[COMPUTE_FROM]`` of its stage boundaries:
-read .. write, the work between the inputs and the valves."""
-
-
-class LoopStats:
-    """Per-cycle timing in preallocated ring buffers (seconds), plus counters."""
-
-    def __init__(self, size: int = 65536) -> None:
-        self.size = size
-        self.lateness = array("d", bytes(8 * size))
-        self.compute = array("d", bytes(8 * size))
-        self.mru_age = array("d", bytes(8 * size))
-        self.stage = {name: array("d", bytes(8 * size)) for name in STAGES}
-        self._stage_list = [self.stage[name] for name in STAGES]
-        self.n = 0
-        self.overruns = 0          # cycles that ended after the next deadline
-        self.skipped = 0           # deadlines skipped because of them (>= overruns)
-        self.incomplete = 0        # cycles whose inputs were not all there by the collect deadline
-        self.nonfinite = 0         # cycles with a non-finite input (its last good value held)
-        self.degraded = 0          # cycles with an input missing or non-finite (degraded mode)
-
-    def record(self, lateness: float, compute: float, mru_age: float) -> None:
-        i = self.n % self.size
-        self.lateness[i] = lateness
-        self.compute[i] = compute
-        self.mru_age[i] = mru_age
-        self.n += 1
-
-    def record_stages(self, t: list[float]) -> None:
-        """The cycle's stage boundaries (perf_counter s): ``len(STAGES) + 1`` of them; call
-        before :meth:`record` of the same cycle."""
-        i = self.n % self.size
-        for k, buf in enumerate(self._stage_list):
-            buf[i] = t[k + 1] - t[k]
-
-    def _window(self, a: array, last: int | None = None) -> np.ndarray:
-        n = min(self.n, self.size)
-        if last is not None and last < n:        # the most recent ``last`` entries of the ring
-            i = self.n % self.size
-            idx = np.arange(i - last, i) % self.size
-            return np.frombuffer(a, dtype=float)[idx]
-        return np.frombuffer(a, dtype=float)[:n].copy()
-
-    def stages_us(self, last: int | None = None) -> dict[str, dict[str, float]]:
-        """p50 and p99 of each stage (us), over the last ``last`` cycles (default: the ring)."""
-        out = {}
-        for name in STAGES:
-            x = self._window(self.stage[name], last)
-            out[name] = ({"p50": round(float(np.percentile(x, 50)) * 1e6, 1),
-                          "p99": round(float(np.percentile(x, 99)) * 1e6, 1)} if x.size else
-                         {"p50": float("nan"), "p99": float("nan")})
-        return out
-
-    def summary(self) -> dict:
-        """Percentiles over the last ``size`` cycles (computed here, outside the cycle)."""
-        lat, comp, age = self._window(self.lateness), self._window(self.compute), self._window(self.mru_age)
-        age = age[np.isfinite(age)]
-
-        def pct(x: np.ndarray, p: float, scale: float) -> float:
-            return float(np.percentile(x, p) * scale) if x.size else float("nan")
-
-        deadlines = self.n + self.skipped
-        return {
-            "cycles": self.n,
-            "overruns": self.overruns,
-            "overrun_frac": self.overruns / self.n if self.n else 0.0,
-            "skipped": self.skipped,
-            "skipped_frac": self.skipped / deadlines if deadlines else 0.0,
-            "incomplete": self.incomplete,
-            "nonfinite": self.nonfinite,
-            "degraded": self.degraded,
-            "loop_lateness_p50_us": pct(lat, 50, 1e6),
-            "loop_lateness_p99_us": pct(lat, 99, 1e6),
-            "loop_lateness_max_us": float(lat.max() * 1e6) if lat.size else float("nan"),
-            "compute_p50_us": pct(comp, 50, 1e6),
-            "compute_p99_us": pct(comp, 99, 1e6),
-            "mru_age_p50_ms": pct(age, 50, 1e3),
-            "mru_age_p99_ms": pct(age, 99, 1e3),
-            "stages_us": self.stages_us(),
-        }
 
 
 class ControlLoop:
@@ -269,12 +137,12 @@ class ControlLoop:
         # input conditioning, per INPUTS entry
         self._good = [math.nan] * len(INPUTS)      # last good (finite, this cycle's) value
         self._bad_run = [0] * len(INPUTS)          # consecutive cycles non-finite
-        self._deg_run = [0] * len(INPUTS)          # consecutive cycles missing or non-finite
+        self.degraded_run = [0] * len(INPUTS)          # consecutive cycles missing or non-finite
         self.nonfinite_inputs = [0] * len(INPUTS)  # non-finite values skipped, total
         self._qpred = [math.nan] * 3               # predicted joint positions while degraded
         self._t_prev_s = math.nan                  # the loop clock at the previous cycle (s)
         self.q_used = (math.nan, math.nan, math.nan)   # the joint positions the cycle used
-        self._mru_deg = 0                          # consecutive compensate cycles, MRU older than max_predict_s
+        self.mru_degraded = 0                          # consecutive compensate cycles, MRU older than max_predict_s
 
     # ------------------------------------------------------------------ commands (any thread)
 
@@ -414,7 +282,7 @@ class ControlLoop:
         ``stats.nonfinite`` if it had one."""
         raw = (*m.q, *m.pa, *m.pb, m.ps_pa)
         stale = m.stale
-        good, deg_run = self._good, self._deg_run
+        good, deg_run = self._good, self.degraded_run
         deg: list[int] = []
         fault = None
         bad = False
@@ -517,11 +385,11 @@ class ControlLoop:
             self._enter_safe(fault, m.faults)
         finite = all(x - x == 0.0 for x in v[:9])  # every input has had a good value
         if self.mode == COMPENSATE and self.mru.age(now, now_mono) > self.mru.limits.max_predict_s:
-            self._mru_deg += 1                     # the reference no longer predicted: degraded
+            self.mru_degraded += 1                     # the reference no longer predicted: degraded
         else:
-            self._mru_deg = 0
+            self.mru_degraded = 0
         policy = self.degraded_policy if q_deg else None
-        if policy is None and self._mru_deg and self.degraded_policy in ("predict_ref", "predict_est"):
+        if policy is None and self.mru_degraded and self.degraded_policy in ("predict_ref", "predict_est"):
             policy = "predict_ref"                 # the joints are fresh: only the integration frozen
         ts[6] = ts[5] = self._perf()          # checks done; the law's stage starts
         if self.mode == IDLE or self.safe or self.stopped or not finite:
@@ -576,7 +444,7 @@ class ControlLoop:
             qp = self._qpred
             rate = self.law.qd_ref if policy == "predict_ref" else qd
             for j in q_deg:
-                if self._deg_run[j] == 1 or qp[j] != qp[j]:
+                if self.degraded_run[j] == 1 or qp[j] != qp[j]:
                     qp[j] = v[j]                   # the last good position
                 qp[j] += rate[j] * dt_s
                 q[j] = qp[j]
@@ -616,7 +484,7 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ telemetry
 
-    def _stages_recent(self) -> dict:
+    def stages_recent(self) -> dict:
         """Per-stage p50/p99 (us) over the last second of cycles, recomputed once a second
         (with the rest of the state sample, in the next cycle's wire time: STAGES)."""
         n = self.stats.n
@@ -627,50 +495,5 @@ class ControlLoop:
         return self._stages_pub
 
     def telemetry(self, now: float, mru4, mru_age_s: float | None = None) -> dict:
-        """The state sample published on hil/<rig>/state (field names carry units; a value
-        that is not available or not finite is null); ``mru_age_s``: the MRU sample's age
-        at the cycle's time ``now`` (s; None: its age now)."""
-        return _json_safe(self._telemetry(now, mru4, mru_age_s))
-
-    def _telemetry(self, now: float, mru4, mru_age_s: float | None = None) -> dict:
-        m, law = self.last_m, self.law
-        e = self.cfg.manipulator.base_offset_m
-        x = law.tool_point(self.q_used) if m is not None else (math.nan, math.nan)
-        xe = tool_point_earth(x[0], x[1], mru4[0], mru4[2], e)
-        err = (xe[0] - law.target[0], xe[1] - law.target[1]) if self.mode == COMPENSATE else (math.nan, math.nan)
-        recent = self.faults[-5:]
-        return {
-            "t_s": now, "mode": self.mode, "safe": self.safe, "stopped": self.stopped,
-            "faults": [f.text for f in recent], "fault_records": [f.as_dict() for f in recent],
-            "q": list(m.q) if m else None, "qd": list(self.est.qd),
-            "pa_pa": list(m.pa) if m else None, "pb_pa": list(m.pb) if m else None,
-            "ps_pa": m.ps_pa if m else None,
-            "u_cmd": list(self.last_u), "spool_actual": list(m.spool) if m else None,
-            "tool_base_m": list(x), "tool_earth_m": list(xe), "target_earth_m": list(law.target),
-            "x_ref_base_m": list(law.x_ref), "error_earth_m": list(err),
-            "mru": {"heave_m": mru4[0], "heave_rate_m_s": mru4[1], "pitch_rad": mru4[2],
-                    "pitch_rate_rad_s": mru4[3]},
-            "mru_age_s": self.mru.age(now, self.clock.monotonic()) if mru_age_s is None else mru_age_s,
-            "loop": {"cycles": self.stats.n, "overruns": self.stats.overruns, "skipped": self.stats.skipped,
-                     "incomplete": self.stats.incomplete,
-                     "nonfinite": self.stats.nonfinite, "degraded": self.stats.degraded,
-                     "stages_us": self._stages_recent()},
-            "nonfinite_inputs": dict(zip(INPUTS, self.nonfinite_inputs)),
-            "degraded": {"active": any(self._deg_run) or self._mru_deg > 0,
-                         "inputs": {**{INPUTS[j]: n for j, n in enumerate(self._deg_run) if n},
-                                    **({"mru": self._mru_deg} if self._mru_deg else {})},
-                         "policy": self.degraded_policy},
-            "mru_filter": self.mru.counters(),
-            **(self.extra_telemetry() if self.extra_telemetry is not None else {}),
-        }
-
-
-def _json_safe(obj):
-    """Replace non-finite floats by None, recursively (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
+        """The state sample published on hil/<rig>/state (hil.gateway.telemetry.state_sample)."""
+        return state_sample(self, now, mru4, mru_age_s)

@@ -116,7 +116,6 @@ class MruFilter:
 
     def offer(self, d: object, rx_s: float) -> tuple[bool, str]:
         """Validate a decoded payload; returns (accepted, reason)."""
-        lim = self.limits
         if not isinstance(d, dict):
             return self._reject("malformed", "mru: payload is not an object", rx_s)
         vals = {}
