@@ -149,8 +149,8 @@ def run_mru(cfg: Config, mru: str | MruPreset = "ideal", conditioning: bool = Fa
     err_rms = float(np.sqrt(np.mean(err ** 2))) if err.size else math.nan
     heave_rms = float(np.sqrt(np.mean(heave[win] ** 2))) if err.size else math.nan
     return {
-        "mru": "today" if todays_feed else p.name, "conditioning": conditioning, "seed": cfg.sim.seed, "duration_s": duration,
-        "measured_from_s": measure_from_s,
+        "mru": "today" if todays_feed else p.name, "conditioning": conditioning, "seed": cfg.sim.seed,
+        "duration_s": duration, "measured_from_s": measure_from_s,
         "error_rms_mm": 1e3 * err_rms, "heave_rms_mm": 1e3 * heave_rms,
         "error_ratio": err_rms / heave_rms if heave_rms > 0 else math.inf,
         "floor_rms_mm": 1e3 * float(np.sqrt(np.mean(np.square(floor)))) if floor else math.nan,
