@@ -195,3 +195,20 @@ def test_hil_sim_mru_runs_the_fed_loop_and_measures_a_short_run_after_the_ramp(c
     assert out["mru"] == "stewart" and out["conditioning"] is True and out["safe_state"] is None
     assert out["measured_from_s"] == 2.0 + SHORT.loop.ramp_s                 # after the loop's ramp, not inside it
     assert out["conditioner"]["enabled"] and out["floor_rms_mm"] < out["error_rms_mm"] < 1.0
+
+
+def test_hil_sim_can_takes_the_preset_as_the_whole_systems_feed():
+    """hil sim --can --mru: the model's outputs reach the gateway's filter at their send times (the
+    recorded samples are the model's, in order, at 200 Hz), and the run compensates without a fault."""
+    from devices.config import default_rig_config
+    from hil.tools.mru_sim import system_with_mru
+    from simulated_bus.mru_model import MRU_SEED_OFFSET, MruModel
+
+    s = system_with_mru(SHORT, default_rig_config(), [], "mru5", conditioning=True)
+    out = s.run(4.0)
+    assert out["faults"] == [] and s.mru.conditioner is not None
+    got = [d for _, d in s.rec["mru"]]
+    want = [o.payload(s.clock.epoch_s, "mru-model")
+            for o in MruModel(preset("mru5"), s.platform, SHORT.sim.seed + MRU_SEED_OFFSET).series(4.0)]
+    assert got[:len(want)] == want                     # (the system runs on a little while it stops)
+    assert s.mru.accepted == len(got) and s.mru.conditioner.updates == len(got)

@@ -19,6 +19,8 @@ then the error measured from ``measure_from_s`` on:
 
 :func:`conditioning_for` gives the gateway's ``[mru.conditioning]`` for a preset: what a
 commissioning engineer would enter from its datasheet (latency, white noise per field).
+:class:`ModelFeed` puts a preset's outputs into the whole system in virtual time instead
+(hil.tools.sim_system, ``hil sim --can --mru``), each at its send time.
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ try:                                               # the rig model behind the lo
 except ImportError:                                # pragma: no cover - before it moved out of hil.tools.sim
     from hil.tools.sim import SimHardware  # type: ignore[attr-defined,no-redef]
 
-__all__ = ["SOURCE", "conditioning_for", "print_summary", "run_mru", "with_conditioning"]
+__all__ = ["SOURCE", "ModelFeed", "conditioning_for", "print_summary", "run_mru", "system_with_mru",
+           "with_conditioning"]
 
 SOURCE = "mru-model"
 
@@ -174,3 +177,37 @@ def print_summary(summary: dict[str, Any], as_json: bool = False) -> int:
         for k, v in out.items():
             print(f"{k}: {v}")
     return 0
+
+
+class ModelFeed:
+    """A preset's outputs as the MRU feed of a :class:`hil.tools.sim_system.SimSystem` (its
+    ``mru_feed``): each output offered (``SimSystem.offer_mru``: fault injector, JSON, the
+    gateway's filter) at its send time, stamped with it."""
+
+    def __init__(self, p: MruPreset, motion, seed: int) -> None:
+        self.model = MruModel(p, motion, seed + MRU_SEED_OFFSET)
+        self.system = None
+
+    def start(self, system) -> None:
+        self.system = system
+        system.clock.call_at(self.model.next_send_s(), self._tick)
+
+    def _tick(self) -> None:
+        system = self.system
+        clock = system.clock
+        for o in self.model.due(clock.now_s):
+            system.offer_mru(o.payload(clock.epoch_s, SOURCE))
+        clock.call_at(self.model.next_send_s(), self._tick)
+
+
+def system_with_mru(cfg: Config, rig, schedule, mru: str, conditioning: bool = False):
+    """A :class:`hil.tools.sim_system.SimSystem` fed by preset ``mru`` (``hil sim --can --mru``),
+    the gateway conditioned for it if ``conditioning``."""
+    from hil.tools.sim_system import SimSystem
+
+    p = preset(mru)
+    if conditioning:
+        cfg = with_conditioning(cfg, conditioning_for(p, cfg))
+    system = SimSystem(cfg, rig, schedule=schedule)
+    system.mru_feed = ModelFeed(p, system.platform, system.seed)
+    return system

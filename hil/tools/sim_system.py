@@ -87,6 +87,7 @@ class SimSystem:
         self.mru = MruFilter(self.cfg.mru, on_event=self._health, clock=clock)
         self.mru_inject = MruFaultInjector(mru_rate_hz)
         self.mru_rate_hz = mru_rate_hz
+        self.mru_feed = None                   # set before start(): its samples instead of the exact motion's
         self.mru_undecodable = 0
         self._mru_seq = 0
         self.channel = SimChannel(clock, self.rig.bus.bitrate, self.rig.bus.channel)
@@ -162,8 +163,11 @@ class SimSystem:
     def _mru_tick(self) -> None:
         self._mru_seq += 1
         h, hd, ph, phd = self.motion(self.clock.now_s)
-        sample = {"t_s": self.clock.time(), "seq": self._mru_seq, "heave_m": h, "heave_rate_m_s": hd,
-                  "pitch_rad": ph, "pitch_rate_rad_s": phd, "source": MRU_SOURCE}
+        self.offer_mru({"t_s": self.clock.time(), "seq": self._mru_seq, "heave_m": h, "heave_rate_m_s": hd,
+                        "pitch_rad": ph, "pitch_rate_rad_s": phd, "source": MRU_SOURCE})
+
+    def offer_mru(self, sample: dict) -> None:
+        """One MRU sample now, through the feed's fault injector and JSON decoding, to the gateway."""
         rx = self.clock.monotonic()
         for emit in self.mru_inject.apply(sample):
             try:
@@ -215,7 +219,10 @@ class SimSystem:
     def start(self) -> None:
         """Power the rig up, bring the devices up over CAN (SDO, NMT), and start the feeds."""
         clock = self.clock
-        clock.call_every(1.0 / self.mru_rate_hz, self._mru_tick, "mru")
+        if self.mru_feed is not None:            # a feed of its own (hil.tools.mru_sim.ModelFeed)
+            self.mru_feed.start(self)
+        else:
+            clock.call_every(1.0 / self.mru_rate_hz, self._mru_tick, "mru")
         self.runner.start()
         ds = self.hw.ds
         ds.open(listen_s=self.rig.gateway.listen_before_start_s)

@@ -57,7 +57,7 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
 
     s.add_argument("--mru", choices=list(PRESETS), help="feed the loop a datasheet MRU's outputs (hil.tools.mru_sim: "
                    "the operator's way, compensating from t = 2 s; the summary adds the MRU's own error at the tool "
-                   "point, floor_rms_mm)")
+                   "point, floor_rms_mm); with --can the whole system's feed")
     s.add_argument("--mru-conditioning", action="store_true",
                    help="with --mru: the gateway's [mru.conditioning] on, with the preset's figures")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -93,7 +93,13 @@ def _run_can(a: argparse.Namespace, cfg) -> int:
     if a.rate is not None:
         raise ConfigError("--rate: with --can the rate is the rig file's gateway.rate_hz")
     schedule = load_schedule(a.faults, rig) if a.faults else []
-    summary = SimSystem(cfg, rig, schedule=schedule).run(cfg.sim.duration_s)
+    if a.mru is not None:
+        from hil.tools.mru_sim import system_with_mru
+
+        system = system_with_mru(cfg, rig, schedule, a.mru, a.mru_conditioning)
+    else:
+        system = SimSystem(cfg, rig, schedule=schedule)
+    summary = system.run(cfg.sim.duration_s)
     if a.json:
         print(json.dumps(summary, default=str))
     else:
