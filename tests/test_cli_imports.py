@@ -25,9 +25,8 @@ from hil.tools.cli import COMMANDS
 FORBIDDEN_IN_RUN = ("simulated_bus", "hil.tools.calibrate", "hil.tools.tune", "hil.tools.sim", "hil.tools.demo",
                     "hil.tools.operability", "hil.tools.report", "hil.tools.recording", "hil.tools.dashboard",
                     "hil.tools.monitor", "matplotlib", "scipy", "dask", "distributed")
-#: the whole of hil.tools that ``hil run`` may load: the registry, the shared helpers, its own module
-TOOLS_IN_RUN = {"hil.tools", "hil.tools.cli", "hil.tools.commands", "hil.tools.commands.common",
-                "hil.tools.commands.run"}
+#: the whole of hil.tools that ``hil run`` (hil.gateway.command) may load: the registry and the shared helpers
+TOOLS_IN_RUN = {"hil.tools", "hil.tools.cli", "hil.tools.commands", "hil.tools.commands.common"}
 
 _SCRIPT = """
 import json, sys

@@ -8,6 +8,7 @@ Used by the crane's configuration (:mod:`hil.model.params`), the rig file
 from __future__ import annotations
 
 import difflib
+import re
 from typing import Any
 
 __all__ = ["ConfigError", "short_repr", "unknown_key_message"]
@@ -50,3 +51,9 @@ def short_repr(value: Any) -> str:
     """repr of a value, cut to one short line for an error message."""
     text = " ".join(repr(value).split())
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def one_line(text: str) -> str:
+    """A message on one line: Zenoh's source locations dropped, whitespace collapsed."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(text))
+    return " ".join(text.split())

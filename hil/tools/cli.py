@@ -79,7 +79,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("router", "a Zenoh router on 127.0.0.1 for the other processes to connect to",
             "hil.tools.commands.router"),
     Command("run", "the control process: CANopen devices, MRU over Zenoh, the tool-point law",
-            "hil.tools.commands.run"),
+            "hil.gateway.command"),
 )
 _BY_NAME = {c.name: c for c in COMMANDS}
 

@@ -1,8 +1,10 @@
-"""``hil run``: the control process of the rig PC: CANopen devices over CAN, MRU over Zenoh,
-the tool-point law at the rig's SYNC rate.
+"""``hil run``: the product's entry point, the control process of the rig PC: CANopen devices
+over CAN, MRU over Zenoh, the tool-point law at the rig's SYNC rate.
 
-It loads only what the rig PC needs: hil.gateway, devices, hil.control, hil.model, hil.link
-(tests/test_cli_imports.py checks that none of the simulator or the offline tools is loaded)."""
+It lives beside the loop it runs; the command registry (hil.tools.cli) finds it by name. It
+loads only what the rig PC needs: hil.gateway, devices, hil.control, the bottom layers and the
+registry (tests/test_cli_imports.py checks that none of the simulator or the offline tools is
+loaded)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,8 @@ import argparse
 import json
 import sys
 
-from hil.tools.commands.common import add_zenoh_args, one_line, zenoh_config
+from hil.link.zenoh_args import add_zenoh_args, zenoh_config
+from hil.model.errors import one_line
 
 DESCRIPTION = ("Opens the bus, brings the devices up (identity checked), opens a Zenoh "
                "session, and runs the tool-point law at the rig's SYNC rate until SIGINT/"
