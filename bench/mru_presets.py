@@ -14,6 +14,8 @@ conditioning off (the default gateway) and on (hil.tools.mru_sim.conditioning_fo
          does not know beyond its own error with a perfect feed (err / floor alone cannot be
          below 1 where the floor is below the loop's own error: ideal, stewart)
   on/off err with conditioning over err without
+  on+H   the conditioning told the preset's heave filter as well, and undoing it (the best case:
+         vendors do not publish their filters)
 
 Medians over the seeds, with min..max. Item 5: error / heave with the ideal preset (off and
 on) against today's feed (the exact motion at 100 Hz as ``hil platform`` sends it without
@@ -38,6 +40,11 @@ from hil.tools.mru_sim import run_mru  # noqa: E402
 from simulated_bus.mru_presets import PRESETS  # noqa: E402
 
 
+def _settings(name: str) -> tuple[str, ...]:
+    """off, on, and on+H (the preset's heave filter undone too) where the preset has one."""
+    return ("off", "on", "on+H") if PRESETS[name].heave_period_max_s is not None else ("off", "on")
+
+
 def _med(xs: list[float]) -> str:
     xs = [x for x in xs if math.isfinite(x)]
     if not xs:
@@ -55,14 +62,14 @@ def main() -> int:
     if "ideal" not in names:
         names.insert(0, "ideal")
     t0 = time.perf_counter()
-    runs: dict[tuple[str, bool, int], dict] = {}
+    runs: dict[tuple[str, str, int], dict] = {}
     today: dict[int, dict] = {}
     for seed in range(a.seeds):
         cfg = load_config(overrides={"sim": {"seed": seed}})
         today[seed] = run_mru(cfg, "ideal", False, duration_s=a.duration, todays_feed=True)
         for name in names:
-            for cond in (False, True):
-                r = run_mru(cfg, name, cond, duration_s=a.duration)
+            for cond in _settings(name):
+                r = run_mru(cfg, name, cond != "off", duration_s=a.duration, heave_filter_known=cond == "on+H")
                 runs[(name, cond, seed)] = r
                 if r["safe_state"] or r["compensate_refused"]:
                     print(f"  {name} cond={cond} seed {seed}: safe state {r['safe_state']!r}, "
@@ -70,29 +77,29 @@ def main() -> int:
     seeds = range(a.seeds)
     print(f"bench/mru_presets.py: {a.seeds} seeds x {a.duration:g} s, error from t = 10 s, medians (min..max); "
           f"{time.perf_counter() - t0:.0f} s wall")
-    print(f"{'preset':9s} {'cond':4s} {'err mm':>22s} {'floor mm':>22s} {'ratio':>19s} {'err/floor':>19s} "
+    print(f"{'preset':9s} {'cond':5s} {'err mm':>22s} {'floor mm':>22s} {'ratio':>19s} {'err/floor':>19s} "
           f"{'on/off':>19s}")
     worst = 0.0
     for name in names:
-        for cond in (False, True):
+        for cond in _settings(name):
             rs = [runs[(name, cond, s)] for s in seeds]
-            own = [runs[("ideal", cond, s)]["error_rms_mm"] for s in seeds]
+            own = [runs[("ideal", "off" if cond == "off" else "on", s)]["error_rms_mm"] for s in seeds]
             err = [r["error_rms_mm"] for r in rs]
             floor = [r["floor_rms_mm"] if math.isfinite(r["floor_rms_mm"]) else 0.0 for r in rs]
             ratio = [e / math.hypot(f, o) for e, f, o in zip(err, floor, own)]
             literal = [e / f if f > 0 else math.inf for e, f in zip(err, floor)]
-            onoff = [runs[(name, True, s)]["error_rms_mm"] / runs[(name, False, s)]["error_rms_mm"] for s in seeds]
-            if cond and name != "ideal":              # ideal's ratio is err / own: 1 by definition
+            onoff = [runs[(name, cond, s)]["error_rms_mm"] / runs[(name, "off", s)]["error_rms_mm"] for s in seeds]
+            if cond == "on" and name != "ideal":      # ideal's ratio is err / own: 1 by definition
                 worst = max(worst, statistics.median(ratio))
-            print(f"{name:9s} {'on' if cond else 'off':4s} {_med(err):>22s} {_med(floor):>22s} {_med(ratio):>19s} "
-                  f"{_med(literal):>19s} {_med(onoff) if cond else '':>19s}")
+            print(f"{name:9s} {cond:5s} {_med(err):>22s} {_med(floor):>22s} {_med(ratio):>19s} "
+                  f"{_med(literal):>19s} {_med(onoff) if cond != 'off' else '':>19s}")
     print()
     eh_today = [100.0 * today[s]["error_ratio"] for s in seeds]
     print(f"item 5, error / heave (%): today's feed {_med(eh_today)}")
-    for cond in (False, True):
+    for cond in ("off", "on"):
         eh = [100.0 * runs[("ideal", cond, s)]["error_ratio"] for s in seeds]
         inside = min(eh_today) - 1e-9 <= statistics.median(eh) <= max(eh_today) + 1e-9
-        print(f"  --mru ideal, conditioning {'on ' if cond else 'off'}: {_med(eh)}  "
+        print(f"  --mru ideal, conditioning {cond:3s}: {_med(eh)}  "
               f"{'within' if inside else 'outside'} today's spread"
               f"{'' if inside or statistics.median(eh) > max(eh_today) else ' (below it)'}")
     print(f"worst median ratio with conditioning, presets other than ideal: {worst:.3f} "

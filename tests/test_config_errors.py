@@ -157,7 +157,8 @@ ZERO_OK |= _MRU_LEVER
 NEGATIVE_OK |= _MRU_LEVER
 # [mru.conditioning]: a feed without latency or noise (a perfect one) is the default
 ZERO_OK |= {"mru.conditioning.latency_s", "mru.conditioning.heave_noise_m", "mru.conditioning.heave_rate_noise_m_s",
-            "mru.conditioning.pitch_noise_rad", "mru.conditioning.pitch_rate_noise_rad_s"}
+            "mru.conditioning.pitch_noise_rad", "mru.conditioning.pitch_rate_noise_rad_s",
+            "mru.conditioning.heave_filter_corner_rad_s"}
 
 
 def _param_error(user: dict) -> str:

@@ -96,6 +96,41 @@ def test_prediction_across_the_latency_removes_the_delay():
     assert float(np.sqrt(np.mean(pred ** 2))) < 0.02 * float(np.sqrt(np.mean(late ** 2)))
 
 
+def test_a_known_heave_filter_is_undone():
+    """The feed's heave is WAVE through H(s) = s^2 / (s^2 + 2 zeta w_c s + w_c^2) (each component
+    scaled and turned by H(jw), exactly, in steady state). Told the filter, the conditioner's
+    estimate is near the true heave: its error under a quarter of the filter's own (H is undone at
+    the oscillators' frequencies, within 9 % of each component's: neighbours are 1.18x apart, and
+    H's error goes as 1 / w); not told, it follows the filtered heave."""
+    wc, zeta = 0.05, 0.7071067811865476           # a corner six times a real unit's: the error is large
+
+    def h_of(w: float) -> complex:
+        jw = 1j * w
+        return jw * jw / (jw * jw + 2 * zeta * wc * jw + wc * wc)
+
+    def filtered(t: float) -> tuple[float, float]:
+        z = [a * h_of(w) * np.exp(1j * (w * t + p - math.pi / 2)) for a, w, p in WAVE]     # sin = cos(. - pi/2)
+        return float(sum(v.real for v in z)), float(sum((-w * v.imag) for v, (_, w, _) in zip(z, WAVE)))
+
+    results = {}
+    for known in (False, True):
+        cond = MruConditioner(dataclasses.replace(ON, band_rad_s=(0.4, 3.0),
+                                                  heave_filter_corner_rad_s=wc if known else 0.0))
+        errs, ferrs = [], []
+        for k in range(2500):
+            t = k / 100.0
+            hf, hdf = filtered(t)
+            cond.update(t, t, hf, hdf, 0.0, 0.0)
+            if t >= 10.0:
+                errs.append(cond.snapshot.at(0.0)[0] - wave(t)[0])
+                ferrs.append(hf - wave(t)[0])
+        results[known] = float(np.sqrt(np.mean(np.square(errs))))
+        filter_error = float(np.sqrt(np.mean(np.square(ferrs))))
+    assert filter_error > 0.002                                          # the filter's error is there
+    assert results[True] < 0.25 * filter_error
+    assert abs(results[False] - filter_error) < 0.05 * filter_error     # not told: the filtered heave
+
+
 def test_a_perfect_feed_is_taken_as_it_is():
     cond = MruConditioner(ON)
     out = feed(cond, 100.0, 20.0, (0.0, 0.0))

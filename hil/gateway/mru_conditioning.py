@@ -17,6 +17,10 @@ tilted mounting passes through unchanged (the gateway cannot tell it from the mo
 not try). Both the value and the rate of each sample are measurements, with the feed's
 noise (the settings' ``*_noise_*``, floored at 1 um / 1 urad so a perfect feed is taken as it is).
 
+Where the MRU's real-time heave filter H(s) is known (``heave_filter_corner_rad_s`` > 0), each
+heave oscillator's phasor c + j s is divided by H(j w_i) before prediction: the filter's gain and
+phase error undone at the oscillator's frequency (the level, which H removes, is left alone).
+
 Prediction: a sample stamped t_s describes the motion at t_s - latency_s; the motion at the
 loop's time is the filter's state rotated forward by the age of the sample plus the latency
 (the age capped at max_predict_s as the plain prediction is). Each accepted sample builds a
@@ -157,6 +161,10 @@ class MruConditioner:
     def __init__(self, settings: MruConditioning) -> None:
         self.settings = st = settings
         self.w, widths = oscillator_bank(st.band_rad_s, st.oscillators)
+        wc, z = st.heave_filter_corner_rad_s, st.heave_filter_zeta
+        jw = 1j * self.w
+        # the heave the MRU sends is H(jw) times the true one, per oscillator: undone by 1 / H (exact at w_i)
+        self._unfilter = None if wc <= 0.0 else (jw * jw + 2.0 * z * wc * jw + wc * wc) / (jw * jw)
         self.heave = WaveKalman(self.w, widths, st.heave_std_m, st.heave_level_drift_m, st.heave_noise_m,
                                 st.heave_rate_noise_m_s)
         self.pitch = WaveKalman(self.w, widths, st.pitch_std_rad, st.pitch_level_drift_rad, st.pitch_noise_rad,
@@ -194,8 +202,11 @@ class MruConditioner:
                 raise FloatingPointError("non-finite state")
             self.updates += 1
             hx, px = self.heave.x, self.pitch.x
-            self.snapshot = Snapshot(t_s, rx_s, self.settings.latency_s, self.w,
-                                     (float(hx[0]), hx[1::2].copy(), hx[2::2].copy()),
+            hc, hs = hx[1::2].copy(), hx[2::2].copy()
+            if self._unfilter is not None:
+                z = self._unfilter * (hc + 1j * hs)
+                hc, hs = z.real, z.imag
+            self.snapshot = Snapshot(t_s, rx_s, self.settings.latency_s, self.w, (float(hx[0]), hc, hs),
                                      (float(px[0]), px[1::2].copy(), px[2::2].copy()))
         except (np.linalg.LinAlgError, FloatingPointError, ValueError):
             self.errors += 1
@@ -205,7 +216,8 @@ class MruConditioner:
         """Settings and state for telemetry (JSON-ready)."""
         st = self.settings
         out = {"enabled": True, "latency_s": st.latency_s, "oscillators": st.oscillators,
-               "band_rad_s": list(st.band_rad_s), "updates": self.updates, "resets": self.resets,
+               "band_rad_s": list(st.band_rad_s), "heave_filter_corner_rad_s": st.heave_filter_corner_rad_s,
+               "updates": self.updates, "resets": self.resets,
                "errors": self.errors}
         for name, kf in (("heave", self.heave), ("pitch", self.pitch)):
             x = kf.x

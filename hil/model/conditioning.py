@@ -3,7 +3,8 @@ frozen dataclass, SI units; a value out of range raises ConfigError naming the f
 
 What the settings mean is hil.gateway.mru_conditioning's (docs/mru.md, "Conditioning"): the
 feed's latency and white noise (the MRU's own figures, from its datasheet or measured at
-commissioning), and the wave motion's band and size, which the oscillator bank stands for.
+commissioning), the wave motion's band and size, which the oscillator bank stands for, and the
+MRU's real-time heave filter where it is known.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ class MruConditioning:
     pitch_std_rad: float = 0.05
     heave_level_drift_m: float = 0.001      # how far the slow level (a bias, a tilted mounting) may wander
     pitch_level_drift_rad: float = 0.0005   # in an hour
+    heave_filter_corner_rad_s: float = 0.0  # the MRU's real-time heave filter, where known (0: not corrected):
+    heave_filter_zeta: float = 0.7071067811865476   # s^2 / (s^2 + 2 zeta w_c s + w_c^2), undone per oscillator
 
 
 def _num(t: dict[str, Any], key: str, lo: float, hi: float, lo_open: bool = False) -> float:
@@ -62,6 +65,10 @@ def conditioning_from_table(t: dict[str, Any]) -> MruConditioning:
     hi = _num({"band_rad_s[1]": band[1]}, "band_rad_s[1]", 0.0, 100.0, lo_open=True)
     if not hi > lo:
         raise ConfigError(f"mru.conditioning.band_rad_s: [{lo:g}, {hi:g}] must rise (low edge first)")
+    corner = _num(t, "heave_filter_corner_rad_s", 0.0, 100.0)
+    if not corner < lo:
+        raise ConfigError(f"mru.conditioning.heave_filter_corner_rad_s: {corner:g} must be below the band's low edge "
+                          f"mru.conditioning.band_rad_s[0] = {lo:g} (the filter is undone inside the band)")
     n = t["oscillators"]
     if not is_int(n) or not 1 <= n <= 64:
         raise ConfigError(f"mru.conditioning.oscillators: {n!r} must be an integer in [1, 64]")
@@ -78,4 +85,6 @@ def conditioning_from_table(t: dict[str, Any]) -> MruConditioning:
         pitch_std_rad=_num(t, "pitch_std_rad", 0.0, 1.0, lo_open=True),
         heave_level_drift_m=_num(t, "heave_level_drift_m", 0.0, 10.0, lo_open=True),
         pitch_level_drift_rad=_num(t, "pitch_level_drift_rad", 0.0, 1.0, lo_open=True),
+        heave_filter_corner_rad_s=corner,
+        heave_filter_zeta=_num(t, "heave_filter_zeta", 0.0, 5.0, lo_open=True),
     )

@@ -37,6 +37,7 @@ from hil.gateway.mru import MruFilter
 from hil.model.conditioning import MruConditioning
 from hil.model.kinematics import forward_kinematics, tool_point_earth
 from hil.model.params import Config
+from simulated_bus.heave_filter import BUTTERWORTH_ZETA
 from simulated_bus.mru_model import MRU_SEED_OFFSET, MruModel, MruOutput
 from simulated_bus.mru_presets import MruPreset, preset
 
@@ -51,17 +52,21 @@ __all__ = ["SOURCE", "ModelFeed", "conditioning_for", "print_summary", "run_mru"
 SOURCE = "mru-model"
 
 
-def conditioning_for(p: MruPreset, cfg: Config, enabled: bool = True) -> MruConditioning:
+def conditioning_for(p: MruPreset, cfg: Config, enabled: bool = True,
+                     heave_filter_known: bool = False) -> MruConditioning:
     """The conditioning settings for a feed of preset ``p``: its latency and white noise figures
     (for ``stewart`` the leg encoders' quantisation differentiated over the controller's step:
     about 0.3 resolution / step in heave rate, that over the top plate's half-width in pitch
-    rate, as simulated_bus.mru_model measures), the sea state's band."""
+    rate, as simulated_bus.mru_model measures), the sea state's band; ``heave_filter_known``: its
+    real-time heave filter too (a vendor's is not published: the best case)."""
     base = cfg.mru.conditioning
     hr, pr = p.heave_rate_noise_m_s, p.pitch_rate_noise_rad_s
     if p.legs is not None and p.controller_period_s > 0.0:
         hr = 0.3 * p.legs.resolution_m / p.controller_period_s
         pr = hr / p.legs.top_half_width_m
+    wc = p.heave_corner_rad_s if heave_filter_known and p.heave_corner_rad_s is not None else 0.0
     return dataclasses.replace(base, enabled=enabled, latency_s=p.latency_s, heave_noise_m=p.heave_noise_m,
+                               heave_filter_corner_rad_s=wc, heave_filter_zeta=BUTTERWORTH_ZETA,
                                heave_rate_noise_m_s=hr, pitch_noise_rad=p.pitch_noise_rad,
                                pitch_rate_noise_rad_s=pr,
                                band_rad_s=(cfg.sea.omega_min_rad_s, cfg.sea.omega_max_rad_s))
@@ -101,16 +106,18 @@ class _TodaysFeed:
 
 def run_mru(cfg: Config, mru: str | MruPreset = "ideal", conditioning: bool = False, *,
             duration_s: float | None = None, compensate_at_s: float = 2.0, measure_from_s: float = 10.0,
-            rate_hz: float | None = None, todays_feed: bool = False) -> dict[str, Any]:
+            rate_hz: float | None = None, todays_feed: bool = False,
+            heave_filter_known: bool = False) -> dict[str, Any]:
     """One closed-loop run fed by preset ``mru``; ``conditioning`` on: the gateway conditioned
     with :func:`conditioning_for` the preset (off: ``cfg``'s own ``[mru.conditioning]``). The
     summary (see the module docstring); ``duration_s`` defaults to ``cfg.sim.duration_s``; a run
     that ends before ``measure_from_s`` is measured from the end of the loop's ramp into
     compensation (``loop.ramp_s``).
-    ``todays_feed``: the samples as ``hil platform`` sends them without ``--mru`` instead."""
+    ``todays_feed``: the samples as ``hil platform`` sends them without ``--mru`` instead;
+    ``heave_filter_known``: the conditioning undoes the preset's heave filter as well."""
     p = preset(mru) if isinstance(mru, str) else mru
     if conditioning:
-        cfg = with_conditioning(cfg, conditioning_for(p, cfg))
+        cfg = with_conditioning(cfg, conditioning_for(p, cfg, heave_filter_known=heave_filter_known))
     duration = cfg.sim.duration_s if duration_s is None else duration_s
     if not compensate_at_s < measure_from_s < duration:    # a short run: from the end of the loop's ramp
         after_ramp = compensate_at_s + cfg.loop.ramp_s
@@ -152,7 +159,8 @@ def run_mru(cfg: Config, mru: str | MruPreset = "ideal", conditioning: bool = Fa
     err_rms = float(np.sqrt(np.mean(err ** 2))) if err.size else math.nan
     heave_rms = float(np.sqrt(np.mean(heave[win] ** 2))) if err.size else math.nan
     return {
-        "mru": "today" if todays_feed else p.name, "conditioning": conditioning, "seed": cfg.sim.seed,
+        "mru": "today" if todays_feed else p.name, "conditioning": conditioning,
+        "heave_filter_known": conditioning and heave_filter_known, "seed": cfg.sim.seed,
         "duration_s": duration, "measured_from_s": measure_from_s,
         "error_rms_mm": 1e3 * err_rms, "heave_rms_mm": 1e3 * heave_rms,
         "error_ratio": err_rms / heave_rms if heave_rms > 0 else math.inf,
