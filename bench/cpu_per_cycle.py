@@ -366,7 +366,7 @@ def report(cpu: DemoCpu, floors: dict[str, float], floor_notes: dict[str, str]) 
     s = cpu.summary
     if s:
         keys = ("cycles", "overrun_frac", "incomplete", "compute_p99_us", "sync_to_rpdo_p50_us", "sync_to_rpdo_p99_us",
-                "wire_floor_us", "error_ratio", "cpu_frac")
+                "wire_floor_us", "error_ratio", "cpu_frac", "bus_mailbox")
         lines.append("demo: " + ", ".join(f"{k} {s[k]:.4g}" if isinstance(s.get(k), float) else f"{k} {s.get(k)}"
                                           for k in keys if k in s) + f"; faults {s.get('faults')}")
         if s.get("error"):

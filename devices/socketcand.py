@@ -29,6 +29,7 @@ virtual bus's extensions: ``< arm TRIG NOT_BEFORE NOT_AFTER ID HEXDATA >``,
 
 from __future__ import annotations
 
+import binascii
 import collections
 import select
 import socket
@@ -42,6 +43,8 @@ __all__ = ["FiredFrame", "SocketcandBus", "format_send"]
 
 _BYTE_SP = tuple(b"%x " % b for b in range(256))     # a data byte of a send command, and its space
 _new_message = can.Message.__new__
+_IDS: dict[bytes, tuple[int, bool]] = {}            # an ID token of a frame line -> (id, extended)
+_unhex = binascii.unhexlify
 
 
 class FiredFrame(can.Message):
@@ -153,12 +156,15 @@ class SocketcandBus(can.BusABC):
             else:
                 bad += 1
                 continue
-            ident = parts[1]
             try:
-                frames.append(_message(cls, float(parts[2]), int(ident, 16), len(ident) > 3,
-                                       bytearray.fromhex(parts[3].decode("ascii")) if len(parts) > 3 else bytearray(),
-                                       channel))
-            except (ValueError, UnicodeDecodeError):
+                ident = _IDS.get(parts[1])
+                if ident is None:
+                    if len(_IDS) > 4096:
+                        _IDS.clear()
+                    ident = _IDS[parts[1]] = (int(parts[1], 16), len(parts[1]) > 3)
+                frames.append(_message(cls, float(parts[2]), ident[0], ident[1],
+                                       bytearray(_unhex(parts[3])) if len(parts) > 3 else bytearray(), channel))
+            except (ValueError, binascii.Error):
                 bad += 1
         if bad:
             self.other_lines += bad

@@ -29,7 +29,8 @@ fraction of a millisecond, whatever its firmware does meanwhile):
   and takes no step while a SYNC answer is being sent.
 
 When the rig cannot keep up (the median delay between a frame's end on the wire and its
-handling here above a period, or model lag dropped) it says so, once and again whenever it
+handling here above a period, or model lag dropped :data:`LAG_DROPS` times within
+:data:`LAG_DROPS_WINDOW_S`) it says so, once and again whenever it
 doubles: "simulated rig 120 ms behind real time: the machine is too slow for 500 Hz; use
 --rate" (``report``, else a warning on this module's logger). A node whose answer changes
 (silenced, reset, an internal fault) and any NMT command empty the mailbox: the next SYNC is
@@ -99,6 +100,10 @@ watchdogs then (their timeouts are 100 ms and more)."""
 BEHIND_WINDOW = 250
 """Frames over which the rig's handling delay is judged (their median), and judged again every
 fifth of that."""
+
+LAG_DROPS, LAG_DROPS_WINDOW_S = 3, 2.0
+"""Lag drops (``max_lag_s`` each) this close together say the machine is too slow for the rig;
+one alone is a stall of the machine."""
 
 UNFIRED_GIVE_UP = 50
 """Armed SYNCs in a row that came without their answer sent, with none ever sent, after which
@@ -177,6 +182,7 @@ class RigRunner:
         self._commanded: set = set()             # valves with their command since that SYNC
         self._last_cmd = -1e9                    # clock.monotonic() of the last valve command
         self._delays: deque[float] = deque(maxlen=BEHIND_WINDOW)
+        self._drops: deque[tuple[float, float]] = deque(maxlen=LAG_DROPS)   # (clock time, lag) of the last drops
         self._delay_n = 0
         self.behind_s = 0.0                # the worst delay behind real time reported
         self.reports: list[str] = []
@@ -361,7 +367,10 @@ class RigRunner:
             lag = (target - done) * dt
             self.lag_drops += 1
             self._t0 += lag                    # the model goes on from here: the lag is not caught up
-            self._behind(lag)
+            drops = self._drops
+            drops.append((now, lag))
+            if len(drops) == drops.maxlen and now - drops[0][0] < LAG_DROPS_WINDOW_S:
+                self._behind(max(d[1] for d in drops))     # not one stall of the machine: it is too slow
             return
         if target > done:
             u = tuple(v.command for v in self.valve_nodes)
@@ -389,6 +398,8 @@ class RigRunner:
             self.fired += 1
             self._unfired = 0
             self.responder.answered_by_mailbox = True
+            with self._lock:                   # the steps up to now while the wire carries the answer, so that
+                self._advance_model(self.clock.monotonic())   # few are left between the RPDOs and the next SYNC
         else:
             self.note_delay(self.clock.time() - stamp)
             self.live += 1

@@ -188,19 +188,25 @@ class SendReader:
     def __init__(self) -> None:
         self._ids: dict[bytes, tuple[bytes, int, int]] = {}   # token -> (id, extended, arbitration key)
 
+    def _id(self, tok: bytes) -> tuple[bytes, int, int] | None:
+        idt = self._ids.get(tok)
+        if idt is None:
+            idt = _parse_id(tok)
+            if idt is None:
+                return None
+            if len(self._ids) > MAX_CACHED_IDS:
+                self._ids.clear()
+            self._ids[tok] = idt
+        return idt
+
     def read(self, toks: list[bytes]) -> tuple[bytes, int, int, int, bytes] | None:
         """``toks`` of a ``send`` line -> ``(id_hex, extended, arbitration key, length,
         data_hex)``, or None if malformed (bad ID, length or byte, or bytes not matching it)."""
         if len(toks) < 3:
             return None
-        idt = self._ids.get(toks[1])
+        idt = self._id(toks[1])
         if idt is None:
-            idt = _parse_id(toks[1])
-            if idt is None:
-                return None
-            if len(self._ids) > MAX_CACHED_IDS:
-                self._ids.clear()
-            self._ids[toks[1]] = idt
+            return None
         n = _DLC.get(toks[2])
         if n is None or len(toks) != 3 + n:
             return None
@@ -210,26 +216,31 @@ class SendReader:
             return None
         return idt[0], idt[1], idt[2], n, hexb
 
+    def arm(self, toks: list[bytes]) -> tuple[bytes, float, float, bytes, int, int, bytes] | None:
+        """``toks`` of an ``arm`` line, as :func:`read_arm` reads them (identifiers cached)."""
+        if len(toks) != 6:
+            return None
+        trig, ident = self._id(toks[1]), self._id(toks[4])
+        if trig is None or ident is None or trig[1] or ident[1]:
+            return None
+        try:
+            nb, na = float(toks[2]), float(toks[3])
+        except ValueError:
+            return None
+        hexb = b"" if toks[5] == b"-" else toks[5].upper()
+        if len(hexb) % 2 or len(hexb) > 16 or hexb.strip(_HEX) or not nb <= na:
+            return None
+        return trig[0], nb, na, ident[0], ident[2], len(hexb) // 2, hexb
+
+
+_ARMS = SendReader()
+
 
 def read_arm(toks: list[bytes]) -> tuple[bytes, float, float, bytes, int, int, bytes] | None:
     """``toks`` of an ``arm TRIG NOT_BEFORE NOT_AFTER ID HEXDATA`` line -> ``(trigger id_hex,
     not_before_s, not_after_s, id_hex, arbitration key, length, data_hex)``, or None if
     malformed (standard ids only; HEXDATA ``-`` for no data, at most 8 bytes)."""
-    if len(toks) != 6:
-        return None
-    trig, ident = _parse_id(toks[1]), _parse_id(toks[4])
-    if trig is None or ident is None or trig[1] or ident[1]:
-        return None
-    try:
-        nb, na = float(toks[2]), float(toks[3])
-    except ValueError:
-        return None
-    hexb = b"" if toks[5] == b"-" else toks[5].upper()
-    if len(hexb) % 2 or len(hexb) > 16 or hexb.strip(_HEX):
-        return None
-    if not nb <= na:
-        return None
-    return trig[0], nb, na, ident[0], ident[2], len(hexb) // 2, hexb
+    return _ARMS.arm(toks)
 
 
 # ------------------------------------------------------------------ answers and extensions

@@ -49,7 +49,6 @@ from simulated_bus.vbus_protocol import (
     frame_line,
     json_answer,
     json_request,
-    read_arm,
     split_segment,
     stamp,
 )
@@ -581,7 +580,7 @@ class VirtualBusServer:
                 with self._lock:
                     ch.clients.append(c)
             elif cmd == b"arm" and c.state == ST_RAW:
-                r = read_arm(toks)
+                r = self._sends.arm(toks)
                 if r is None:
                     c.malformed += 1
                 elif wire is not None:         # without wire time there is no trigger's end: nothing fires

@@ -10,11 +10,13 @@ counts, with or without wire time.
 
 **Delivery in bursts.** A frame is never delivered before the end of its time on the wire, and
 it carries that end as its stamp. Frames that follow each other back to back on the wire (a
-device's TPDOs answering one SYNC, the master's RPDOs) are delivered together when the wire
-falls idle after them, or once the oldest of them has waited ``hold_s`` (a flood that never
-lets the wire fall idle is delivered every ``hold_s``). A receiver gets a cycle's burst in one
-read instead of one wake-up per frame, and the last frame of a burst (the one a receiver
-waits for) leaves the moment it ends, as before. ``hold_s`` 0: each frame at its own end.
+device's TPDOs answering one SYNC, the master's RPDOs) are delivered in two parts: those
+done when the burst's last frame starts on the wire, then that last frame when it ends (the
+wire falls idle); and at the latest once the oldest of them has waited ``hold_s`` (a flood
+that never lets the wire fall idle is delivered every ``hold_s``). A receiver gets a cycle's
+burst in two reads instead of one wake-up per frame, has the time of the last frame on the
+wire to handle the others, and the last frame (the one it waits for) leaves the moment it
+ends, as before. ``hold_s`` 0: each frame at its own end.
 The wire model is exact however seldom it is advanced (:meth:`Wire.advance`), so the loop
 wakes only when it delivers.
 
@@ -72,6 +74,10 @@ def next_wire_due(channels: Iterable[Channel], now: float, timeout: float, hold_
             first = ch.held[0][0] if ch.held else (w.inflight[0][0] if w.inflight else None)
             if first is not None and (due is None or first + hold_s < due):
                 due = first + hold_s
+            if first is not None and due is not None:      # the burst's last frame starts: the rest goes
+                t = w.last_start_s()
+                if t is not None and t > now and t < due and first <= t:
+                    due = t
         if due is not None and due - now < timeout:
             timeout = due - now
     return timeout
@@ -91,8 +97,8 @@ def advance_wires(channels: Iterable[Channel], now: float, wall_off_s: float, de
             held.extend(done)
         if not held:
             continue
-        if hold_s > 0.0 and (w.inflight or w.pending or w.arrivals) and now - held[0][0] < hold_s:
-            continue                           # the burst goes on: delivered when the wire falls idle
+        if hold_s > 0.0 and (w.pending or w.arrivals) and now - held[0][0] < hold_s:
+            continue                           # the burst goes on: delivered when its last frame starts
         ch.held = []
         fired = ch.fired
         probe = ch.probe

@@ -11,9 +11,11 @@ Each frame is delivered no earlier than the end of its time on the wire, and is 
 with that end time.
 
 The model knows nothing of sockets or of what frames mean. :class:`Wire` is advanced with
-the monotonic clock by its owner, the virtual bus server (:mod:`simulated_bus.vbus`). The
-owner is a select loop, so a frame leaves within that loop's timer resolution after its
-end time; ``bench/wire_time.py`` measures that resolution.
+the monotonic clock by its owner: the virtual bus server (:mod:`simulated_bus.vbus`), a select
+loop that advances it only when it delivers (bursts: :mod:`simulated_bus.vbus_wire`), so a
+frame leaves within that loop's timer resolution after its delivery time
+(``bench/wire_time.py`` measures that resolution); or :mod:`simulated_bus.simbus` in virtual
+time, at every boundary. Either way each frame starts and ends at the same instants.
 
 Frames beyond ``max_queue`` waiting for the wire are dropped and counted. Nothing is
 dropped silently.
@@ -58,7 +60,7 @@ class Wire:
     (a device's transmit mailbox that a SYNC on the wire sends, as a CAN controller does).
     """
 
-    __slots__ = ("_end_due", "_waiting_bits", "arrivals", "bit_s", "busy_s", "busy_until_s", "delivered", "drops",
+    __slots__ = ("_end_due", "_last_bits", "_waiting_bits", "arrivals", "bit_s", "busy_s", "busy_until_s", "delivered", "drops",
                  "inflight", "max_queue", "max_queue_seen", "max_wait_s", "on_end", "pending", "queued", "seq")
 
     def __init__(self, bitrate: int, max_queue: int) -> None:
@@ -81,6 +83,7 @@ class Wire:
         self.on_end = None         # (t_end_s, item) -> None, as each frame ends (see the class docstring)
         self._end_due = None       # the item on the wire whose end has not been handed to on_end yet
         self._waiting_bits = 0     # bits of the frames waiting (pending and arrivals)
+        self._last_bits = 0        # bits of the frame started last
 
     @property
     def waiting(self) -> int:
@@ -150,6 +153,7 @@ class Wire:
                     self.max_wait_s = wait
             inflight.append((end, item))
             self._end_due = item
+            self._last_bits = bits
         self._admit(now_s)                         # what came by now competes when the wire falls free
         out: list[tuple[float, Any]] = []
         while inflight and inflight[0][0] <= now_s:
@@ -178,6 +182,20 @@ class Wire:
         if self.arrivals and self.arrivals[0][0] > t and not self.pending:
             t = self.arrivals[0][0]
         return t + self._waiting_bits * self.bit_s
+
+    def last_start_s(self, most: int = 16) -> float | None:
+        """When the last of the frames now on or waiting for the wire starts, if nothing else
+        arrives (the highest key waiting goes last); None if the wire is idle and nothing
+        waits, or more than ``most`` wait (not worth the search)."""
+        pending, arrivals = self.pending, self.arrivals
+        if not pending and not arrivals:
+            if not self.inflight:
+                return None
+            return self.busy_until_s - self._last_bits * self.bit_s
+        if len(pending) + len(arrivals) > most:
+            return None
+        last = max([(e[0], e[1], e[3]) for e in pending] + [(e[1], e[2], e[3]) for e in arrivals])
+        return self.idle_at_s() - last[2] * self.bit_s
 
     def stats(self) -> dict[str, Any]:
         return {"busy_s": round(self.busy_s, 6), "delivered": self.delivered, "queued": self.queued,

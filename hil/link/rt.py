@@ -43,9 +43,9 @@ def sched_fifo(priority: int) -> str | None:
 
 
 class _WakeEstimate:
-    """How late this machine's sleeps wake (s), about their 90th percentile, learnt from the
-    sleeps themselves: up by a tenth of an overshoot above it, down by a hundredth of one
-    below it."""
+    """How late this machine's sleeps wake (s), about their 75th percentile, learnt from the
+    sleeps themselves: up by a tenth of an overshoot above it, down by three hundredths of
+    one below it (the spin covers most wake-ups; the rest are late by what is left over)."""
 
     __slots__ = ("late_s",)
 
@@ -54,7 +54,7 @@ class _WakeEstimate:
 
     def learn(self, over_s: float) -> None:
         e = self.late_s
-        self.late_s = e + (0.1 if over_s > e else 0.01) * (over_s - e)
+        self.late_s = e + (0.1 if over_s > e else 0.03) * (over_s - e)
 
 
 _WAKE = _WakeEstimate()

@@ -197,6 +197,7 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     rig_behind: list[str] = []
     bus_stats: dict = {}
     probed: dict | None = None
+    mailbox: dict | None = None
     from devices.busload import cycle_budget
     from devices.config import load_rig_config
 
@@ -252,7 +253,9 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
         gw_lines = list(gw.lines)
         if socketcand:
             with contextlib.suppress(OSError, ValueError):            # the whole run's SYNC -> RPDO
-                probed = query_stats("127.0.0.1", bport).get("probes", {}).get(channel)
+                final = query_stats("127.0.0.1", bport)
+                probed = final.get("probes", {}).get(channel)
+                mailbox = final.get("mailboxes", {}).get(channel)
     rec = load_recording(recording)
     m = cfg.manipulator
     summary = summarize(rec, m.q_min, m.q_max, cfg.loop.ramp_s)
@@ -275,6 +278,8 @@ def run_demo(duration_s: float = 30.0, out_dir: str | Path | None = None, progre
     summary["out_dir"] = str(out)
     if rig_behind:
         summary["rig_behind"] = rig_behind
+    if mailbox is not None:
+        summary["bus_mailbox"] = mailbox          # SYNC answers the bus sent from the rig's mailbox, and expired
     summary.update(mru_feed_summary(mru_format, bridge, gw_stats))
     data = to_timeseries(rec)
     if len(data):

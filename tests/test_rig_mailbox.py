@@ -1,0 +1,137 @@
+"""The simulated rig on the machine's clock answers SYNC from the virtual bus's transmit mailbox
+(simulated_bus.rig_runner): once the valves have their commands the next answer is armed, the
+bus sends it at the SYNC's end (the TPDOs back to back behind the SYNC on the wire), a SYNC
+without its answer armed is answered live, and the rig says when it falls behind real time.
+Judged by counts and by the bus's own stamps; no assertion bounds a duration."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from devices.busload import frame_bits
+from devices.deviceset import DeviceSet
+from devices.socketcand import SocketcandBus
+from hil.model.params import default_config
+from simulated_bus.rig_runner import RigRunner
+from simulated_bus.vbus import VirtualBusServer
+
+
+def _rig_on(port: int):
+    import tomllib
+
+    from devices.config import parse_rig_config
+    from simulated_bus.demo_config import demo_rig_text
+
+    return parse_rig_config(tomllib.loads(demo_rig_text(port)))
+
+
+@pytest.fixture
+def system():
+    with VirtualBusServer(port=0, hold_s=0.0) as srv:
+        rig = _rig_on(srv.port)
+        runner = RigRunner(rig, default_config())
+        runner.start()
+        ds = DeviceSet(rig)
+        try:
+            ds.open(listen_s=0.0)
+            ds.start_up()
+            ds.receive_inline()
+            yield srv, rig, runner, ds
+        finally:
+            ds.close()
+            runner.stop()
+
+
+def _cycles(ds: DeviceSet, n: int, period_s: float = 0.004) -> int:
+    """``n`` cycles at a slow period (a loaded machine keeps up); returns the complete ones."""
+    complete = 0
+    t = time.monotonic()
+    for _ in range(n):
+        t += period_s
+        time.sleep(max(0.0, t - time.monotonic()))
+        ds.sync()
+        complete += ds.wait(2.0)
+        ds.read()
+        ds.write((0.0, 0.0, 0.0), "HOLD")
+    return complete
+
+
+def test_the_bus_sends_the_armed_answer_at_the_sync_s_end(system) -> None:
+    srv, rig, runner, ds = system
+    runner.period_s = 0.004                         # the rig predicts the next SYNC from the master's period
+    listener = SocketcandBus("vcan0", port=srv.port)
+    try:
+        time.sleep(0.05)
+        assert _cycles(ds, 60) == 60                 # every TPDO of every cycle, armed or live
+        st = runner.fault_status()
+        assert st["mailbox"]["arming"] and st["mailbox"]["fired"] > 0
+        assert st["mailbox"]["fired"] + st["mailbox"]["live"] == st["sync"]["syncs"]        # start-up's SYNC: live
+        assert st["sync"]["answers"] == st["sync"]["syncs"]
+        frames = []
+        end = time.monotonic() + 1.0                 # what it heard (heartbeats go on: bounded)
+        while time.monotonic() < end and (m := listener.recv(0.2)) is not None:
+            frames.append(m)
+    finally:
+        listener.shutdown()
+    tpdo_ids = sorted(p.cob_id for d in rig.devices for p in d.tpdos)
+    back_to_back = 0
+    for i, m in enumerate(frames[:-1]):
+        nxt = frames[i + 1]
+        if m.arbitration_id == rig.gateway.sync_cob_id and nxt.arbitration_id == tpdo_ids[0]:
+            gap = nxt.timestamp - m.timestamp - frame_bits(len(nxt.data)) / rig.bus.bitrate
+            back_to_back += abs(gap) < 2e-6          # the first TPDO starts the instant the SYNC ends
+    assert back_to_back >= st["mailbox"]["fired"] // 2
+
+
+def test_a_rig_without_a_mailbox_answers_every_sync_live() -> None:
+    import can
+
+    from tests.helpers import new_channel, virtual_rig
+
+    ch = new_channel("nomb")
+    rig = virtual_rig(ch)
+    buses = [can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)]
+    runner = RigRunner(rig, default_config(), bus=buses[0])
+    ds = DeviceSet(rig, bus=buses[1])
+    try:
+        runner.start()
+        ds.open(listen_s=0.0)
+        ds.start_up()
+        ds.receive_inline()
+        assert _cycles(ds, 20) == 20
+        st = runner.fault_status()
+        assert not st["mailbox"]["arming"] and st["mailbox"]["fired"] == 0 and st["mailbox"]["armed"] == 0
+    finally:
+        ds.close()
+        runner.stop()
+        for b in buses:
+            b.shutdown()
+
+
+def test_the_rig_says_once_when_it_falls_behind_real_time_and_again_when_twice_as_far() -> None:
+    import can
+
+    from tests.helpers import new_channel, virtual_rig
+
+    said: list[str] = []
+    rig = virtual_rig(new_channel("behind"))
+    bus = can.Bus(interface="virtual", channel=rig.bus.channel)
+    runner = RigRunner(rig, default_config(), bus=bus, report=said.append)
+    try:
+        for _ in range(1000):
+            runner.note_delay(0.0001)                # on time: nothing said
+        assert said == []
+        for _ in range(300):
+            runner.note_delay(0.12)
+        assert said == ["simulated rig 120 ms behind real time: the machine is too slow for 500 Hz; use --rate"]
+        for _ in range(300):
+            runner.note_delay(0.15)                  # worse, but not twice as far
+        assert len(said) == 1
+        for _ in range(300):
+            runner.note_delay(0.3)
+        assert len(said) == 2 and said[1].startswith("simulated rig 300 ms behind real time")
+        assert runner.fault_status()["behind_ms"] == 300.0
+    finally:
+        bus.shutdown()
