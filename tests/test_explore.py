@@ -79,6 +79,7 @@ def test_the_command_reports_and_exits_0_on_a_clean_seed(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     d = json.loads(out.stdout)
     assert d["seeds"] == 1 and d["violations"] == [] and d["cycles"] == 6000 and d["sim_hours_per_wall_minute"] > 0
+    assert "hil explore: seed 7 (100 %): " in out.stderr and "every invariant held" in out.stderr   # told as it ends
 
 
 def test_bad_explore_options_exit_2_with_one_line():

@@ -418,7 +418,8 @@ def shrink(cfg: Config, rig: RigConfig, seed: int, events: list[Event], invarian
 
 def explore(cfg: Config, rig: RigConfig, seeds: list[int], span_s: float = SEED_SPAN_S, shrink_found: bool = True,
             progress=None) -> list[SeedResult]:
-    """Run each seed; shrink each violation's schedule."""
+    """Run each seed; shrink each violation's schedule. ``progress(done_frac, result)`` hears of
+    each seed as it ends (a run of hours reports what it found as it goes)."""
     out = []
     for k, seed in enumerate(seeds):
         r = run_seed(cfg, rig, seed, span_s=span_s)
@@ -426,5 +427,5 @@ def explore(cfg: Config, rig: RigConfig, seeds: list[int], span_s: float = SEED_
             r.shrunk = shrink(cfg, rig, seed, r.events, r.violations[0].invariant, span_s)
         out.append(r)
         if progress is not None:
-            progress((k + 1) / len(seeds))
+            progress((k + 1) / len(seeds), r)
     return out

@@ -59,7 +59,12 @@ def run(a: argparse.Namespace) -> int:
         n = a.seeds if a.seeds is not None else (math.ceil(a.hours * 3600.0 / span) if a.hours else 3)
         seeds = list(range(a.seed, a.seed + n))
     w0 = WALL.perf_counter()
-    results = explore(cfg, rig, seeds, span, shrink_found=not a.no_shrink and a.replay is None)
+    def told(frac: float, r) -> None:             # one line a seed on stderr, as it ends
+        v = r.violations[0].line() if r.violations else "every invariant held"
+        print(f"hil explore: seed {r.seed} ({100 * frac:.0f} %): {len(r.events)} events, {v}", file=sys.stderr,
+              flush=True)
+
+    results = explore(cfg, rig, seeds, span, shrink_found=not a.no_shrink and a.replay is None, progress=told)
     wall_s = WALL.perf_counter() - w0
     sim_s = sum(r.sim_s for r in results)
     found = [r for r in results if r.violations]
