@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools.calibrate import DEFAULT_PARAMS, SIGNALS, CalibrationError, parse_params, run_calibrate
 from hil.tools.calibrate.synthetic import make_recording
 

@@ -45,8 +45,8 @@ import numpy as np
 from devices.config import default_rig_config, load_rig_config
 from devices.deviceset import DeviceSet
 from devices.valve import STATE_HOLD
-from hil.link.rt import SIM_PRIORITY, sched_fifo
-from hil.model.params import default_config
+from hil.core.params import default_config
+from hil.core.rt import SIM_PRIORITY, sched_fifo
 from simulated_bus.demo_config import demo_rig_text
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.rig_runner import RigRunner

@@ -17,7 +17,7 @@ import argparse
 import statistics
 from concurrent.futures import ProcessPoolExecutor
 
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools.sim import run_sim
 
 

@@ -294,7 +294,7 @@ def rig_floor(cycles: int, repeats: int) -> dict[str, float]:
     SYNC answer alone (readings, 8 TPDOs packed, their send lines formatted)."""
     from devices.deviceset import make_driver
     from devices.socketcand import format_send
-    from hil.model.params import default_config
+    from hil.core.params import default_config
     from simulated_bus.nodes import SENSOR_WIRING
     from simulated_bus.platform import PlatformMotion
     from simulated_bus.rig import RigModel

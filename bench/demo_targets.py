@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.link.rt import missed_deadlines, sched_fifo, sleep_until
-from hil.model.params import load_config
+from hil.core.params import load_config
+from hil.core.rt import missed_deadlines, sched_fifo, sleep_until
 from hil.tools.demo import run_demo
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))      # its sibling, run as a script or with -m

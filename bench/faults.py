@@ -33,7 +33,7 @@ cycles, valve watchdogs 100/200 ms) instead of hil demo's stall-tolerant values.
 
 ``--model [--policies P ...]``: no processes; the degraded-mode policies of the loop
 (hil.gateway.loop.DEGRADED_POLICIES) compared on the rig model in virtual time
-(hil.tools.sim_hardware.SimHardware, deterministic): for each policy, fault and seed the
+(simulated_bus.mock_hardware.SimHardware, deterministic): for each policy, fault and seed the
 excursion from the fault to the safe state (or over ``observe_s``), the base error
 before it, and the largest cycle-to-cycle command change after the input returns
 against the largest in normal cycles (docs/faults.md, "Degraded mode").
@@ -348,10 +348,10 @@ def model_run(policy: str, fault: str, seed: int, t_fault_s: float = 9.0, observ
     input returned (gap faults)."""
     import random
 
+    from hil.core.params import load_config
     from hil.gateway.loop import ControlLoop
     from hil.gateway.mru import MruFilter
-    from hil.model.params import load_config
-    from hil.tools.sim_hardware import SimHardware
+    from simulated_bus.mock_hardware import SimHardware
     from simulated_bus.system import TOLERANT_CONTROL
 
     over = {} if product else {k: dict(v) for k, v in TOLERANT_CONTROL.items()}

@@ -19,7 +19,7 @@ import numpy as np
 
 from hil.control.law import ToolPointLaw
 from hil.control.oracle import OracleLaw
-from hil.model.params import default_config
+from hil.core.params import default_config
 
 
 def inputs(n: int, seed: int = 0):

@@ -35,7 +35,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.model.params import load_config  # noqa: E402
+from hil.core.params import load_config  # noqa: E402
 from hil.tools.mru_sim import run_mru  # noqa: E402
 from simulated_bus.mru_presets import PRESETS  # noqa: E402
 

@@ -48,7 +48,7 @@ def _cpu(p) -> float:
 
 
 def scalar_speed(duration_s: float, repeats: int) -> dict:
-    from hil.model.params import load_config
+    from hil.core.params import load_config
     from hil.tools.sim import run_sim
 
     cfg = load_config(overrides={"sim": {"duration_s": duration_s}})
@@ -68,8 +68,8 @@ def scalar_speed(duration_s: float, repeats: int) -> dict:
 def grid(argv: list[str], workers: int, out: Path) -> dict:
     import psutil
 
-    from hil.tools.executor import DaskExecutor
     from hil.tools.commands.operability import add_arguments, run
+    from hil.tools.executor import DaskExecutor
 
     ap = argparse.ArgumentParser()
     add_arguments(ap)

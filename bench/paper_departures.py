@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from hil.control import oracle
-from hil.model.params import default_config
+from hil.core.params import default_config
 
 
 def nullspace_shares(n: int, seed: int) -> dict[str, float]:

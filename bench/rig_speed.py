@@ -26,8 +26,8 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from hil.model.kinematics import forward_kinematics
-from hil.model.params import default_config
+from hil.core.kinematics import forward_kinematics
+from hil.core.params import default_config
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
 

@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools.sim import run_sim
 from hil.tools.sim_system import SimSystem
 

@@ -57,10 +57,10 @@ from devices.deviceset import DeviceSet, make_driver, send_frames
 from devices.socketcand import SocketcandBus, format_send
 from devices.valve import STATE_ACTIVE, STATE_HOLD, status_word
 from hil.control.law import ToolPointLaw
+from hil.core.params import default_config
 from hil.gateway.loop import COMPENSATE, COMPUTE_FROM, COMPUTE_TO, STAGES, ControlLoop
 from hil.gateway.mru import MruFilter
 from hil.gateway.process import DeviceSetHardware, live_config
-from hil.model.params import default_config
 from simulated_bus.nodes import SENSOR_WIRING
 from simulated_bus.rig import RigModel
 from simulated_bus.sensors import SensorModel

@@ -34,8 +34,8 @@ import tomllib
 from devices.busload import BusBudget, cycle_budget
 from devices.config import parse_rig_config
 from devices.socketcand import format_send
-from hil.link.rt import SIM_PRIORITY, apply_rt_priority, missed_deadlines, sched_fifo, sleep_until
-from hil.model.params import default_config
+from hil.core.params import default_config
+from hil.core.rt import SIM_PRIORITY, apply_rt_priority, missed_deadlines, sched_fifo, sleep_until
 from simulated_bus.buswatch import BusWatch
 from simulated_bus.demo_config import demo_rig_text
 from simulated_bus.proc import python_cmd, run_process

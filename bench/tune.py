@@ -26,8 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil.model.params import build_config
-from hil.model.toml_tables import merge_overrides, raw_defaults
+from hil.core.params import build_config
+from hil.core.toml_tables import merge_overrides, raw_defaults
 from hil.tools import tune
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from devices.cia301 import service_cob_ids
-from hil.model.errors import ConfigError, short_repr, unknown_key_message
-from hil.model.signals import REQUIRED_INPUTS, SPOOL_COMMANDS
-from hil.model.values import is_int, is_number
+from hil.core.errors import ConfigError, short_repr, unknown_key_message
+from hil.core.signals import REQUIRED_INPUTS, SPOOL_COMMANDS
+from hil.core.values import is_int, is_number
 
 __all__ = [
     "PROFILES",
@@ -50,7 +50,7 @@ TYPES: dict[str, tuple[str, int, int]] = {
     "u32": ("I", 32, 0x0007), "i32": ("i", 32, 0x0004),
 }
 
-# signals the control loop reads (TPDOs) and writes (RPDOs): hil.model.signals
+# signals the control loop reads (TPDOs) and writes (RPDOs): hil.core.signals
 REQUIRED_OUTPUTS = SPOOL_COMMANDS
 
 # a CiA 408 valve's objects, (index, subindex): its TPDO maps the status word then the actual

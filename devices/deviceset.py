@@ -48,7 +48,7 @@ from devices.recorder import FrameRecorder
 from devices.startup import ClockedSdoClient, MasterHeartbeat, configure_devices, wait_operational
 from devices.valve import STATE_HOLD, SW_FAULT, ValveDriver, ValveStatus
 from hil.core.clock import WALL, Clock
-from hil.link.faults import Fault, FaultKind
+from hil.core.faults import Fault, FaultKind
 
 __all__ = ["AnotherMasterError", "BusOpenError", "BusStats", "ClockedSdoClient", "CycleInputs", "DeviceSet",
            "FrameRecorder", "disconnect", "eds_path", "gateway_filters", "make_driver", "open_bus", "send_frames"]
@@ -67,7 +67,7 @@ class CycleInputs:
     missing: dict[str, float]         # "device TPDOn" not received this cycle -> s since its last frame
     sync_time_s: float                # time.monotonic() at SYNC
     arrival_s: tuple[float, ...]      # time.monotonic() of each TPDO's arrival (nan if missing)
-    faults: tuple[Fault, ...] = field(default=())   # hil.link.faults: the bus's first, then foreign frames, ...
+    faults: tuple[Fault, ...] = field(default=())   # hil.core.faults: the bus's first, then foreign frames, ...
 
 
 class _OnPiece:

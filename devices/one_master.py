@@ -35,7 +35,7 @@ from devices.cia301 import (
 from devices.config import Device, RigConfig
 from devices.receive import BusStats
 from hil.core.clock import Clock
-from hil.link.faults import Fault, FaultKind
+from hil.core.faults import Fault, FaultKind
 
 __all__ = ["AnotherMasterError", "FrameCounter", "OneMaster"]
 

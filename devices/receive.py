@@ -31,7 +31,7 @@ from devices.config import RigConfig
 from devices.node import DeviceDriver
 from devices.pdo import PdoCodec
 from hil.core.clock import Clock
-from hil.link.faults import Fault, FaultKind
+from hil.core.faults import Fault, FaultKind
 
 __all__ = ["BusStats", "ReceivePath", "TpdoSlot"]
 

@@ -3,6 +3,6 @@ the Stewart platform and its MRU feed, the simulated CANopen devices on the virt
 (a socketcand server), and fault injection on the bus, the devices and the MRU feed.
 
 Stands on devices (the simulated nodes share the drivers' object dictionaries and PDO codecs)
-and the bottom layer (hil.model, hil.link); knows nothing of the control law or the gateway,
+the bottom layer (hil.core) and the Zenoh contract (hil.link); knows nothing of the control law or the gateway,
 and never imports them.
 """

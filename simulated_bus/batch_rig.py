@@ -24,8 +24,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hil.model.geometry import cylinder_length
-from hil.model.params import Manipulator
+from hil.core.geometry import cylinder_length
+from hil.core.params import Manipulator
 from simulated_bus.rig import GRAVITY_M_S2, body_constants, spool_discretisation
 from simulated_bus.sensors import INT16_FULL_SCALE, sensor_steps
 

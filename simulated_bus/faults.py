@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hil.core.clock import WALL, Clock
-from hil.model.values import is_int, is_number
+from hil.core.values import is_int, is_number
 
 __all__ = ["BusFaults", "FaultError", "send_bus_fault"]
 

@@ -52,7 +52,7 @@ import threading
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
-from hil.model.values import is_int, is_number
+from hil.core.values import is_int, is_number
 
 __all__ = ["FAULT_MODES", "NONE", "Emit", "FaultSpec", "MruFaultInjector", "fault_key", "parse_fault", "send_fault"]
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import socket
 
+from hil.core.mru_bridge_config import MruBridgeSettings
 from hil.link.mru_formats import MruFormat
 from hil.link.mru_formats.paper_frame import BaseMotion, at_monitoring_point
-from hil.model.mru_bridge_config import MruBridgeSettings
 
 __all__ = ["MruUdpSender"]
 

@@ -15,7 +15,7 @@ server, NMT slave and heartbeat producer come from canopen. On top:
 
 This is the only place that imports both the device layer and the rig model.
 Which physical reading feeds which object is the rig's wiring: it follows the
-signal names of the rig configuration (hil.model.signals: ``q1_rad`` -> encoder counts of
+signal names of the rig configuration (hil.core.signals: ``q1_rad`` -> encoder counts of
 joint 1, ``pa2_pa`` -> chamber A pressure of cylinder 2, ...); a valve's objects are its
 CiA 408 ones (devices.config.VALVE_STATUS_WORD, ...).
 """
@@ -45,7 +45,7 @@ from devices.valve import (
     status_word,
 )
 from hil.core.clock import WALL, Clock
-from hil.model.signals import SENSOR_READINGS
+from hil.core.signals import SENSOR_READINGS
 
 __all__ = ["ANSWER_TIME_S", "SENSOR_WIRING", "SPOOL_FULL_SCALE", "SimulatedNode", "answer_time", "SimulatedSensor", "SimulatedValve", "build_nodes"]
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.model.params import SeaState
+from hil.core.params import SeaState
 from simulated_bus.waves import WaveSeries, spectrum_for
 
 __all__ = ["PlatformMotion", "PlatformSamples", "base_acceleration"]

@@ -11,7 +11,7 @@ that says it is ready: the one definition ``hil demo`` and the test harness
 
 Every process but the bus gets the router's port and the rig name; the rig, the platform and
 the gateway read the same ``--config``. The simulated devices (router, bus, rig, platform) run
-at ``--rt-priority`` :data:`hil.link.rt.SIM_PRIORITY`, as separate hardware would; the gateway
+at ``--rt-priority`` :data:`hil.core.rt.SIM_PRIORITY`, as separate hardware would; the gateway
 at its own (``loop.rt_priority``).
 """
 
@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from hil.link.rt import SIM_PRIORITY
+from hil.core.rt import SIM_PRIORITY
 from simulated_bus.proc import ChildProcess, python_cmd, run_process
 
 __all__ = ["PROCESS_ORDER", "Launch", "Loopback"]

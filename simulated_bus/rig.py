@@ -61,8 +61,8 @@ from math import cos, sin, tanh
 import numpy as np
 from scipy.linalg import expm
 
-from hil.model.geometry import cylinder_geometry, cylinder_length, lever_arm
-from hil.model.params import Manipulator
+from hil.core.geometry import cylinder_geometry, cylinder_length, lever_arm
+from hil.core.params import Manipulator
 from simulated_bus.hydraulics import valve_flows
 
 __all__ = ["GRAVITY_M_S2", "STATE_SIZE", "BaseMotion", "RigModel", "SpoolCoefficients", "body_constants",
@@ -113,7 +113,7 @@ class _Derived:
 
 
 class RigModel:
-    """The rig's physics for given :class:`hil.model.params.Manipulator` parameters.
+    """The rig's physics for given :class:`hil.core.params.Manipulator` parameters.
 
     ``spool_coefficients``: the spools' step over ``dt_s``, :func:`spool_discretisation`.
     """

@@ -81,7 +81,7 @@ from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
 from devices.socketcand import FiredFrame
 from hil.core.clock import WALL, Clock
-from hil.model.params import Config
+from hil.core.params import Config
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import REST, RigModel

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from hil.model.params import Manipulator
+from hil.core.params import Manipulator
 
 __all__ = ["INT16_FULL_SCALE", "NOISE_DRAWS_PER_READING", "SENSOR_SEED_OFFSET", "SensorModel", "sensor_steps"]
 

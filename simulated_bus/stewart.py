@@ -29,8 +29,8 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from hil.core.params import SeaState
 from hil.link import zenoh_link as zl
-from hil.model.params import SeaState
 from simulated_bus.mru_faults import Emit, MruFaultInjector, fault_key, parse_fault
 from simulated_bus.mru_model import MRU_SEED_OFFSET, MruModel
 from simulated_bus.mru_presets import MruPreset

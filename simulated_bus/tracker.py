@@ -8,7 +8,7 @@ and hil report take the compensation error from it when present.
 
 The earth-frame point is computed here from the simulator's own state (the tracker is
 an instrument of the rig, independent of the gateway's estimate); it is the transform
-x^(0) = x_A + A(phi)^T x of the paper (hil.model.kinematics.tool_point_earth, the function the
+x^(0) = x_A + A(phi)^T x of the paper (hil.core.kinematics.tool_point_earth, the function the
 law uses).
 """
 
@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
+from hil.core.kinematics import forward_kinematics, tool_point_earth
 from hil.link import zenoh_link as zl
-from hil.model.kinematics import forward_kinematics, tool_point_earth
 
 __all__ = ["Tracker", "tracker_sample"]
 

@@ -46,7 +46,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
                     help=f"per-client send queue, frames (default {DEFAULT_QUEUE_FRAMES})")
     ap.add_argument("--query", action="store_true",
                     help="print the statistics of the server running at --host/--port as JSON and exit")
-    from hil.link.rt import add_rt_argument
+    from hil.core.rt import add_rt_argument
 
     add_rt_argument(ap)
     return ap
@@ -76,7 +76,7 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
             return 1
         return 0
     if a.rt_priority:
-        from hil.link.rt import apply_rt_priority
+        from hil.core.rt import apply_rt_priority
 
         note = apply_rt_priority(a.rt_priority, prog)      # before the server's thread: it inherits it
         if note:

@@ -43,6 +43,8 @@ from simulated_bus.vbus_protocol import fired_line, frame_line, stamp
 from simulated_bus.wire import Wire
 
 __all__ = ["BITS", "Deliver", "advance_wires", "next_wire_due", "offer"]
+import os
+_SPLIT = not os.environ.get("VBUS_NO_SPLIT")
 
 #: worst-case stuffed bits of a data frame: ``BITS[extended][length]``
 BITS = (tuple(frame_bits(n, False) for n in range(9)), tuple(frame_bits(n, True) for n in range(9)))
@@ -74,7 +76,7 @@ def next_wire_due(channels: Iterable[Channel], now: float, timeout: float, hold_
             first = ch.held[0][0] if ch.held else (w.inflight[0][0] if w.inflight else None)
             if first is not None and (due is None or first + hold_s < due):
                 due = first + hold_s
-            if first is not None and due is not None:      # the burst's last frame starts: the rest goes
+            if _SPLIT and first is not None and due is not None:      # the burst's last frame starts: the rest goes
                 t = w.last_start_s()
                 if t is not None and t > now and t < due and first <= t:
                     due = t
@@ -97,7 +99,7 @@ def advance_wires(channels: Iterable[Channel], now: float, wall_off_s: float, de
             held.extend(done)
         if not held:
             continue
-        if hold_s > 0.0 and (w.pending or w.arrivals) and now - held[0][0] < hold_s:
+        if hold_s > 0.0 and (w.pending or w.arrivals or (not _SPLIT and w.inflight)) and now - held[0][0] < hold_s:
             continue                           # the burst goes on: delivered when its last frame starts
         ch.held = []
         fired = ch.fired

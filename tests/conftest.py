@@ -59,7 +59,7 @@ def pytest_collection_modifyitems(session, config, items):
 def rig_and_gateway():
     """(rig config, runner, device set, channel): the simulated rig started, the device set opened."""
     from devices.deviceset import DeviceSet
-    from hil.model.params import default_config
+    from hil.core.params import default_config
     from simulated_bus.rig_runner import RigRunner
     from tests.helpers import new_channel, virtual_rig
 

@@ -18,10 +18,10 @@ from pathlib import Path
 from devices.config import default_rig_config
 from devices.deviceset import DeviceSet
 from devices.valve import STATE_HOLD
+from hil.core.params import load_config
 from hil.gateway.loop import ControlLoop
 from hil.gateway.mru import MruFilter
-from hil.model.params import load_config
-from hil.tools.sim_hardware import SimHardware
+from simulated_bus.mock_hardware import SimHardware
 from simulated_bus.system import wait_for
 
 __all__ = ["RIG_READY", "Harness", "cycle", "new_channel", "rig_file", "virtual_rig"]

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools.fault_schedule import Event
 from hil.tools.sim_probe import Excursion, ValveProbe
 from hil.tools.sim_system import SimSystem

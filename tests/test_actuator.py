@@ -7,8 +7,8 @@ import pytest
 
 from hil.control import oracle
 from hil.control.actuator import clip_spool, pi_step, valve_feedforward
-from hil.model.geometry import cylinder_length, lever_arm
-from hil.model.params import default_config
+from hil.core.geometry import cylinder_length, lever_arm
+from hil.core.params import default_config
 from simulated_bus.hydraulics import valve_flows
 
 CFG = default_config()

@@ -1,8 +1,8 @@
 """The dependency rule of docs/architecture.md, checked on the code's own imports.
 
-    hil.model and hil.link are the bottom: they import nothing of the project above them
-    (hil.link may use hil.model); devices imports only those; hil.control (the law) imports
-    only hil.model; hil.gateway (loop, MRU, the gateway process) and simulated_bus (the rig)
+    hil.core is the bottom: it imports nothing of the project; hil.link (Zenoh, the MRU's
+    input) stands on it; devices and hil.control (the law) import only hil.core; hil.gateway
+    (the loop, MRU, the gateway process, hil run) and simulated_bus (the rig)
     both stand on devices and the bottom and never import each other; hil.tools (the commands
     and offline tools) is the only layer that joins them. No module imports itself back
     through others: the graph has no cycle, lazy imports inside functions included.
@@ -20,19 +20,18 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("hil", "devices", "simulated_bus")
-EVERYTHING = frozenset({"hil", "hil.core", "hil.model", "hil.link", "hil.control", "hil.gateway", "devices", "simulated_bus",
+EVERYTHING = frozenset({"hil", "hil.core", "hil.link", "hil.control", "hil.gateway", "devices", "simulated_bus",
                         "hil.tools"})
 
 #: layer -> the layers its modules may import (a module may always import its own layer and the
 #: bare ``hil`` package, which holds only ``__version__``)
 ALLOWED: dict[str, frozenset[str]] = {
     "hil.core": frozenset(),
-    "hil.model": frozenset({"hil.core"}),
-    "hil.link": frozenset({"hil.core", "hil.model"}),
-    "devices": frozenset({"hil.core", "hil.model", "hil.link"}),
-    "hil.control": frozenset({"hil.core", "hil.model"}),
-    "hil.gateway": frozenset({"hil.core", "hil.control", "hil.model", "hil.link", "devices"}),
-    "simulated_bus": frozenset({"hil.core", "hil.model", "hil.link", "devices"}),
+    "hil.link": frozenset({"hil.core"}),
+    "devices": frozenset({"hil.core"}),
+    "hil.control": frozenset({"hil.core"}),
+    "hil.gateway": frozenset({"hil.core", "hil.control", "hil.link", "devices"}),
+    "simulated_bus": frozenset({"hil.core", "hil.link", "devices"}),
     "hil.tools": EVERYTHING,
     "hil": frozenset({"hil.tools"}),          # hil/__main__.py: python -m hil -> hil.tools.cli
 }
@@ -178,7 +177,7 @@ def test_gateway_and_simulator_never_import_each_other():
     ("simulated_bus.rig", "def f():\n    import hil.tools.sim\n", "hil.tools"),
     ("hil.gateway.loop", "from simulated_bus import rig\n", "simulated_bus"),
     ("devices.config", "from hil.control.law import ToolPointLaw\n", "hil.control"),
-    ("hil.model.params", "from hil.gateway.mru import MruFilter\n", "hil.gateway"),
+    ("hil.core.params", "from hil.gateway.mru import MruFilter\n", "hil.gateway"),
     ("hil.control.law", "from devices import config\n", "devices"),
 ])
 def test_a_forbidden_import_is_reported_with_its_line(src, source, dst_layer):
@@ -190,9 +189,9 @@ def test_a_forbidden_import_is_reported_with_its_line(src, source, dst_layer):
 
 def test_an_allowed_import_is_not_reported():
     mods = product_modules()
-    source = "from hil.model.params import Config\nfrom devices.config import RigConfig\nimport numpy\n"
+    source = "from hil.core.params import Config\nfrom devices.config import RigConfig\nimport numpy\n"
     edges = [("simulated_bus.rig", line, dst) for line, dst in imports_of("simulated_bus.rig", source, mods)]
-    assert [dst for _src, _line, dst in edges] == ["hil.model.params", "devices.config"]
+    assert [dst for _src, _line, dst in edges] == ["hil.core.params", "devices.config"]
     assert violations(edges) == []
 
 

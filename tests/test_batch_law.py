@@ -10,8 +10,8 @@ import pytest
 from hil.control.batch_law import BatchToolPointLaw, compensation_references, tool_points_earth
 from hil.control.law import COMPENSATE, ToolPointLaw
 from hil.control.reference import compensation_reference
-from hil.model.kinematics import tool_point_earth
-from hil.model.params import default_config
+from hil.core.kinematics import tool_point_earth
+from hil.core.params import default_config
 
 CFG = default_config()
 M = CFG.manipulator

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.model.params import default_config
+from hil.core.params import default_config
 from simulated_bus.batch_rig import BatchRig, BatchSensors, spool_openings
 from simulated_bus.platform import PlatformMotion, base_acceleration
 from simulated_bus.rig import RigModel, spool_discretisation

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.model.params import ConfigError, load_config
+from hil.core.params import ConfigError, load_config
 from hil.tools import calibrate as cal
 from hil.tools.calibrate import command
 from hil.tools.calibrate.synthetic import make_recording

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from hil.control import oracle
-from hil.model.kinematics import forward_kinematics
-from hil.model.params import default_config
+from hil.core.kinematics import forward_kinematics
+from hil.core.params import default_config
 from hil.tools import cli
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.tracker import tracker_sample

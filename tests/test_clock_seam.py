@@ -16,7 +16,7 @@ from pathlib import Path
 from hil.core.clock import SimClock, WallClock
 
 ROOT = Path(__file__).resolve().parents[1]
-SEAM = ("hil/gateway/loop.py", "hil/gateway/mru.py", "hil/link/rt.py", "devices/deviceset.py", "devices/bus.py",
+SEAM = ("hil/gateway/loop.py", "hil/gateway/mru.py", "hil/core/rt.py", "devices/deviceset.py", "devices/bus.py",
         "devices/one_master.py", "devices/profiles.py", "devices/receive.py", "devices/recorder.py", "devices/startup.py",
         "simulated_bus/nodes.py", "simulated_bus/rig_runner.py", "simulated_bus/wire.py", "simulated_bus/faults.py",
         "simulated_bus/mru_faults.py", "simulated_bus/simbus.py", "hil/tools/sim_system.py")

@@ -3,7 +3,7 @@
 The bad variants are generated from the shipped files (hil/data/control.toml,
 manipulator.toml, devices/data/rig.toml): for every key of every table it is dropped, misspelt
 and given values of the wrong type, and every number is made NaN, infinite,
-negative, zero and huge. Most go through the Python loaders (hil.model.params.load_config,
+negative, zero and huge. Most go through the Python loaders (hil.core.params.load_config,
 devices.config.parse_rig_config, the CLI's pre-flight hil.tools.commands.common.preflight) and must
 raise ConfigError naming the field; a representative subset goes through the real
 command line (``python3 -m hil ...`` in subprocesses, a few at a time) and must exit
@@ -29,8 +29,8 @@ from typing import Any
 import pytest
 
 from devices.config import parse_rig_config
-from hil.model.params import ConfigError, check_live, default_config, load_config
-from hil.model.toml_tables import read_toml
+from hil.core.params import ConfigError, check_live, default_config, load_config
+from hil.core.toml_tables import read_toml
 from hil.tools import cli
 from hil.tools.commands import common
 

@@ -1,5 +1,5 @@
 """Issue 17: the degraded mode between healthy and safe, on the mock hardware
-(hil.tools.sim_hardware.SimHardware) in virtual time, cycles stepped by hand (deterministic).
+(simulated_bus.mock_hardware.SimHardware) in virtual time, cycles stepped by hand (deterministic).
 
 An input frame that does not arrive keeps its last value on the bus (as the device
 set does) and is named in ``Measurement.stale``. The loop's policy (``predict_ref``,
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from hil.control.law import ToolPointLaw
+from hil.core.faults import FaultKind
+from hil.core.params import load_config
 from hil.gateway.loop import COMPENSATE, DEGRADED_POLICIES, ControlLoop
-from hil.link.faults import FaultKind
-from hil.model.params import load_config
 from simulated_bus.system import TOLERANT_CONTROL
 from tests.helpers import Harness
 

@@ -13,7 +13,7 @@ import tomllib
 import pytest
 
 from devices.config import load_rig_config, parse_rig_config
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools import cli
 from hil.tools.demo import DemoEndpoints, write_by_hand
 from hil.tools.progress import ProgressBar

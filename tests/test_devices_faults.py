@@ -15,9 +15,9 @@ import pytest
 from devices.config import ConfigError, default_rig_config, parse_rig_config
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
+from hil.core.faults import FaultKind
+from hil.core.params import default_config
 from hil.gateway.process import DeviceSetHardware
-from hil.link.faults import FaultKind
-from hil.model.params import default_config
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.system import wait_for
 from tests.helpers import cycle, new_channel, virtual_rig

@@ -15,7 +15,7 @@ import pytest
 from devices.config import load_rig_config
 from devices.deviceset import DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
-from hil.link.faults import FaultKind
+from hil.core.faults import FaultKind
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for
 from simulated_bus.vbus_client import run_server_process

@@ -15,7 +15,7 @@ import sys
 import pytest
 
 from devices.config import default_rig_config
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools import explore as ex
 from hil.tools.fault_schedule import parse_schedule
 

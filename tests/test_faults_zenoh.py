@@ -6,7 +6,7 @@ Three layers, each proving the designed reaction of docs/faults-zenoh.md:
    (simulated_bus.mru_faults) feeds what the gateway's subscriber does with a sample
    (hil.link.zenoh_link.decode_json, then hil.gateway.mru.MruFilter): which samples are refused and
    by which reason, and whether the feed recovers;
-2. the control loop in virtual time (hil.tools.sim_hardware.SimHardware, cycles stepped by hand) fed
+2. the control loop in virtual time (simulated_bus.mock_hardware.SimHardware, cycles stepped by hand) fed
    through the injector: a stale or rejected feed in compensate puts the loop in the
    safe state, latched until reset;
 3. the command queryable in-process on a loopback router (hil.link.commands.CommandServer
@@ -32,13 +32,13 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from hil.core.faults import FaultKind
+from hil.core.params import default_config, load_config
 from hil.gateway.loop import COMPENSATE, HOLD, IDLE, ControlLoop
 from hil.gateway.mru import MruFilter, MruLimits
 from hil.link import zenoh_link as zl
 from hil.link.commands import CommandServer, send_command
-from hil.link.faults import FaultKind
-from hil.model.params import default_config, load_config
-from hil.tools.sim_hardware import SimHardware
+from simulated_bus.mock_hardware import SimHardware
 from simulated_bus.mru_faults import FAULT_MODES, Emit, MruFaultInjector, parse_fault
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.stewart import mru_sample

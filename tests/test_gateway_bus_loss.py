@@ -20,11 +20,11 @@ from pathlib import Path
 
 from devices.config import load_rig_config
 from devices.deviceset import DeviceSet
+from hil.core.faults import FaultKind
+from hil.core.params import load_config
 from hil.gateway.loop import ControlLoop
 from hil.gateway.mru import MruFilter
 from hil.gateway.process import DeviceSetHardware, live_config
-from hil.link.faults import FaultKind
-from hil.model.params import load_config
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for
 from simulated_bus.vbus_client import run_server_process

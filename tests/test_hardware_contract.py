@@ -1,6 +1,6 @@
 """The contract between the loop and its hardware (issue 12, item 4): the fault record
-(hil.link.faults), the Hardware protocol naming every call the loop makes, the signal
-vocabulary spelled once (hil.model.signals) and the valve's signals found by object.
+(hil.core.faults), the Hardware protocol naming every call the loop makes, the signal
+vocabulary spelled once (hil.core.signals) and the valve's signals found by object.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import pytest
 
 from devices.config import VALVE_SPOOL_ACTUAL, VALVE_STATUS_WORD, default_rig_config
 from devices.valve import ValveDriver
+from hil.core.faults import DEVICE_KINDS, Fault, FaultKind
+from hil.core.signals import INPUTS, JOINTS, REQUIRED_INPUTS, SENSOR_READINGS, SPOOL_COMMANDS
 from hil.gateway.loop import Hardware
-from hil.link.faults import DEVICE_KINDS, Fault, FaultKind
-from hil.model.signals import INPUTS, JOINTS, REQUIRED_INPUTS, SENSOR_READINGS, SPOOL_COMMANDS
 from tests.helpers import Harness
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -126,9 +126,9 @@ def _spelled(path: Path, names: frozenset[str]) -> list[str]:
             and id(node) not in keys]
 
 
-def test_the_signal_names_are_spelled_only_in_hil_model_signals() -> None:
+def test_the_signal_names_are_spelled_only_in_hil_core_signals() -> None:
     names = frozenset((*INPUTS, *SPOOL_COMMANDS))
-    files = [p for pkg in ("devices", "simulated_bus", "hil/gateway", "hil/control", "hil/link", "hil/model")
-             for p in sorted((ROOT / pkg).rglob("*.py")) if p != ROOT / "hil/model/signals.py"]
+    files = [p for pkg in ("devices", "simulated_bus", "hil/gateway", "hil/control", "hil/link", "hil/core")
+             for p in sorted((ROOT / pkg).rglob("*.py")) if p != ROOT / "hil/core/signals.py"]
     found = [line for p in files for line in _spelled(p, names)]
     assert found == [], found

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from hil.control import oracle
-from hil.model.kinematics import forward_kinematics, jacobian
-from hil.model.params import default_config
+from hil.core.kinematics import forward_kinematics, jacobian
+from hil.core.params import default_config
 
 M = default_config().manipulator
 L1, L2 = M.link1_m, M.link2_m

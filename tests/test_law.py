@@ -7,7 +7,7 @@ import pytest
 
 from hil.control import oracle
 from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
-from hil.model.params import default_config
+from hil.core.params import default_config
 
 CFG = default_config()
 M, C = CFG.manipulator, CFG.controller

@@ -10,9 +10,9 @@ import time
 
 import pytest
 
+from hil.core.faults import Fault, FaultKind
+from hil.core.params import load_config
 from hil.gateway.loop import COMPENSATE, HOLD, IDLE
-from hil.link.faults import Fault, FaultKind
-from hil.model.params import load_config
 from tests.helpers import Harness
 
 
@@ -418,7 +418,7 @@ def test_a_cycles_sample_goes_out_after_the_next_sync_before_its_wait_with_that_
 
 
 def test_missed_deadlines_counts_the_deadlines_passed_and_none_ahead():
-    from hil.link.rt import missed_deadlines
+    from hil.core.rt import missed_deadlines
 
     assert missed_deadlines(1.0, 0.002, 0.999) == 0 and missed_deadlines(1.0, 0.002, 1.0) == 0
     assert missed_deadlines(1.0, 0.002, 1.0005) == 1          # the next deadline passed

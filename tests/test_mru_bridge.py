@@ -18,14 +18,14 @@ from functools import reduce
 import numpy as np
 import pytest
 
+from hil.core.errors import ConfigError
+from hil.core.mru_bridge_config import MruBridgeSettings
+from hil.core.params import default_config, load_config
 from hil.link.mru_bridge import MruBridge
 from hil.link.mru_formats import FORMATS, VesselMotion
 from hil.link.mru_formats.paper_frame import BaseMotion, at_monitoring_point, to_base
 from hil.link.mru_formats.rates import RateEstimator
 from hil.link.mru_input import SerialReader, UdpReader, free_udp_port, parse_udp_endpoint
-from hil.model.errors import ConfigError
-from hil.model.mru_bridge_config import MruBridgeSettings
-from hil.model.params import default_config, load_config
 from simulated_bus.mru_udp import MruUdpSender
 from simulated_bus.platform import PlatformMotion
 

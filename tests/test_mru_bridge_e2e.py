@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 import zenoh
 
+from hil.core.params import default_config
 from hil.link import zenoh_link as zl
 from hil.link.mru_formats import FORMATS
 from hil.link.mru_input import free_udp_port
-from hil.model.params import default_config
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from hil.core.clock import SimClock
+from hil.core.conditioning import MruConditioning
+from hil.core.errors import ConfigError
+from hil.core.params import MruLimits, load_config
 from hil.gateway.mru import MruFilter
 from hil.gateway.mru_conditioning import MruConditioner, oscillator_bank
-from hil.model.conditioning import MruConditioning
-from hil.model.errors import ConfigError
-from hil.model.params import MruLimits, load_config
 from hil.tools.mru_sim import conditioning_for, run_mru
 from simulated_bus.mru_presets import preset
 

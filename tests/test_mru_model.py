@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from hil.model.errors import ConfigError
-from hil.model.params import load_config
+from hil.core.errors import ConfigError
+from hil.core.params import load_config
 from simulated_bus.heave_filter import HighPass2, corner_for_error, discrete_response, response
 from simulated_bus.mru_model import MruModel
 from simulated_bus.mru_presets import PRESETS, MruPreset, preset

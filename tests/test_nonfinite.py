@@ -3,7 +3,7 @@
 Every input the loop reads (each joint, each chamber and the supply pressure, each
 MRU field) is made non-finite (NaN; +inf and -inf for one input of each kind: MEAS_CASES,
 MRU_CASES) for one cycle in idle, hold and compensate, on the mock hardware
-(hil.tools.sim_hardware.SimHardware) in virtual time, cycles stepped by hand (deterministic: fixed
+(simulated_bus.mock_hardware.SimHardware) in virtual time, cycles stepped by hand (deterministic: fixed
 seeds, no wall-clock timing). Each faulted run is compared with the same run without the
 bad value: within a second of the last bad value the error is back within the unfaulted
 run's (normal) error, every state of the filters is finite, and the bad value is counted. A non-finite input that
@@ -18,9 +18,9 @@ import math
 import pytest
 
 from hil.control.estimator import VelocityEstimator
+from hil.core.faults import FaultKind
+from hil.core.params import load_config
 from hil.gateway.loop import COMPENSATE, HOLD, IDLE
-from hil.link.faults import FaultKind
-from hil.model.params import load_config
 from tests.helpers import Harness
 
 RAMP_S = 0.5                       # a short compensate ramp, so that a run fits in a few seconds

@@ -36,9 +36,9 @@ import pytest
 from devices.deviceset import AnotherMasterError, DeviceSet
 from devices.socketcand import SocketcandBus
 from devices.valve import STATE_HOLD, ValveDriver
+from hil.core.faults import FaultKind
+from hil.core.params import default_config
 from hil.link import zenoh_link as zl
-from hil.link.faults import FaultKind
-from hil.model.params import default_config
 from simulated_bus.proc import ROOT
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.system import System, wait_for

@@ -16,12 +16,12 @@ from pathlib import Path
 
 import pytest
 
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools import operability as op
 from hil.tools import operability_output as op_out
-from hil.tools.commands import operability as op_command
 from hil.tools import tune
 from hil.tools.cli import main
+from hil.tools.commands import operability as op_command
 from hil.tools.executor import DaskExecutor, split_batches
 from simulated_bus.proc import python_cmd, run_process
 

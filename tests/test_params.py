@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from hil.model.params import ConfigError, check_live, default_config, load_config
+from hil.core.params import ConfigError, check_live, default_config, load_config
 
 
 def test_defaults_load_and_carry_the_paper_values():

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hil.model.params import default_config
+from hil.core.params import default_config
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.waves import WaveSeries, spectrum_for
 

@@ -12,11 +12,11 @@ from devices.cia301 import HB_STATES, FrameError, decode_emcy, decode_heartbeat
 from devices.config import default_rig_config
 from devices.deviceset import DeviceSet
 from devices.pdo import PdoCodec
+from hil.core.params import default_config
 from hil.gateway.loop import ControlLoop
 from hil.gateway.mru import FIELDS, MruFilter
 from hil.link import zenoh_link as zl
-from hil.model.params import default_config
-from hil.tools.sim_hardware import SimHardware
+from simulated_bus.mock_hardware import SimHardware
 
 RIG = default_rig_config()
 CODECS = [PdoCodec(p) for d in RIG.devices for p in (*d.tpdos, *d.rpdos)]

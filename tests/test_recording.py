@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from hil.model.params import default_config
+from hil.core.params import default_config
 from hil.tools.monitor import MonitorView, render, sparkline
 from hil.tools.recording import TIMESERIES_COLUMNS, load_recording, summarize, to_timeseries
 

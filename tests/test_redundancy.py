@@ -11,8 +11,8 @@ from hil.control.redundancy import (
     velocity_weights_inverse,
     weighted_pinv,
 )
-from hil.model.kinematics import jacobian
-from hil.model.params import default_config
+from hil.core.kinematics import jacobian
+from hil.core.params import default_config
 
 CFG = default_config()
 M, C = CFG.manipulator, CFG.controller

@@ -5,8 +5,8 @@ import pytest
 
 from hil.control import oracle
 from hil.control.reference import compensation_reference
-from hil.model.kinematics import tool_point_earth
-from hil.model.params import default_config
+from hil.core.kinematics import tool_point_earth
+from hil.core.params import default_config
 
 E = default_config().manipulator.base_offset_m
 TARGET = (1.1, 0.6)  # earth-frame tool point (m)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hil.model.geometry import lever_arm
-from hil.model.params import default_config
+from hil.core.geometry import lever_arm
+from hil.core.params import default_config
 from simulated_bus.hydraulics import orifice, valve_flows
 from simulated_bus.rig import GRAVITY_M_S2, STATE_SIZE, RigModel
 

@@ -13,7 +13,7 @@ import pytest
 from devices.busload import frame_bits
 from devices.deviceset import DeviceSet
 from devices.socketcand import SocketcandBus
-from hil.model.params import default_config
+from hil.core.params import default_config
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.vbus import VirtualBusServer
 

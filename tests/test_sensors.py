@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.model.params import default_config
+from hil.core.params import default_config
 from simulated_bus.sensors import INT16_FULL_SCALE, SensorModel
 
 M = default_config().manipulator

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from hil.model.params import load_config
+from hil.core.params import load_config
 from hil.tools.report import read_csv
 from hil.tools.sim import COLUMNS, run_sim, summarize
 

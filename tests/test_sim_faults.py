@@ -19,10 +19,10 @@ import sys
 import pytest
 from sim_faults_support import CFG, run_fault
 
-from hil.model.errors import ConfigError
+from devices.config import default_rig_config
+from hil.core.errors import ConfigError
 from hil.tools.fault_schedule import Event, parse_schedule
 from hil.tools.sim_system import SimSystem
-from devices.config import default_rig_config
 
 N = CFG.loop.missing_cycles_fault          # 50 cycles: a silent input is a fault
 ONSET, RUN = 5.5, 6.5

@@ -90,7 +90,7 @@ def test_the_rig_model_does_not_step_while_a_sync_answer_is_being_sent():
     import time
 
     from devices.config import default_rig_config
-    from hil.model.params import default_config
+    from hil.core.params import default_config
     from simulated_bus.rig_runner import RigRunner
 
     rig = default_rig_config()

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from hil.model.params import ConfigError, build_config, load_config
-from hil.model.toml_tables import merge_overrides, raw_defaults
+from hil.core.params import ConfigError, build_config, load_config
+from hil.core.toml_tables import merge_overrides, raw_defaults
 from hil.tools import tune
 from hil.tools.sim import run_sim
 

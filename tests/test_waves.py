@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from hil.model.params import default_config
+from hil.core.params import default_config
 from simulated_bus.waves import WaveSeries, jonswap, pierson_moskowitz, spectrum_for
 
 SEA = default_config().sea

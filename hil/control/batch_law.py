@@ -19,7 +19,7 @@ import numpy as np
 
 from hil.control.redundancy import joint_limit_gradient_coefficients, velocity_weights_inverse, weighted_rates
 from hil.control.reference import reference_from_rotation
-from hil.model.params import Controller, Manipulator
+from hil.core.params import Controller, Manipulator
 
 __all__ = ["BatchToolPointLaw", "compensation_references", "tool_points_earth"]
 
@@ -31,7 +31,7 @@ def compensation_references(xt_m, yt_m, h_m, hd_m_s, phi_rad, phid_rad_s, e_m: f
 
 
 def tool_points_earth(x1_m, x2_m, h_m, phi_rad, e_m: float):
-    """:func:`hil.model.kinematics.tool_point_earth` on arrays: earth-frame (X, Y) (m) of
+    """:func:`hil.core.kinematics.tool_point_earth` on arrays: earth-frame (X, Y) (m) of
     base-frame points."""
     c, s = np.cos(phi_rad), np.sin(phi_rad)
     return -e_m * c + c * x1_m - s * x2_m, h_m - e_m * s + s * x1_m + c * x2_m
@@ -94,7 +94,7 @@ class BatchToolPointLaw:
         x_ref_dot (m/s), each (n,) or broadcastable) in, spool fractions (3, n) in [-1, 1] out."""
         mini, maxi = np.minimum, np.maximum  # ufuncs: np.clip costs ~10x more on small arrays
         kp, kd = self.kp, self.kd
-        # kinematics (1)-(5), as hil.model.kinematics.kinematics
+        # kinematics (1)-(5), as hil.core.kinematics.kinematics
         q1, q2, q3 = q
         r = self.l2 + q3
         a_ = q1 - q2
@@ -113,7 +113,7 @@ class BatchToolPointLaw:
         # (11)-(16): weighted rates with the null-space term (plain arithmetic: it broadcasts)
         r1, r2, r3 = weighted_rates((j11, j12, j13, j21, j22, j23), self.winv, xc1, xc2,
                                     tuple(self._ncoef * (q - self._centre)))
-        # (17)-(18): lever arms, as hil.model.geometry.lever_arm
+        # (17)-(18): lever arms, as hil.core.geometry.lever_arm
         psi = q[0:2] + self._psi0
         lev = self.lever
         lev[0:2] = self._rd * np.sin(psi) / np.sqrt(self._rr_dd - self._two_rd * np.cos(psi))

@@ -28,9 +28,9 @@ from hil.control.redundancy import (
     weighted_rates,
 )
 from hil.control.reference import compensation_reference
-from hil.model.geometry import lever_arm
-from hil.model.kinematics import forward_kinematics, kinematics, tool_point_earth
-from hil.model.params import Controller, Manipulator
+from hil.core.geometry import lever_arm
+from hil.core.kinematics import forward_kinematics, kinematics, tool_point_earth
+from hil.core.params import Controller, Manipulator
 
 __all__ = ["COMPENSATE", "HOLD", "ToolPointLaw"]
 

@@ -1,6 +1,6 @@
 """Test oracle: the tool-point law's equations in plain numpy matrices.
 
-The same equations as :mod:`hil.model.kinematics`, :mod:`hil.control.redundancy`,
+The same equations as :mod:`hil.core.kinematics`, :mod:`hil.control.redundancy`,
 :mod:`hil.control.actuator`, :mod:`hil.control.reference` and :class:`hil.control.law.ToolPointLaw`,
 written the textbook way (2x3 Jacobian, ``np.linalg`` inverses, rotation
 matrices A and B of (31), the lever arm from vectors rather than the law of
@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hil.model.params import Controller, Manipulator
+from hil.core.params import Controller, Manipulator
 
 __all__ = [
     "OracleLaw",

@@ -12,8 +12,8 @@ import argparse
 import json
 import sys
 
+from hil.core.errors import one_line
 from hil.link.zenoh_args import add_zenoh_args, zenoh_config
-from hil.model.errors import one_line
 
 DESCRIPTION = ("Opens the bus, brings the devices up (identity checked), opens a Zenoh "
                "session, and runs the tool-point law at the rig's SYNC rate until SIGINT/"
@@ -51,8 +51,8 @@ def run(a: argparse.Namespace) -> int:
     from devices.config import load_rig_config
     from devices.deviceset import AnotherMasterError, BusOpenError
     from devices.node import DeviceError
+    from hil.core.params import load_config
     from hil.gateway.process import GatewayProcess, enter_mode, install_signal_handlers
-    from hil.model.params import load_config
 
     rig = load_rig_config(a.rig)
     params = load_config(a.config)

@@ -16,10 +16,10 @@ preallocated ring buffers (no allocation in the cycle); telemetry is handed to a
 non-blocking publisher every ``1 / telemetry_hz``, the sample of one cycle at the
 start of the next, while the wire carries its TPDOs (:data:`STAGES`).
 
-The hardware is anything with the :class:`Hardware` methods (hil.gateway.hardware): the CANopen device
+The hardware is anything with the :class:`Hardware` methods (hil.core.hardware): the CANopen device
 set (``hil.gateway.process``), or a mock. The law never sees it.
 
-Faults are :class:`hil.link.faults.Fault` records (source, kind, detail, time): the
+Faults are :class:`hil.core.faults.Fault` records (source, kind, detail, time): the
 hardware's (``Measurement.faults``) and the loop's own (an input silent, late or not
 finite, a joint near its limit, the MRU feed stale). The first one of a cycle puts the
 loop in the safe state and is kept in ``ControlLoop.faults``; the ``safe_state`` health
@@ -27,7 +27,7 @@ event carries it (``fault`` its text, ``fault_kind``, ``fault_source``) and ever
 fault of that cycle (``fault_records``); the state sample lists the texts (``faults``)
 and the records (``fault_records``).
 
-Inputs (:data:`INPUTS`, by signal name: hil.model.signals) are conditioned before anything stateful
+Inputs (:data:`INPUTS`, by signal name: hil.core.signals) are conditioned before anything stateful
 sees them. A non-finite value (NaN, +-inf) is skipped: the last good value of that
 input is held, the velocity estimate skips it (hil.control.estimator), and it is counted
 (``nonfinite_inputs`` in telemetry); the same input non-finite for
@@ -61,20 +61,20 @@ from collections.abc import Callable
 from hil.control.estimator import VelocityEstimator
 from hil.control.law import COMPENSATE, HOLD, ToolPointLaw
 from hil.core.clock import WALL, Clock
-from hil.gateway.hardware import Hardware, Measurement
+from hil.core.faults import Fault, FaultKind
+from hil.core.hardware import Hardware, Measurement
+from hil.core.params import Config
+from hil.core.rt import missed_deadlines, sleep_until
+from hil.core.signals import INPUTS
 from hil.gateway.loop_stats import COMPUTE_FROM, COMPUTE_TO, STAGES, LoopStats
 from hil.gateway.mru import MruFilter
 from hil.gateway.telemetry import state_sample
-from hil.link.faults import Fault, FaultKind
-from hil.link.rt import missed_deadlines, sleep_until
-from hil.model.params import Config
-from hil.model.signals import INPUTS
 
 __all__ = ["COMPENSATE", "COMPUTE_FROM", "COMPUTE_TO", "DEGRADED_POLICIES", "HOLD", "IDLE", "INPUTS", "MODES",
            "STAGES", "ControlLoop", "Hardware", "LoopStats", "Measurement"]
 
 IDLE = "idle"
-# INPUTS (hil.model.signals): the measurement's inputs by signal name (the rig configuration's
+# INPUTS (hil.core.signals): the measurement's inputs by signal name (the rig configuration's
 # names), in the order q, pa, pb, ps of :class:`Measurement`
 DEGRADED_POLICIES = ("predict_ref", "predict_est", "hold_command", "neutral", "last_value")
 """What a cycle with a joint missing or non-finite does (docs/faults.md, "Degraded mode"):

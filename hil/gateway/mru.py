@@ -44,9 +44,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from hil.core.clock import WALL, Clock
+from hil.core.params import MruLimits
+from hil.core.values import is_int, is_number
 from hil.gateway.mru_conditioning import MruConditioner
-from hil.model.params import MruLimits
-from hil.model.values import is_int, is_number
 
 _DEFAULT_LIMITS = MruLimits()
 

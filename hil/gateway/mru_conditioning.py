@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.model.conditioning import MruConditioning
+from hil.core.conditioning import MruConditioning
 
 __all__ = ["RESET_GAP_S", "MruConditioner", "Snapshot", "WaveKalman", "oscillator_bank"]
 

@@ -31,12 +31,12 @@ from devices.config import RigConfig
 from devices.deviceset import AnotherMasterError, DeviceSet, FrameRecorder
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD, ValveStatus, spool_neutral
 from hil.core.clock import WALL, Clock
+from hil.core.faults import FaultKind
+from hil.core.params import Config
+from hil.core.rt import IO_BELOW_LOOP, sched_fifo
+from hil.core.signals import JOINTS, PRESSURES_A, PRESSURES_B, SUPPLY
 from hil.gateway.loop import ControlLoop, Measurement
 from hil.gateway.mru import MruFilter
-from hil.link.faults import FaultKind
-from hil.link.rt import IO_BELOW_LOOP, sched_fifo
-from hil.model.params import Config
-from hil.model.signals import JOINTS, PRESSURES_A, PRESSURES_B, SUPPLY
 
 __all__ = ["DeviceSetHardware", "GatewayProcess", "enter_mode", "live_config", "refuse_if_gateway_alive"]
 
@@ -186,7 +186,7 @@ def refuse_if_gateway_alive(session, keys, timeout_s: float = 5.0) -> None:
 def live_config(cfg: Config, rig: RigConfig) -> Config:
     """The loop runs at the rig's SYNC rate: gateway.rate_hz replaces controller.rate_hz
     (ConfigError if the [loop] settings do not fit that rate, naming the field)."""
-    from hil.model.params import check_live
+    from hil.core.params import check_live
 
     check_live(cfg, rig.gateway.rate_hz, "gateway.rate_hz")
     return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rig.gateway.rate_hz))
@@ -375,7 +375,7 @@ def realtime_tuning(switch_interval_s: float = 0.0005, rt_priority: int = 0) -> 
     if the real-time priority could not be had (None otherwise).
 
     - with ``rt_priority`` > 0 the calling thread (the cycle's; call this after every
-      other thread is started: those run at ``rt_priority - 5``, see hil.link.rt) runs
+      other thread is started: those run at ``rt_priority - 5``, see hil.core.rt) runs
       SCHED_FIFO at that priority, as ros2_control's controller manager does: it
       preempts every normal process the moment its deadline comes, instead of
       queueing behind the simulated rig or a compiler on a busy core. The kernel's

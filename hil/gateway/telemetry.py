@@ -12,8 +12,8 @@ import math
 from typing import Any
 
 from hil.control.law import COMPENSATE
-from hil.model.kinematics import tool_point_earth
-from hil.model.signals import INPUTS
+from hil.core.kinematics import tool_point_earth
+from hil.core.signals import INPUTS
 
 __all__ = ["json_safe", "state_sample"]
 

@@ -28,11 +28,11 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
+from hil.core.mru_bridge_config import MruBridgeSettings
+from hil.core.params import MruLimits
 from hil.link.mru_formats import BadInput, Ignored, MruFormat, VesselMotion
 from hil.link.mru_formats.paper_frame import to_base
 from hil.link.mru_formats.rates import RateEstimator
-from hil.model.mru_bridge_config import MruBridgeSettings
-from hil.model.params import MruLimits
 
 __all__ = ["EVENT_INTERVAL_S", "MruBridge"]
 

@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
 
 __all__ = ["POLL_S", "SerialReader", "UdpReader", "free_udp_port", "parse_udp_endpoint"]
 

@@ -52,7 +52,7 @@ STATE_SCHEMA: dict[str, Any] = {
         "safe": {"type": "boolean", "description": "in the latched safe state"},
         "stopped": {"type": "boolean", "description": "operator stop latched"},
         "faults": {"type": "array", "items": {"type": "string"}, "description": "last faults, newest last"},
-        "fault_records": {"type": "array", "description": "the same faults as records (hil.link.faults.Fault)",
+        "fault_records": {"type": "array", "description": "the same faults as records (hil.core.faults.Fault)",
                           "items": {"type": "object", "properties": {
                               "kind": {"type": "string"}, "source": {"type": "string"},
                               "detail": {"type": "string"}, "t_s": _NUM, "text": {"type": "string"}}}},
@@ -97,7 +97,7 @@ HEALTH_SCHEMA: dict[str, Any] = {
         "t_s": _num("event time, UNIX s"),
         "event": {"type": "string"},
         "fault": {"type": ["string", "null"]},
-        "fault_kind": {"type": ["string", "null"], "description": "the fault's kind (hil.link.faults.FaultKind)"},
+        "fault_kind": {"type": ["string", "null"], "description": "the fault's kind (hil.core.faults.FaultKind)"},
         "fault_source": {"type": ["string", "null"], "description": "the device, input or feed it is about"},
         "detail": {"type": ["string", "null"]},
         "devices": {"type": ["array", "null"], "items": {"type": "string"}},

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hil.model.errors import ConfigError, one_line
+from hil.core.errors import ConfigError, one_line
 
 __all__ = ["add_zenoh_args", "zenoh_config"]
 

@@ -34,7 +34,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
 
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
 from hil.tools.commands.common import Parser, one_line, preflight
 
 __all__ = ["COMMANDS", "Command", "main", "parser"]
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         preflight(args)
         if getattr(args, "rt_priority", 0) and args.command != "bus":      # hil bus applies its own
-            from hil.link.rt import apply_rt_priority
+            from hil.core.rt import apply_rt_priority
 
             note = apply_rt_priority(args.rt_priority, f"hil {args.command}")
             if note:

@@ -32,10 +32,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from hil.core.params import ConfigError, load_config
+from hil.core.rt import SIM_PRIORITY
 from hil.link import zenoh_link as zl
-from hil.link.rt import SIM_PRIORITY
 from hil.link.zenoh_session import free_tcp_port, make_config
-from hil.model.params import ConfigError, load_config
 from hil.tools.demo_mru import mru_feed_line, mru_feed_summary, start_mru_feed
 from hil.tools.progress import ProgressBar
 from hil.tools.recording import (
@@ -62,7 +62,7 @@ def _demo_config(out: Path, user_config: str | None, rate_hz: float | None = Non
                  name: str = "demo-config.toml") -> Path:
     """hil/data/demo.toml, with the user's file (if any) merged on top, written to ``out``.
     At a ``rate_hz`` below the telemetry rate, telemetry comes at the loop rate."""
-    from hil.model.toml_tables import merge_overrides, raw_defaults, read_toml
+    from hil.core.toml_tables import merge_overrides, raw_defaults, read_toml
 
     base = demo_overrides()
     if user_config:

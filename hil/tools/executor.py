@@ -38,7 +38,7 @@ import uuid
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from hil.model.params import ConfigError
+from hil.core.params import ConfigError
 
 __all__ = ["DaskExecutor", "run_batch_task", "split_batches"]
 

@@ -39,8 +39,8 @@ from typing import Any
 from devices.config import RigConfig
 from devices.pdo import PdoCodec
 from hil.core.clock import WALL
+from hil.core.params import Config
 from hil.gateway.loop import COMPENSATE, RESET_WAIT_S
-from hil.model.params import Config
 from hil.tools.fault_schedule import Event
 from hil.tools.sim_probe import ValveProbe
 from hil.tools.sim_system import SimSystem

@@ -24,7 +24,7 @@ Each event has ``t_s`` and exactly one of:
   ``{ command = "mode", mode = "compensate" }``.
 
 Everything is checked before anything runs, with the fault channels' own validators: a bad
-entry raises :class:`hil.model.errors.ConfigError` naming it (``event[2].bus: cob_id: ...``),
+entry raises :class:`hil.core.errors.ConfigError` naming it (``event[2].bus: cob_id: ...``),
 which a command turns into one line and exit 2.
 """
 
@@ -36,9 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from devices.config import RigConfig
+from hil.core.errors import ConfigError
+from hil.core.values import is_number
 from hil.gateway.loop import MODES
-from hil.model.errors import ConfigError
-from hil.model.values import is_number
 from simulated_bus.faults import BusFaults
 from simulated_bus.mru_faults import parse_fault
 

@@ -22,9 +22,9 @@ import threading
 import time
 from typing import Any
 
+from hil.core.values import is_number
 from hil.link import zenoh_link as zl
 from hil.link.telemetry_schemas import CHANNEL_KINDS, SCHEMAS, topic
-from hil.model.values import is_number
 
 __all__ = ["DEFAULT_FOXGLOVE_PORT", "FoxgloveBridge", "foxglove_available"]
 

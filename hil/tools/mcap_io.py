@@ -18,8 +18,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from hil.core.values import is_number
 from hil.link.telemetry_schemas import CHANNEL_KINDS, SCHEMA_NAMES, SCHEMAS
-from hil.model.values import is_number
 
 __all__ = ["McapSink", "is_mcap", "load_mcap"]
 

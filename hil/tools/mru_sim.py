@@ -32,17 +32,17 @@ from typing import Any
 import numpy as np
 
 from hil.control.reference import compensation_reference
+from hil.core.conditioning import MruConditioning
+from hil.core.kinematics import forward_kinematics, tool_point_earth
+from hil.core.params import Config
 from hil.gateway.loop import COMPENSATE, ControlLoop
 from hil.gateway.mru import MruFilter
-from hil.model.conditioning import MruConditioning
-from hil.model.kinematics import forward_kinematics, tool_point_earth
-from hil.model.params import Config
 from simulated_bus.heave_filter import BUTTERWORTH_ZETA
 from simulated_bus.mru_model import MRU_SEED_OFFSET, MruModel, MruOutput
 from simulated_bus.mru_presets import MruPreset, preset
 
 try:                                               # the rig model behind the loop's hardware calls
-    from hil.tools.sim_hardware import SimHardware
+    from simulated_bus.mock_hardware import SimHardware
 except ImportError:                                # pragma: no cover - before it moved out of hil.tools.sim
     from hil.tools.sim import SimHardware  # type: ignore[attr-defined,no-redef]
 

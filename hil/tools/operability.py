@@ -44,8 +44,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from hil.model.params import ConfigError, build_config
-from hil.model.toml_tables import merge_overrides
+from hil.core.params import ConfigError, build_config
+from hil.core.toml_tables import merge_overrides
 
 __all__ = [
     "CSV_COLUMNS",

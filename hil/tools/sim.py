@@ -2,7 +2,7 @@
 model under the platform motion, in virtual time, as fast as the machine allows.
 
 The product's :class:`~hil.gateway.loop.ControlLoop` runs (its conditioning, checks,
-degraded mode and safe state included) on :class:`hil.tools.sim_hardware.SimHardware`,
+degraded mode and safe state included) on :class:`simulated_bus.mock_hardware.SimHardware`,
 one :class:`hil.core.clock.SimClock` for both. Per control cycle (1 / controller.rate_hz):
     sensors (quantised, noisy) -> the loop (velocity estimate, checks, law) -> spool commands,
 then the rig integrates n_sub fixed steps with the commands held (zero-order hold), the
@@ -25,11 +25,11 @@ import numpy as np
 
 from hil.control.law import COMPENSATE
 from hil.core.clock import SimClock
+from hil.core.kinematics import forward_kinematics, tool_point_earth
+from hil.core.params import Config
 from hil.gateway.loop import ControlLoop
 from hil.gateway.mru import MruFilter, MruSample
-from hil.model.kinematics import forward_kinematics, tool_point_earth
-from hil.model.params import Config
-from hil.tools.sim_hardware import SimHardware
+from simulated_bus.mock_hardware import SimHardware
 
 __all__ = ["COLUMNS", "SimResult", "run_sim", "summarize"]
 

@@ -33,12 +33,12 @@ from devices.busload import cycle_budget
 from devices.config import RigConfig, default_rig_config
 from devices.deviceset import DeviceSet
 from hil.core.clock import WALL, SimClock
+from hil.core.kinematics import forward_kinematics, tool_point_earth
+from hil.core.params import Config
 from hil.gateway.loop import COMPENSATE, ControlLoop
 from hil.gateway.mru import MruFilter
 from hil.gateway.process import DeviceSetHardware, live_config
 from hil.link import zenoh_link as zl
-from hil.model.kinematics import forward_kinematics, tool_point_earth
-from hil.model.params import Config
 from hil.tools.fault_schedule import Event
 from hil.tools.recording import summarize
 from simulated_bus.mru_faults import MruFaultInjector, parse_fault

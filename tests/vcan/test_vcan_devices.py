@@ -22,7 +22,7 @@ from devices.config import load_rig_config
 from devices.deviceset import DeviceSet
 from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, STATE_FAULT_HOLD, STATE_HOLD
-from hil.link.faults import FaultKind
+from hil.core.faults import FaultKind
 from simulated_bus.proc import python_cmd, run_process
 
 pytestmark = pytest.mark.vcan

@@ -26,8 +26,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from hil.core.mru_bridge_config import MruBridgeSettings
 from hil.link.mru_formats.motion import VesselMotion
-from hil.model.mru_bridge_config import MruBridgeSettings
 
 __all__ = ["BaseMotion", "at_monitoring_point", "lever_depth_m", "to_base"]
 

@@ -65,13 +65,13 @@ Method
   (the prediction is made at values that may be 30 % off), and after the fit one
   whose 1-sigma, at the fitted values and the actual residual level, exceeds
   ``max_rel_sigma`` (default 2 % of its value). Either way
-  :class:`CalibrationError` (a :class:`hil.model.params.ConfigError`) names each such
+  :class:`CalibrationError` (a :class:`hil.core.params.ConfigError`) names each such
   parameter, its TOML key and the reason (with the parameter it trades off
   against, if any), and no parameter file is written.
 
 Outputs (in ``out_dir``): ``manipulator_calibrated.toml`` (every table and key of
 ``hil/data/manipulator.toml``, the fitted ones replaced, with their 1-sigma and
-start values as comments: ``hil sim --config`` and :func:`hil.model.params.load_config`
+start values as comments: ``hil sim --config`` and :func:`hil.core.params.load_config`
 read it), ``fig9_pressures_fit.png`` and ``fig10_joints_fit.png`` (recording
 against the model at the start and fitted values), ``calibration.json``; the
 residual RMS per signal, in SI units, is printed.

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.model.params import ConfigError, Manipulator, build_config
-from hil.model.toml_tables import merge_overrides, raw_defaults, read_toml
+from hil.core.params import ConfigError, Manipulator, build_config
+from hil.core.toml_tables import merge_overrides, raw_defaults, read_toml
 from hil.tools.calibrate.identifiability import covariance, excitation_problems, refusal, sigma_problems
 from hil.tools.calibrate.output import CalibrationResult, write_calibrated_toml, write_plots
 from hil.tools.calibrate.recording import Recording, base_motion, derivative, load_recording, sensor_sigma
@@ -298,7 +298,7 @@ def run_calibrate(recording_csv: str | Path, out_dir: str | Path | None,
     takes, or a dict of the same shape; its ``[sensors]`` give the residual scaling.
     ``out_dir`` (None: write nothing) receives ``manipulator_calibrated.toml``, the two
     plots and ``calibration.json``. Raises :class:`CalibrationError` for a recording that
-    cannot identify a parameter (naming it), :class:`hil.model.params.ConfigError` for bad
+    cannot identify a parameter (naming it), :class:`hil.core.params.ConfigError` for bad
     arguments. Reports its progress when ``verbose``: through ``log`` if given (``hil
     calibrate`` passes one that writes stderr), else this module's logger at INFO; prints
     nothing (the report is :func:`hil.tools.calibrate.output.format_result` of the result).

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil.model.params import Manipulator
+from hil.core.params import Manipulator
 from hil.tools.calibrate.recording import Recording, sensor_sigma
 from hil.tools.calibrate.specs import CalibrationError, ParamSpec
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.model.params import Manipulator
+from hil.core.params import Manipulator
 from hil.tools.calibrate.recording import sensor_sigma
 from hil.tools.calibrate.specs import SIGNALS, ParamSpec
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.model.params import Manipulator
+from hil.core.params import Manipulator
 from hil.tools.calibrate.specs import SIGNALS, CalibrationError
 from simulated_bus.platform import base_acceleration
 from simulated_bus.sensors import sensor_steps

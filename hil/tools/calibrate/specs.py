@@ -1,7 +1,7 @@
 """What ``hil calibrate`` fits and compares: the parameter groups, the fitted signals, the error.
 
 :data:`PARAM_GROUPS` maps each group (``valve_flow``, ``bulk_modulus``, ``viscous``,
-``coulomb``, ``payload``) to its TOML table and key, its :class:`hil.model.params.Manipulator`
+``coulomb``, ``payload``) to its TOML table and key, its :class:`hil.core.params.Manipulator`
 field and unit; :func:`parse_params` turns ``--fit`` names (``viscous``, ``viscous[1]``,
 ``friction.viscous_n_s_m[1]``) into one :class:`ParamSpec` per fitted scalar;
 :func:`with_values` puts fitted values into a manipulator. :data:`SIGNALS` are the fitted
@@ -16,8 +16,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from hil.model.params import ConfigError, Manipulator
-from hil.model.signals import CHAMBERS, JOINTS
+from hil.core.params import ConfigError, Manipulator
+from hil.core.signals import CHAMBERS, JOINTS
 
 __all__ = ["DEFAULT_PARAMS", "PARAM_GROUPS", "SIGNALS", "CalibrationError", "ParamSpec", "parse_params",
            "with_values"]
@@ -35,7 +35,7 @@ PARAM_GROUPS: dict[str, tuple[str, str, str, str, bool, bool]] = {
 
 SIGNALS: tuple[str, ...] = (*JOINTS, *CHAMBERS)
 """The fitted signals, in the order of the model outputs (recording column names): q1_rad, q2_rad,
-q3_m, pa1_pa, pb1_pa, ..., pb3_pa (:mod:`hil.model.signals`)."""
+q3_m, pa1_pa, pb1_pa, ..., pb3_pa (:mod:`hil.core.signals`)."""
 
 
 class CalibrationError(ConfigError):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from hil.model.params import Config
+from hil.core.params import Config
 from hil.tools.calibrate.specs import SIGNALS
 
 __all__ = ["make_recording"]

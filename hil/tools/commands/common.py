@@ -4,7 +4,7 @@ pre-flight that validates every configuration of a command before it starts anyt
 
 A configuration error (a file that is missing or not TOML; a missing, misspelt,
 mistyped, out-of-range or contradictory field; a bus layout over its budget; a bad
-Zenoh config; a bad numeric option) is a :class:`~hil.model.errors.ConfigError`;
+Zenoh config; a bad numeric option) is a :class:`~hil.core.errors.ConfigError`;
 :func:`hil.tools.cli.main` prints it as one line naming the file and field and exits 2.
 
 This module imports only the bottom layer at load time (it is imported by ``hil --help``).
@@ -18,9 +18,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
+from hil.core.errors import ConfigError, one_line
+from hil.core.values import is_number
 from hil.link.zenoh_args import add_zenoh_args, zenoh_config
-from hil.model.errors import ConfigError, one_line
-from hil.model.values import is_number
 
 __all__ = ["Parser", "add_zenoh_args", "check_options", "demo_params", "in_file", "live_checks", "one_line",
            "params", "preflight", "rig_config", "zenoh_config"]
@@ -76,7 +76,7 @@ def in_file(path: Any, exc: ConfigError) -> ConfigError:
 
 def params(a: argparse.Namespace):
     """The --config file over the defaults, validated; errors name the file and the field."""
-    from hil.model.params import load_config
+    from hil.core.params import load_config
 
     path = getattr(a, "config", None)
     try:
@@ -89,8 +89,8 @@ def demo_params(a: argparse.Namespace):
     """What ``hil demo`` will run with: defaults, hil/data/demo.toml, then the user's --config."""
     from importlib import resources
 
-    from hil.model.params import build_config
-    from hil.model.toml_tables import merge_overrides, raw_defaults, read_toml
+    from hil.core.params import build_config
+    from hil.core.toml_tables import merge_overrides, raw_defaults, read_toml
 
     demo = read_toml(Path(str(resources.files("hil").joinpath("data", "demo.toml"))))
     raw = merge_overrides(raw_defaults(), demo)
@@ -115,7 +115,7 @@ def rig_config(path: str | None):
 def live_checks(cfg, rig, rig_path: str | None) -> None:
     """The [loop] settings against the rig's rate, and the rig's cycle against its bus budget."""
     from devices.busload import cycle_budget
-    from hil.model.params import check_live
+    from hil.core.params import check_live
 
     check_live(cfg, rig.gateway.rate_hz, "gateway.rate_hz")
     b = cycle_budget(rig)
@@ -148,7 +148,7 @@ def preflight(a: argparse.Namespace) -> None:
     if cmd in ("run", "rig", "busload"):
         rig = rig_config(a.rig)
         if cmd == "run":
-            from hil.model.params import load_config
+            from hil.core.params import load_config
 
             live_checks(cfg if cfg is not None else load_config(), rig, a.rig)
     if hasattr(a, "zenoh_mode"):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
 from hil.tools.commands.common import add_zenoh_args, rig_config, zenoh_config
 
 DESCRIPTION = ("Serves, on http://127.0.0.1:PORT/, one page (no network needed) with the "
@@ -33,7 +33,7 @@ def add_arguments(da: argparse.ArgumentParser) -> None:
 def run(a: argparse.Namespace) -> int:
     import zenoh
 
-    from hil.model.params import load_config
+    from hil.core.params import load_config
     from hil.tools.dashboard import check_host, limits_from_config, run_dashboard
 
     try:

@@ -35,7 +35,7 @@ SEED_SPAN_S = 60.0            # hil.tools.explore.SEED_SPAN_S (checked there), w
 
 
 def run(a: argparse.Namespace) -> int:
-    from hil.model.errors import ConfigError
+    from hil.core.errors import ConfigError
 
     span = a.span if a.span is not None else SEED_SPAN_S
     if not span >= 10.0:
@@ -45,7 +45,7 @@ def run(a: argparse.Namespace) -> int:
     if a.hours is not None and not a.hours > 0:
         raise ConfigError(f"--hours: {a.hours!r} must be > 0")
     from hil.core.clock import WALL
-    from hil.model.params import load_config
+    from hil.core.params import load_config
     from hil.tools.commands.common import params, rig_config
     from hil.tools.explore import SEED_SPAN_S as SPAN_DEFAULT
     from hil.tools.explore import explore

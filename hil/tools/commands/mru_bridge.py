@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hil.link.rt import add_rt_argument
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
+from hil.core.rt import add_rt_argument
 from hil.tools.commands.common import add_zenoh_args, params, zenoh_config
 
 DESCRIPTION = ("Reads one MRU stream (UDP or serial; psxn23, phtro with phlin, pashr, em3000, kmb or tss1), "

@@ -13,7 +13,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
 
 if TYPE_CHECKING:
     from hil.tools.operability import Criteria
@@ -56,7 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _criteria(a: argparse.Namespace, raw: dict[str, Any]) -> Criteria:
-    from hil.model.params import build_config
+    from hil.core.params import build_config
     from hil.tools.operability import Criteria
 
     if not 0.0 < a.max_error_ratio:

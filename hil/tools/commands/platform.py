@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hil.link.rt import add_rt_argument
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
+from hil.core.rt import add_rt_argument
 from hil.tools.commands.common import add_zenoh_args, zenoh_config
 
 DESCRIPTION = ("Publishes MRU samples (heave, pitch and their rates) on hil/<rig>/mru from "
@@ -47,8 +47,8 @@ def run(a: argparse.Namespace) -> int:
 
     import zenoh
 
+    from hil.core.params import load_config
     from hil.link import zenoh_link as zl
-    from hil.model.params import load_config
     from simulated_bus.stewart import StewartSimulator
 
     params = load_config(a.config)

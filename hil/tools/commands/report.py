@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
 
 DESCRIPTION = None
 
@@ -20,7 +20,7 @@ def add_arguments(rp: argparse.ArgumentParser) -> None:
 
 
 def run(a: argparse.Namespace) -> int:
-    from hil.model.params import load_config
+    from hil.core.params import load_config
     from hil.tools.recording import TIMESERIES_COLUMNS, load_recording, summarize, to_timeseries
     from hil.tools.report import write_csv, write_plots
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hil.link.rt import add_rt_argument
+from hil.core.rt import add_rt_argument
 from hil.tools.commands.common import add_zenoh_args, one_line, zenoh_config
 
 DESCRIPTION = ("Runs the rig model in real time behind simulated CANopen devices "
@@ -62,8 +62,8 @@ def run(a: argparse.Namespace) -> int:
 
     from devices.config import load_rig_config
     from devices.deviceset import BusOpenError
+    from hil.core.params import load_config
     from hil.gateway.process import realtime_tuning
-    from hil.model.params import load_config
     from simulated_bus.platform import PlatformMotion
     from simulated_bus.rig_runner import RigRunner
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hil.link.rt import add_rt_argument
-from hil.model.errors import ConfigError
+from hil.core.errors import ConfigError
+from hil.core.rt import add_rt_argument
 from hil.tools.commands.common import add_zenoh_args, zenoh_config
 
 DESCRIPTION = ("A Zenoh session in router mode listening on tcp/127.0.0.1:PORT, multicast "

@@ -85,7 +85,7 @@ def _overrides(a: argparse.Namespace) -> dict[str, Any]:
 
 def _run_can(a: argparse.Namespace, cfg) -> int:
     from devices.config import default_rig_config, load_rig_config
-    from hil.model.errors import ConfigError
+    from hil.core.errors import ConfigError
     from hil.tools.fault_schedule import load_schedule
     from hil.tools.sim_system import SimSystem
 
@@ -111,14 +111,14 @@ def _run_can(a: argparse.Namespace, cfg) -> int:
 
 
 def run(a: argparse.Namespace) -> int:
-    from hil.model.params import load_config
+    from hil.core.params import load_config
     from hil.tools.progress import ProgressBar
     from hil.tools.report import format_summary, write_run
     from hil.tools.sim import COLUMNS, run_sim
 
     cfg = load_config(a.config, _overrides(a))
     if a.faults and not a.can:
-        from hil.model.errors import ConfigError
+        from hil.core.errors import ConfigError
 
         raise ConfigError("--faults: needs --can (the schedule acts on the bus, the devices and the feed)")
     if a.can:

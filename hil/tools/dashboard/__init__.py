@@ -15,7 +15,7 @@ __all__ = ["GONE_BUDGET_S", "DashboardHub", "DashboardServer", "Limits", "check_
 
 
 def limits_from_config(cfg, rig=None) -> Limits:
-    """:class:`Limits` from a loaded :class:`hil.model.params.Config` and optionally a
+    """:class:`Limits` from a loaded :class:`hil.core.params.Config` and optionally a
     :class:`devices.config.RigConfig` (for the bus-load estimate)."""
     bits = rate = 0
     if rig is not None:

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from hil.model.values import is_number
+from hil.core.values import is_number
 
 __all__ = ["GONE_BUDGET_S", "SERIES", "DashboardHub", "Limits", "predict_refusals", "series_values"]
 

@@ -88,7 +88,7 @@ After the search
     The tuned gains are rounded to 4 significant digits and evaluated, with the
     starting gains, on held-out seeds (not those tuned on) at each sea state; the
     table gives both errors and the factor, and the gains are written as a TOML
-    fragment with a ``[controller]`` table that :func:`hil.model.params.load_config` (so
+    fragment with a ``[controller]`` table that :func:`hil.core.params.load_config` (so
     ``hil sim --config`` and ``hil run --config``) reads.
 
 The package, by concern

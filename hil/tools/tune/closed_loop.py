@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from hil.control.batch_law import BatchToolPointLaw, compensation_references, tool_points_earth
-from hil.model.kinematics import forward_kinematics
-from hil.model.params import Config
+from hil.core.kinematics import forward_kinematics
+from hil.core.params import Config
 from simulated_bus.batch_rig import BatchRig, BatchSensors
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
@@ -223,7 +223,7 @@ def batch_run(cfgs: Sequence[Config], progress: Callable[[float], None] | None =
 
 
 def _tool_points(q: np.ndarray, l1: float, l2: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`hil.model.kinematics.forward_kinematics` on the columns of q (3, n): base-frame (x, y) (m)."""
+    """:func:`hil.core.kinematics.forward_kinematics` on the columns of q (3, n): base-frame (x, y) (m)."""
     a = q[0] - q[1]
     r = l2 + q[2]
     return l1 * np.cos(q[0]) + r * np.cos(a), l1 * np.sin(q[0]) + r * np.sin(a)

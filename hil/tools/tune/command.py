@@ -11,8 +11,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from hil.model.params import ConfigError, build_config
-from hil.model.toml_tables import merge_overrides, raw_defaults
+from hil.core.params import ConfigError, build_config
+from hil.core.toml_tables import merge_overrides, raw_defaults
 from hil.tools.tune.evaluate import Evaluator, evaluate_gains, make_objective
 from hil.tools.tune.output import held_out_table, write_fragment
 from hil.tools.tune.scenarios import DEFAULT_SEAS, parse_ints, parse_seas, scenarios_for, sea_label

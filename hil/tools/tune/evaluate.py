@@ -9,8 +9,8 @@ import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from hil.model.params import Config, ConfigError, build_config
-from hil.model.toml_tables import merge_overrides
+from hil.core.params import Config, ConfigError, build_config
+from hil.core.toml_tables import merge_overrides
 from hil.tools.tune.closed_loop import run_batch, run_each, run_one
 from hil.tools.tune.scenarios import Scenario, scenario_cost, scenario_raw
 from hil.tools.tune.space import Gain, controller_overrides

@@ -8,8 +8,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from hil.model.params import ConfigError
-from hil.model.toml_tables import merge_overrides
+from hil.core.params import ConfigError
+from hil.core.toml_tables import merge_overrides
 
 __all__ = ["DEFAULT_SEAS", "FAILED_COST", "FEEDBACK_KEYS", "Scenario", "parse_ints", "parse_seas", "scenario_cost",
            "scenario_raw", "scenarios_for", "sea_label"]

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from hil.model.params import ConfigError
+from hil.core.params import ConfigError
 
 __all__ = ["DEFAULT_GAINS", "GAIN_BOUNDS", "PER_JOINT", "Gain", "controller_overrides", "gain_space",
            "gains_from_raw", "round_sig"]

@@ -3,7 +3,7 @@ throughout: every field's range and the rules between fields, and :func:`load_co
 
 The raw tables (the shipped defaults in ``hil/data/manipulator.toml``, the physical crane,
 and ``hil/data/control.toml``, controller, sea state, simulation; a user's file over them)
-are :mod:`hil.model.toml_tables`'. A user file has the same shape and may set any subset of
+are :mod:`hil.core.toml_tables`'. A user file has the same shape and may set any subset of
 their keys; an unknown key, a wrong type, a wrong list length or a value out of range raises
 :class:`ConfigError` naming the field, e.g. ``controller.rate_hz: -5.0 must be > 0``. The CLI
 turns that into one line on stderr and exit code 2.
@@ -17,11 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.model.conditioning import MruConditioning, conditioning_from_table
-from hil.model.errors import ConfigError, unknown_key_message
-from hil.model.mru_bridge_config import MruBridgeSettings, parse_mru_bridge
-from hil.model.toml_tables import merge_into, raw_defaults, read_toml
-from hil.model.values import is_int
+from hil.core.conditioning import MruConditioning, conditioning_from_table
+from hil.core.errors import ConfigError, unknown_key_message
+from hil.core.mru_bridge_config import MruBridgeSettings, parse_mru_bridge
+from hil.core.toml_tables import merge_into, raw_defaults, read_toml
+from hil.core.values import is_int
 
 __all__ = [
     "Config",
@@ -56,7 +56,7 @@ class MruLimits:
     stale_s: float = 0.05
     max_predict_s: float = 0.1        # never extrapolate further than this
     resync_s: float = 1.0             # nothing accepted for this long: accept afresh (seq, time, source)
-    conditioning: MruConditioning = MruConditioning()   # [mru.conditioning] (hil.model.conditioning)
+    conditioning: MruConditioning = MruConditioning()   # [mru.conditioning] (hil.core.conditioning)
 
 
 @dataclass(frozen=True, slots=True)
@@ -203,7 +203,7 @@ class Config:
     sim: SimSettings
     loop: LoopSettings
     mru: MruLimits
-    mru_bridge: MruBridgeSettings = MruBridgeSettings()   # [mru_bridge] (hil.model.mru_bridge_config)
+    mru_bridge: MruBridgeSettings = MruBridgeSettings()   # [mru_bridge] (hil.core.mru_bridge_config)
 
 
 # --------------------------------------------------------------------------- validation

@@ -1,6 +1,6 @@
 """Mock hardware for the control loop: the rig model read and written in virtual time.
 
-:class:`SimHardware` has the methods of :class:`hil.gateway.loop.Hardware`, as the CANopen
+:class:`SimHardware` has the methods of :class:`hil.core.hardware.Hardware`, as the CANopen
 device set has: ``read`` gives the sensors' quantised, noisy readings of the rig's true
 state, ``write`` holds the spool commands for one control period while the rig model
 integrates over it (zero-order hold, ``n_sub`` fixed rig steps). It is what ``hil sim``
@@ -16,11 +16,11 @@ import numpy as np
 
 from devices.valve import spool_neutral
 from hil.core.clock import SimClock
-from hil.gateway.loop import Measurement
-from hil.link.faults import Fault
-from hil.model.kinematics import forward_kinematics, tool_point_earth
-from hil.model.params import Config
-from hil.model.signals import JOINTS, PRESSURES_A, PRESSURES_B, SENSOR_READINGS, SUPPLY
+from hil.core.faults import Fault
+from hil.core.hardware import Measurement
+from hil.core.kinematics import forward_kinematics, tool_point_earth
+from hil.core.params import Config
+from hil.core.signals import JOINTS, PRESSURES_A, PRESSURES_B, SENSOR_READINGS, SUPPLY
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import RigModel
 from simulated_bus.sensors import SENSOR_SEED_OFFSET, SensorModel
@@ -38,7 +38,7 @@ class SimHardware:
     (labels as the device set's, "encoder1 TPDO1", ...: the shipped rig configuration's TPDOs)
     that do not arrive (fault injection): as on the bus, they are reported missing, and their
     signals keep the last value that arrived and are named in ``Measurement.stale``. The
-    valves report neutral unless commanded active. ``faults`` (:class:`hil.link.faults.Fault`
+    valves report neutral unless commanded active. ``faults`` (:class:`hil.core.faults.Fault`
     records) are reported by every ``read`` until cleared.
 
     The platform motion is evaluated a second of control cycles at a time (times on the

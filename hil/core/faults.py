@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
-from hil.model.signals import JOINTS
+from hil.core.signals import JOINTS
 
 __all__ = ["DEVICE_KINDS", "Fault", "FaultKind"]
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from hil.model.errors import ConfigError
-from hil.model.values import is_int, is_number
+from hil.core.errors import ConfigError
+from hil.core.values import is_int, is_number
 
 __all__ = ["MruConditioning", "conditioning_from_table"]
 

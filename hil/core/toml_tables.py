@@ -5,7 +5,7 @@ key, each value checked against the default's type (and a list's length).
 A user's file has the same shape as the defaults and may set any subset of their keys; an
 unknown key, a wrong type or a wrong list length raises :class:`ConfigError` naming the
 dotted field (and, for a misspelt key, what it may have meant). What the values mean and
-their ranges are :mod:`hil.model.params`'s.
+their ranges are :mod:`hil.core.params`'s.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from hil.model.errors import ConfigError, short_repr, unknown_key_message
-from hil.model.values import is_int, is_number
+from hil.core.errors import ConfigError, short_repr, unknown_key_message
+from hil.core.values import is_int, is_number
 
 __all__ = ["merge_into", "merge_overrides", "raw_defaults", "read_toml"]
 

@@ -3,7 +3,7 @@
 :class:`Hardware` is every call :class:`hil.gateway.loop.ControlLoop` makes, all from its thread,
 in the manner of ros2_control's hardware interface (read, write, and the cycle's start); the
 CANopen device set (:class:`hil.gateway.process.DeviceSetHardware`) and the rig model's mock
-(:class:`hil.tools.sim_hardware.SimHardware`) both implement it, and the loop never sees which.
+(:class:`simulated_bus.mock_hardware.SimHardware`) both implement it, and the loop never sees which.
 :class:`Measurement` is one cycle's inputs in SI units.
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-from hil.link.faults import Fault
+from hil.core.faults import Fault
 
 __all__ = ["Hardware", "Measurement"]
 

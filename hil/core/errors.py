@@ -1,7 +1,7 @@
 """Configuration errors: one exception, its message naming the dotted path of the field at
 fault, and the helpers that word it. The bottom of the project: imports nothing of it.
 
-Used by the crane's configuration (:mod:`hil.model.params`), the rig file
+Used by the crane's configuration (:mod:`hil.core.params`), the rig file
 (:mod:`devices.config`) and every command, which prints the message in one line and exits 2.
 """
 

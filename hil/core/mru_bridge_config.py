@@ -24,8 +24,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from hil.model.errors import ConfigError, short_repr
-from hil.model.values import is_number
+from hil.core.errors import ConfigError, short_repr
+from hil.core.values import is_number
 
 __all__ = ["LEVER_MAX_M", "X1_DIRECTIONS", "MruBridgeSettings", "parse_mru_bridge"]
 
