@@ -40,6 +40,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
                     help="with wire time, frames back to back on the wire reach each client together when the wire "
                          "falls idle, the first at most this long after its end (default "
                          f"{DEFAULT_BURST_HOLD_S * 1e6:g}; 0: each frame at its own end)")
+    ap.add_argument("--burst-split", action="store_true",
+                    help="deliver a burst in two parts: what is done when its last frame starts, then that frame "
+                         "(one more wake-up per receiver, a shorter path from the last frame to an answer)")
     ap.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
                     help="print the bus statistics every S seconds (default: never)")
     ap.add_argument("--queue-frames", type=int, default=DEFAULT_QUEUE_FRAMES, metavar="N",
@@ -84,7 +87,7 @@ def run(a: argparse.Namespace, prog: str = "hil bus") -> int:
     try:
         server = VirtualBusServer(host=a.host, port=a.port, channels=a.channels, bitrate=a.bitrate,
                                   queue_frames=a.queue_frames, wire_time=a.wire_time,
-                                  burst_hold_s=a.burst_hold_us * 1e-6)
+                                  burst_hold_s=a.burst_hold_us * 1e-6, burst_split=a.burst_split)
         server.start()
     except (ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)

@@ -153,7 +153,8 @@ class VirtualBusServer:
     (:mod:`simulated_bus.wire`); ``queue_frames`` also bounds the frames waiting for the
     wire (beyond it they are dropped and counted). Frames back to back on the wire are
     delivered together when the wire falls idle, the first at most ``burst_hold_s`` after its
-    end (0: each at its own end); a client's transmit mailbox goes on the wire at its trigger's
+    end (0: each at its own end; ``burst_split``: those done when the burst's last frame starts,
+    then that frame); a client's transmit mailbox goes on the wire at its trigger's
     end (:mod:`simulated_bus.vbus_wire`). Off, frames are delivered as fast as
     the sockets allow (throughput tests).
     Use as a context manager, or :meth:`start` / :meth:`stop`.
@@ -163,7 +164,7 @@ class VirtualBusServer:
                  channels: Sequence[str] | str = ("vcan0",), bitrate: int = DEFAULT_BITRATE,
                  queue_frames: int = DEFAULT_QUEUE_FRAMES, hold_s: float = DEFAULT_HOLD_S,
                  sndbuf: int | None = None, max_clients: int = 64, wire_time: bool = True,
-                 burst_hold_s: float = DEFAULT_BURST_HOLD_S) -> None:
+                 burst_hold_s: float = DEFAULT_BURST_HOLD_S, burst_split: bool = False) -> None:
         if isinstance(channels, str):
             channels = [c for c in channels.split(",")]
         channels = [c.strip() for c in channels]
@@ -187,6 +188,7 @@ class VirtualBusServer:
         self.max_clients = int(max_clients)
         self.wire_time = bool(wire_time)
         self.burst_hold_s = float(burst_hold_s)
+        self.burst_split = bool(burst_split)
         self._wall_off = time.time() - time.monotonic()   # monotonic -> wall clock, for frame stamps
         self._lsock: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -305,6 +307,7 @@ class VirtualBusServer:
                                       "waiting": sum(len(b) for b in ch.mailboxes.values())}
                             for ch in self._channels.values()}
         out["burst_hold_us"] = round(self.burst_hold_s * 1e6, 1)
+        out["burst_split"] = self.burst_split
         return out
 
     # ----------------------------------------------------------------- the loop
@@ -324,7 +327,7 @@ class VirtualBusServer:
         release = self._release
         deliver = self._out.fanout
         next_snap = time.monotonic() + SNAPSHOT_S
-        hold = self.burst_hold_s
+        hold, split = self.burst_hold_s, self.burst_split
         channels = list(self._channels.values())
         try:
             while not self._stopping:
@@ -334,7 +337,7 @@ class VirtualBusServer:
                     timeout = min(timeout, min(c.hold_until for c in held) - now)
                 timeout = release.next_due_s(now, timeout)
                 if self.wire_time:
-                    timeout = next_wire_due(channels, now, timeout, hold)
+                    timeout = next_wire_due(channels, now, timeout, hold, split)
                 events = sel.select(max(timeout, 0.0))
                 for c, mask in events:
                     if c is None:
@@ -358,7 +361,7 @@ class VirtualBusServer:
                 if release.busy:
                     release.release(now, self._channels.values(), deliver)
                 if self.wire_time:
-                    advance_wires(channels, time.monotonic(), self._wall_off, deliver, hold)
+                    advance_wires(channels, time.monotonic(), self._wall_off, deliver, hold, split)
                 if held:
                     for c in [c for c in held if c.hold_until <= now]:
                         held.remove(c)

@@ -10,13 +10,14 @@ counts, with or without wire time.
 
 **Delivery in bursts.** A frame is never delivered before the end of its time on the wire, and
 it carries that end as its stamp. Frames that follow each other back to back on the wire (a
-device's TPDOs answering one SYNC, the master's RPDOs) are delivered in two parts: those
-done when the burst's last frame starts on the wire, then that last frame when it ends (the
-wire falls idle); and at the latest once the oldest of them has waited ``hold_s`` (a flood
-that never lets the wire fall idle is delivered every ``hold_s``). A receiver gets a cycle's
-burst in two reads instead of one wake-up per frame, has the time of the last frame on the
-wire to handle the others, and the last frame (the one it waits for) leaves the moment it
-ends, as before. ``hold_s`` 0: each frame at its own end.
+device's TPDOs answering one SYNC, the master's RPDOs) are delivered together when the wire
+falls idle after them, and at the latest once the oldest of them has waited ``hold_s`` (a
+flood that never lets the wire fall idle is delivered every ``hold_s``): a receiver gets a
+cycle's burst in one read instead of one wake-up per frame, and the last frame (the one it
+waits for) leaves the moment it ends, as before. With ``split``, in two parts: those done
+when the burst's last frame starts on the wire, then that frame at its end (one more
+wake-up for every receiver, who handles the others while the last is on the wire: a shorter
+path from the last frame to an answer, for more CPU). ``hold_s`` 0: each frame at its own end.
 The wire model is exact however seldom it is advanced (:meth:`Wire.advance`), so the loop
 wakes only when it delivers.
 
@@ -43,8 +44,6 @@ from simulated_bus.vbus_protocol import fired_line, frame_line, stamp
 from simulated_bus.wire import Wire
 
 __all__ = ["BITS", "Deliver", "advance_wires", "next_wire_due", "offer"]
-import os
-_SPLIT = not os.environ.get("VBUS_NO_SPLIT")
 
 #: worst-case stuffed bits of a data frame: ``BITS[extended][length]``
 BITS = (tuple(frame_bits(n, False) for n in range(9)), tuple(frame_bits(n, True) for n in range(9)))
@@ -63,10 +62,12 @@ def offer(wire: Wire, t_s: float, key: int, src: Client | None, id_hex: bytes, d
     wire.offer(t_s, key, BITS[ext][n], (src, id_hex, data_hex, n, ext))
 
 
-def next_wire_due(channels: Iterable[Channel], now: float, timeout: float, hold_s: float = 0.0) -> float:
+def next_wire_due(channels: Iterable[Channel], now: float, timeout: float, hold_s: float = 0.0,
+                  split: bool = False) -> float:
     """``timeout`` (s from ``now``), shortened to the next time the loop must advance a wire:
     with ``hold_s`` 0 the next end or start of a frame; else the next delivery (the wire
-    falling idle, or the oldest undelivered frame's ``hold_s``)."""
+    falling idle, the oldest undelivered frame's ``hold_s``, and with ``split`` the start of
+    a burst's last frame)."""
     for ch in channels:
         w = ch.wire
         if hold_s <= 0.0:
@@ -76,7 +77,7 @@ def next_wire_due(channels: Iterable[Channel], now: float, timeout: float, hold_
             first = ch.held[0][0] if ch.held else (w.inflight[0][0] if w.inflight else None)
             if first is not None and (due is None or first + hold_s < due):
                 due = first + hold_s
-            if _SPLIT and first is not None and due is not None:      # the burst's last frame starts: the rest goes
+            if split and first is not None and due is not None:      # the burst's last frame starts: the rest goes
                 t = w.last_start_s()
                 if t is not None and t > now and t < due and first <= t:
                     due = t
@@ -86,7 +87,7 @@ def next_wire_due(channels: Iterable[Channel], now: float, timeout: float, hold_
 
 
 def advance_wires(channels: Iterable[Channel], now: float, wall_off_s: float, deliver: Deliver,
-                  hold_s: float = 0.0) -> None:
+                  hold_s: float = 0.0, split: bool = False) -> None:
     """Run every wire up to monotonic ``now`` and deliver what is due (module docstring), each
     frame stamped with the end of its time on the wire (``wall_off_s`` turns monotonic into
     wall-clock time); consecutive frames of one sender go out as one batch (the order is the
@@ -99,8 +100,8 @@ def advance_wires(channels: Iterable[Channel], now: float, wall_off_s: float, de
             held.extend(done)
         if not held:
             continue
-        if hold_s > 0.0 and (w.pending or w.arrivals or (not _SPLIT and w.inflight)) and now - held[0][0] < hold_s:
-            continue                           # the burst goes on: delivered when its last frame starts
+        if hold_s > 0.0 and (w.pending or w.arrivals or (not split and w.inflight)) and now - held[0][0] < hold_s:
+            continue                           # the burst goes on: delivered when the wire falls idle
         ch.held = []
         fired = ch.fired
         probe = ch.probe

@@ -145,3 +145,20 @@ def test_the_bus_measures_sync_to_first_rpdo_from_its_own_stamps(bus_and_clients
     figs = query_stats("127.0.0.1", srv.port)["probes"]["vcan0"]
     assert figs["sync_to_rpdo_cycles"] == 1 and figs["sync_unanswered"] == 0
     assert figs["sync_to_rpdo_p50_us"] == pytest.approx((got[2].timestamp - sync.timestamp + sync_s) * 1e6, abs=2.0)
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_a_burst_is_delivered_whole_or_in_two_parts_with_the_same_stamps(split: bool) -> None:
+    with VirtualBusServer(port=0, hold_s=0.0, bitrate=BITRATE, burst_split=split) as srv:
+        a, rx = SocketcandBus("vcan0", port=srv.port), SocketcandBus("vcan0", port=srv.port)
+        try:
+            time.sleep(0.05)
+            a.send_many([(0x215 + k, bytes(4)) for k in range(3)])
+            got = recv_n(rx, 3)
+            assert [m.arbitration_id for m in got] == [0x215, 0x216, 0x217]
+            gaps = [q.timestamp - p.timestamp for p, q in zip(got, got[1:])]
+            assert gaps == pytest.approx([frame_bits(4) / BITRATE] * 2, abs=2e-6)
+            assert srv.stats()["burst_split"] is split
+        finally:
+            a.shutdown()
+            rx.shutdown()
