@@ -16,7 +16,8 @@ How:
   system. The demo parent's row leaves out this bench's own sampling thread. Thread names
   come from ``py-spy dump`` when py-spy is installed (else the thread id, ``main`` for the
   process's first thread). The clock tick is 10 ms: over a 20 s window at 500 Hz that is
-  1 us per cycle, the resolution of every figure.
+  1 us per cycle, the resolution of every figure. ``wakes`` is each thread's voluntary context
+  switches per cycle (``/proc/PID/task/TID/status``): how often it slept or blocked.
 - **the gateway's floor**: the sum of its stage floors (sync, wait, read, checks, law, write),
   each the median per call of :mod:`bench.stage_cost`'s loop stages (the real loop on the real
   device set, frames already queued, no other process), measured before the demo.
@@ -63,9 +64,10 @@ STAGE_NAMES = ("sync", "wait", "read", "checks", "law", "write")
 
 # ---------------------------------------------------------------------- /proc
 
-def thread_times(pid: int) -> dict[int, tuple[int, int]]:
-    """tid -> (utime, stime) in clock ticks for every thread of ``pid`` (empty if it is gone)."""
-    out: dict[int, tuple[int, int]] = {}
+def thread_times(pid: int) -> dict[int, tuple[int, int, int]]:
+    """tid -> (utime, stime in clock ticks, voluntary context switches: its wake-ups) for every
+    thread of ``pid`` (empty if it is gone)."""
+    out: dict[int, tuple[int, int, int]] = {}
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -77,7 +79,15 @@ def thread_times(pid: int) -> dict[int, tuple[int, int]]:
         except OSError:
             continue
         fields = raw[raw.rindex(b")") + 2:].split()
-        out[int(t)] = (int(fields[11]), int(fields[12]))       # fields 14 and 15 of stat(5)
+        wakes = 0
+        try:
+            with open(f"/proc/{pid}/task/{t}/status", "rb") as f:
+                for line in f:
+                    if line.startswith(b"voluntary_ctxt_switches:"):
+                        wakes = int(line.split()[1])
+        except OSError:
+            pass
+        out[int(t)] = (int(fields[11]), int(fields[12]), wakes)   # fields 14 and 15 of stat(5)
     return out
 
 
@@ -120,6 +130,7 @@ class Row:
     thread: str
     user_us: float
     sys_us: float
+    wakes: float = 0.0          # voluntary context switches per cycle (sleeps and blocking waits)
 
     @property
     def total_us(self) -> float:
@@ -185,12 +196,13 @@ def measure_demo(duration_s: float, warmup_s: float, window_s: float | None, rat
     for p in ORDER:
         if p not in procs:
             continue
-        for tid, (u1, s1) in sorted(after[p].items()):
+        for tid, (u1, s1, w1) in sorted(after[p].items()):
             if p == "hil demo" and tid == sampler:
                 continue
-            u0, s0 = before[p].get(tid, (0, 0))
+            u0, s0, w0 = before[p].get(tid, (0, 0, 0))
             name = names.get(p, {}).get(tid) or ("main" if tid == procs[p] else f"tid {tid}")
-            out.rows.append(Row(p, name, (u1 - u0) * TICK_S * 1e6 / cycles, (s1 - s0) * TICK_S * 1e6 / cycles))
+            out.rows.append(Row(p, name, (u1 - u0) * TICK_S * 1e6 / cycles, (s1 - s0) * TICK_S * 1e6 / cycles,
+                                (w1 - w0) / cycles))
     return out
 
 
@@ -343,7 +355,8 @@ def rig_floor(cycles: int, repeats: int) -> dict[str, float]:
 def report(cpu: DemoCpu, floors: dict[str, float], floor_notes: dict[str, str]) -> str:
     lines = [f"cpu_per_cycle: hil demo, window {cpu.window_s:.1f} s = {cpu.cycles:.0f} cycles at "
              f"{cpu.cycles / max(cpu.window_s, 1e-9):.0f} Hz; CPU us per cycle (user, sys) from /proc/PID/task/*/stat",
-             f"{'process / thread':42s} {'user':>8s} {'sys':>8s} {'total':>8s} {'% core':>7s} {'floor':>8s} {'ratio':>6s}"]
+             f"{'process / thread':42s} {'user':>8s} {'sys':>8s} {'total':>8s} {'% core':>7s} {'floor':>8s} {'ratio':>6s}"
+             f" {'wakes':>6s}"]
     rate = cpu.cycles / max(cpu.window_s, 1e-9)
     total = 0.0
     for p in ORDER:
@@ -354,12 +367,14 @@ def report(cpu: DemoCpu, floors: dict[str, float], floor_notes: dict[str, str]) 
         total += u + s
         fl = floors.get(p)
         fl_txt = f"{fl:8.1f} {(u + s) / fl:6.2f}" if fl else f"{'-':>8s} {'-':>6s}"
-        lines.append(f"{LABEL[p]:42s} {u:8.1f} {s:8.1f} {u + s:8.1f} {100 * (u + s) * rate * 1e-6:7.1f} {fl_txt}")
+        wk = sum(r.wakes for r in rows)
+        lines.append(f"{LABEL[p]:42s} {u:8.1f} {s:8.1f} {u + s:8.1f} {100 * (u + s) * rate * 1e-6:7.1f} {fl_txt}"
+                     f" {wk:6.2f}")
         for r in sorted(rows, key=lambda r: -r.total_us):
             if r.total_us < 0.05:
                 continue
             lines.append(f"  {r.thread[:40]:40s} {r.user_us:8.1f} {r.sys_us:8.1f} {r.total_us:8.1f} "
-                         f"{100 * r.total_us * rate * 1e-6:7.1f}")
+                         f"{100 * r.total_us * rate * 1e-6:7.1f} {'':8s} {'':6s} {r.wakes:6.2f}")
     lines.append(f"{'all six processes':42s} {'':8s} {'':8s} {total:8.1f} {100 * total * rate * 1e-6:7.1f}")
     for p, note in floor_notes.items():
         lines.append(f"floor {LABEL[p]}: {note}")

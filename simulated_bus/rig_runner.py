@@ -103,7 +103,11 @@ fifth of that."""
 
 LAG_DROPS, LAG_DROPS_WINDOW_S = 3, 2.0
 """Lag drops (``max_lag_s`` each) this close together say the machine is too slow for the rig;
-one alone is a stall of the machine."""
+one alone is a stall of the machine, said only if it is as long as :data:`LONG_STALL_S`."""
+
+LONG_STALL_S = 0.25
+"""A stall of the rig this long is said at once: its devices are silent for as long (the gateway
+calls a device silent after 100 ms, ``hil demo`` after 300 ms)."""
 
 UNFIRED_GIVE_UP = 50
 """Armed SYNCs in a row that came without their answer sent, with none ever sent, after which
@@ -369,8 +373,8 @@ class RigRunner:
             self._t0 += lag                    # the model goes on from here: the lag is not caught up
             drops = self._drops
             drops.append((now, lag))
-            if len(drops) == drops.maxlen and now - drops[0][0] < LAG_DROPS_WINDOW_S:
-                self._behind(max(d[1] for d in drops))     # not one stall of the machine: it is too slow
+            if lag >= LONG_STALL_S or (len(drops) == drops.maxlen and now - drops[0][0] < LAG_DROPS_WINDOW_S):
+                self._behind(max(d[1] for d in drops))     # a long stall, or not one stall: the machine is too slow
             return
         if target > done:
             u = tuple(v.command for v in self.valve_nodes)

@@ -29,7 +29,7 @@ def test_cpu_per_cycle_prints_every_process_with_its_floor_and_the_total():
         user, sys_, total, _share = (float(g) for g in m.groups())
         assert abs(user + sys_ - total) < 0.2, name
     for name in PROCESSES[:3]:                        # those three have a floor and a ratio
-        assert re.search(rf"^{re.escape(name)}(\s+{NUM}){{6}}\s*$", out, re.M), f"{name}: no floor and ratio\n{out}"
+        assert re.search(rf"^{re.escape(name)}(\s+{NUM}){{7}}\s*$", out, re.M), f"{name}: no floor and ratio\n{out}"
         assert f"floor {name}: " in out
     assert re.search(r"^  MainThread\s", out, re.M), out          # threads under their process
     assert re.search(rf"^all six processes\s+{NUM}\s+{NUM}\s*$", out, re.M), out
