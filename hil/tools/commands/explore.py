@@ -80,6 +80,7 @@ def run(a: argparse.Namespace) -> int:
                  "replay": f"hil explore --replay {r.seed}{rig_arg}{cfg_arg}" + (f" --span {span:g}" if a.span else ""),
                  "all": [x.line() for x in r.violations]}
         if r.shrunk is not None:
+            Path(a.out).mkdir(parents=True, exist_ok=True)
             path = Path(a.out) / f"explore-seed{r.seed}-{v.invariant}.toml"
             path.write_text("".join(e.as_toml() + "\n" for e in r.shrunk))
             entry["shrunk_events"] = len(r.shrunk)
