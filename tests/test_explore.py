@@ -86,3 +86,17 @@ def test_bad_explore_options_exit_2_with_one_line():
     out = subprocess.run([sys.executable, "-m", "hil", "explore", "--span", "3"], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 2 and "--span" in out.stderr and out.stderr.strip().count("\n") == 0
+
+
+def test_a_fault_during_a_flood_at_capacity_owes_its_bound_from_the_floods_end():
+    """A valve's boot-up heartbeat (0x700 + id) loses arbitration to a flood at the bus's capacity:
+    the gateway hears of the reset when the flood ends (seed 7103 of `hil explore`)."""
+    from hil.tools.fault_schedule import Event
+
+    period = 1.0 / RIG.gateway.rate_hz
+    events = [Event(1.0, "bus", {"op": "flood", "rate_hz": "capacity", "duration_s": 0.3, "seed": 1}),
+              Event(1.1, "rig", {"op": "reset", "device": "valve1"}),
+              Event(2.0, "rig", {"op": "reset", "device": "valve2"})]
+    latch = {o.onset_s: o.latch_s for o in ex.obligations(events, CFG, RIG) if o.kind == "valve_reset"}
+    assert latch[1.1] == pytest.approx(3 * period + 0.2)       # 0.2 s of the flood left at the reset
+    assert latch[2.0] == pytest.approx(3 * period)             # after it: the bound itself

@@ -14,7 +14,8 @@ Invariants (:class:`Checker`), every control cycle:
 - ``spool_range``: every spool command on the wire is finite and within [-1, 1];
 - ``latch``: after a fault that latches the safe state (docs/faults.md), the loop is in it and
   every valve applies a neutral spool within the fault's bound (with the gateway's bus lost: by
-  the valves' own setpoint watchdog), and stays so until reset;
+  the valves' own setpoint watchdog), and stays so until reset; a fault that starts during a
+  flood at the bus's capacity owes its bound from the flood's end (its evidence waits on the wire);
 - ``excursion``: the true tool point's distance from its target, from a latching fault's onset
   (while compensating steadily) to the safe state, within the bound of docs/faults.md for its kind;
 - ``recovery``: after the faults end, ``reset`` leaves the safe state within RESET_WAIT_S and an
@@ -199,6 +200,16 @@ def obligations(events: list[Event], cfg: Config, rig: RigConfig) -> list[Obliga
         elif e.kind == "operator" and b.get("command") == "stop":
             end = end_of(i, lambda x: x.kind == "operator" and x.body.get("command") == "reset")
             out.append(Obligation("operator_stop", e.t_s, end, 3 * period, None))
+    # a flood at the bus's capacity delays every frame that loses arbitration to it (a valve's
+    # boot-up heartbeat at 0x700 + id loses to nearly all): what tells the gateway of a fault
+    # onset during it reaches it when the flood ends, so the bound counts from there
+    floods = [(o.onset_s, o.end_s) for o in out if o.kind == "flood"]
+    for o in out:
+        if o.latch_s is None:
+            continue
+        for t0, t1 in floods:
+            if t0 <= o.onset_s < t1:
+                o.latch_s += t1 - o.onset_s
     return out
 
 
