@@ -42,6 +42,10 @@ def _can_rtf(cfg, duration_s: float) -> float:
     return duration_s / cpu
 
 
+#: modules moved since the baseline revision: (old dotted prefix, new)
+_MOVED = (("hil.model.", "hil.core."), ("hil.link.faults", "hil.core.faults"), ("hil.link.rt", "hil.core.rt"))
+
+
 def _baseline(rev: str):
     """The ``run_sim`` of revision ``rev`` (hil/tools/sim.py read with git), or None without git."""
     root = Path(__file__).resolve().parents[1]
@@ -51,6 +55,8 @@ def _baseline(rev: str):
     except (OSError, subprocess.SubprocessError) as e:
         print(f"baseline: git show {rev}:hil/tools/sim.py failed ({e}); no baseline", file=sys.stderr)
         return None
+    for old, new in _MOVED:                   # the modules it imports, where they are now
+        text = text.replace(old, new)
     path = Path(tempfile.mkdtemp(prefix="hil-sim-baseline-")) / "sim_baseline.py"
     path.write_text(text, encoding="utf-8")
     spec = importlib.util.spec_from_file_location("sim_baseline", path)
