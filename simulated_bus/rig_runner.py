@@ -16,9 +16,12 @@ fraction of a millisecond, whatever its firmware does meanwhile):
   (:meth:`devices.socketcand.SocketcandBus.arm`, ``hil bus`` only), valid for half a period
   either side; the bus sends them at that SYNC's end on its wire, with no round trip to
   this process, and the SYNC arrives as a :class:`devices.socketcand.FiredFrame`;
-- a SYNC that comes without its armed answer (none armed: the first, one after a missed
-  RPDO, a bus that has no mailbox such as kernel vcan or a real socketcand daemon; or armed
-  too late, outside its window) is answered at once, as before, sampled at its stamp, and
+- an answer armed before the rig saw its SYNC but after that SYNC's end on the wire (a slow
+  cycle: the RPDOs late, the machine busy) is sent by the bus the moment the arm arrives,
+  late but before a live answer could be;
+- a SYNC that comes without an answer armed for it (none armed: the first, one after a
+  missed RPDO, a bus that has no mailbox such as kernel vcan or a real socketcand daemon) is
+  answered at once, as before, sampled at its stamp, and
   the next answer is armed right after it with the commands as they stand (a cycle's RPDOs
   that come later take effect from the next SYNC): one late cycle does not make the next
   one late too;
@@ -81,6 +84,7 @@ from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
 from devices.socketcand import FiredFrame
 from hil.core.clock import WALL, Clock
+from hil.core.rt import FRAME_PATH_ABOVE, raise_if_fifo
 from hil.core.params import Config
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
@@ -179,6 +183,7 @@ class RigRunner:
         self.arms = 0                      # answers armed
         self.fired = 0                     # SYNCs that came with their armed answer sent
         self.missed = 0                    # SYNCs armed for that came without it (answered live)
+        self.late = 0                      # of the fired: armed after the SYNC's end, sent late by the bus
         self.live = 0                      # SYNCs answered live
         self._unfired = 0
         self._armed_for: float | None = None     # the SYNC stamp the mailbox's answer is for
@@ -341,8 +346,8 @@ class RigRunner:
         return {"nodes": nodes, "link_up": self.link_up, "link_losses": self.link_losses,
                 "reconnects": self.reconnects, "sim_time_s": self.sim_time_s, "lag_drops": self.lag_drops,
                 "sync": self.responder.ledger._asdict(),
-                "mailbox": {"arming": self.arming, "armed": self.arms, "fired": self.fired, "missed": self.missed,
-                            "live": self.live},
+                "mailbox": {"arming": self.arming, "armed": self.arms, "fired": self.fired, "late": self.late,
+                            "missed": self.missed, "live": self.live},
                 "behind_ms": round(self.behind_s * 1e3, 1)}
 
     def _base(self, t_s: float):
@@ -398,7 +403,11 @@ class RigRunner:
         stamp = msg.timestamp
         armed_for, self._armed_for = self._armed_for, None
         self._commanded.clear()
-        if isinstance(msg, FiredFrame):
+        fired = isinstance(msg, FiredFrame)
+        if not fired and armed_for is not None and abs(stamp - armed_for) <= 0.5 * self.period_s:
+            self.late += 1                     # armed before this SYNC was seen, after it ended: the bus sends it late
+            fired = True
+        if fired:
             self.fired += 1
             self._unfired = 0
             self.responder.answered_by_mailbox = True
@@ -562,7 +571,11 @@ class _Front(can.Listener):
     def __init__(self, runner: RigRunner) -> None:
         self.runner = runner
         self.sync_id = runner.sync_id
+        self.raised = 0                    # the thread (ident) put above the rest of the rig
 
     def on_message_received(self, msg: can.Message) -> None:
+        if self.raised != threading.get_ident():   # the frame path: above the model thread, tracker and Zenoh
+            self.raised = threading.get_ident()
+            raise_if_fifo(FRAME_PATH_ABOVE)
         if msg.arbitration_id == self.sync_id and not msg.is_extended_id:
             self.runner._on_sync_frame(msg)

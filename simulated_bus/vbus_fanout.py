@@ -36,8 +36,8 @@ class Channel:
     """One channel: its raw clients in join order, its wire, the frames off the wire not yet
     delivered, the clients' transmit mailboxes, and its running totals."""
 
-    __slots__ = ("armed", "bits", "clients", "expired", "fired", "frames", "frames_ext", "held", "mailboxes",
-                 "name", "probe", "wire")
+    __slots__ = ("armed", "bits", "clients", "expired", "fired", "frames", "frames_ext", "held", "last_trigger",
+                 "late", "mailboxes", "name", "probe", "wire")
 
     def __init__(self, name: str, wire: Wire | None = None) -> None:
         self.name = name
@@ -52,6 +52,9 @@ class Channel:
         self.fired: dict[int, list[Client]] = {}   # id() of a trigger frame's item -> clients it sent a mailbox of
         self.armed = 0                      # mailbox frames sent by a trigger
         self.expired = 0                    # mailbox frames dropped: their window passed
+        self.late = 0                       # mailbox frames sent on arrival: armed after their trigger's end
+        # trigger id_hex -> [stamp of its last end on the wire, clients it sent, clients that armed late for it]
+        self.last_trigger: dict[bytes, list] = {}
         self.probe = None                   # a devices.busload.SyncToRpdo fed every delivered frame (< probe >)
 
 

@@ -35,6 +35,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from hil.core.rt import FRAME_PATH_ABOVE, raise_if_fifo
 from simulated_bus.faults import BusFaults
 from simulated_bus.vbus_client import DEFAULT_BITRATE, DEFAULT_HOST
 from simulated_bus.vbus_fanout import ST_CLOSING, ST_HI, ST_OPEN, ST_RAW, Channel, Client, Fanout
@@ -303,7 +304,7 @@ class VirtualBusServer:
             wire_drops=sum(ch.wire.drops for ch in self._channels.values() if ch.wire is not None),
             faults=self._release.counters())
         out["probes"] = {ch.name: _percentiles(ch.probe) for ch in self._channels.values() if ch.probe is not None}
-        out["mailboxes"] = {ch.name: {"sent": ch.armed, "expired": ch.expired,
+        out["mailboxes"] = {ch.name: {"sent": ch.armed, "late": ch.late, "expired": ch.expired,
                                       "waiting": sum(len(b) for b in ch.mailboxes.values())}
                             for ch in self._channels.values()}
         out["burst_hold_us"] = round(self.burst_hold_s * 1e6, 1)
@@ -317,6 +318,7 @@ class VirtualBusServer:
         # wire's frames at the end of their time on the wire. The kernel's default timer
         # slack (50 us for a normal thread) would add up to that to every wake-up: 1 us here.
         _set_timer_slack_ns(1000)
+        raise_if_fifo(FRAME_PATH_ABOVE)    # the wire: above the other simulated devices' bulk work
         sel = _Poller()
         self._sel = sel
         sel.register(self._lsock, selectors.EVENT_READ, None)
@@ -587,6 +589,10 @@ class VirtualBusServer:
                 if r is None:
                     c.malformed += 1
                 elif wire is not None:         # without wire time there is no trigger's end: nothing fires
+                    last = ch.last_trigger.setdefault(r[0], [None, set(), set()])
+                    if last[0] is not None and r[1] <= last[0] <= r[2] and c not in last[1]:
+                        self._send_late(ch, c, r, t_arr, last)   # its trigger has passed: sent now
+                        continue
                     box = ch.mailboxes.setdefault(r[0], [])
                     box.append((c, *r[1:]))
                     if len(box) > MAILBOX_MAX:
@@ -626,14 +632,30 @@ class VirtualBusServer:
                               durations_s={int(k): float(v) for k, v in obj.get("durations_s", {}).items()})
         return {"ok": True, "channel": ch.name}
 
+    def _send_late(self, ch: Channel, c: Client, r: tuple, t_arr: float, last: list) -> None:
+        """A mailbox frame armed after the end of the trigger its window holds (the client was
+        late): it goes on the wire now, as a device's late answer (:mod:`simulated_bus.vbus_wire`)."""
+        _trig, _nb, _na, fid, key, _n, hexb = r
+        if self._release.faults.active:
+            hexb = self._release.filter(ch, c, fid, hexb, t_arr)
+        if hexb is not None:
+            offer(ch.wire, t_arr, key, c, fid, hexb, len(hexb) // 2, 0)
+        ch.armed += 1
+        ch.late += 1
+        last[2].add(c)
+
     def _on_wire_end(self, ch: Channel, t_end: float, item: tuple) -> None:
         """A frame's last bit on ``ch``'s wire at monotonic ``t_end``: the mailboxes it
         triggers send what is armed for this instant (:mod:`simulated_bus.vbus_wire`)."""
         src, idb, _hexb, _n, ext = item
-        box = ch.mailboxes.get(idb) if not ext else None
-        if not box:
+        last = ch.last_trigger.get(idb) if not ext else None
+        if last is None:
             return
         t_stamp = t_end + self._wall_off
+        last[0], last[1], last[2] = t_stamp, set(), set()
+        box = ch.mailboxes.get(idb)
+        if not box:
+            return
         release = self._release
         keep, who = [], []
         for e in box:
@@ -657,6 +679,7 @@ class VirtualBusServer:
             ch.mailboxes[idb] = keep
         else:
             del ch.mailboxes[idb]
+        last[1].update(who)
         if who:
             ch.fired[id(item)] = who
 

@@ -30,7 +30,9 @@ of a trigger frame on the wire, the frames armed for it whose window holds the t
 arrive on the wire at that instant (through the fault rules, from the client that armed them),
 those whose window has passed are dropped, the others wait; the trigger frame reaches that
 client as ``< fired TRIG SECS.USECS HEXDATA >`` instead of ``< frame ... >``, so that it knows
-its answer went out. Only this project's client (:mod:`devices.socketcand`) arms; python-can's
+its answer went out. A frame armed after the end of a trigger its window holds, when that
+trigger sent nothing of this client's, goes on the wire at once (a device answering late): a
+client that sent its arm before it saw the trigger knows its answer goes out. Only this project's client (:mod:`devices.socketcand`) arms; python-can's
 never sees a ``fired`` line.
 """
 

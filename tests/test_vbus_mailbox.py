@@ -162,3 +162,19 @@ def test_a_burst_is_delivered_whole_or_in_two_parts_with_the_same_stamps(split: 
         finally:
             a.shutdown()
             rx.shutdown()
+
+
+def test_an_answer_armed_after_its_sync_ended_goes_out_at_once(bus_and_clients) -> None:
+    srv, (master, rig, listener) = bus_and_clients
+    rig.arm(0x080, time.time() + 3600.0, time.time() + 3601.0, [(0x1FF, b"\x00")])   # the SYNC triggers watching
+    master.send_many([(0x080, b"")])
+    sync = recv_n(rig, 1)[0]                          # plain: nothing armed for this one
+    assert not isinstance(sync, FiredFrame)
+    rig.arm(0x080, sync.timestamp - 0.001, sync.timestamp + 0.001, [(0x18B, b"\x01\x02")])    # late, for it
+    got = recv_n(listener, 2)
+    assert [m.arbitration_id for m in got] == [0x080, 0x18B] and got[1].timestamp > sync.timestamp
+    mb = srv.stats()["mailboxes"]["vcan0"]
+    assert (mb["sent"], mb["late"]) == (1, 1)
+    rig.arm(0x080, sync.timestamp - 0.001, sync.timestamp + 0.001, [(0x18C, b"\x03")])       # more of it, later still
+    assert [m.arbitration_id for m in recv_n(listener, 1)] == [0x18C]
+    assert srv.stats()["mailboxes"]["vcan0"]["late"] == 2

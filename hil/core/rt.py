@@ -9,6 +9,8 @@ share, so a runaway FIFO thread cannot lock it up.
 Priorities used (highest first):
     50  the gateway's control cycle (``loop.rt_priority``)
     45  the gateway's other threads: Zenoh, telemetry, commands (``loop.rt_priority`` - 5)
+    41  the simulated hardware's frame path: the virtual bus's loop and the rig's frame
+        handling (:data:`FRAME_PATH_ABOVE` over their process's ``--rt-priority``)
     40  the simulated hardware of ``hil demo`` and the fault tests: rig, bus, platform,
         router (``--rt-priority``), because on a lab they are separate devices that do
         not queue behind whatever else this PC runs.
@@ -21,11 +23,18 @@ import os
 
 from hil.core.clock import WALL, Clock
 
-__all__ = ["IO_BELOW_LOOP", "SIM_PRIORITY", "add_rt_argument", "apply_rt_priority", "missed_deadlines", "sched_fifo",
-           "sleep_until"]
+__all__ = ["FRAME_PATH_ABOVE", "IO_BELOW_LOOP", "SIM_PRIORITY", "add_rt_argument", "apply_rt_priority",
+           "missed_deadlines", "raise_if_fifo", "sched_fifo", "sleep_until"]
 
 IO_BELOW_LOOP = 5        # the gateway's non-cycle threads run this far below loop.rt_priority
 SIM_PRIORITY = 40        # the simulated devices of hil demo
+FRAME_PATH_ABOVE = 1
+"""The simulated hardware's frame path (the bus's loop, the rig's frame handling and SYNC answer)
+runs this far above the rest of the simulated hardware at the same ``--rt-priority`` (the
+platform's MRU samples, the laser tracker, Zenoh): threads at one SCHED_FIFO priority do not
+pre-empt each other, so a bus that must deliver or a rig that must arm its next answer would
+otherwise wait for a tracker sample or a router turn to end, as a device's CAN controller does
+not wait for its firmware."""
 
 
 def sched_fifo(priority: int) -> str | None:
@@ -40,6 +49,19 @@ def sched_fifo(priority: int) -> str | None:
     except (OSError, AttributeError) as exc:
         return f"SCHED_FIFO {priority}: not permitted here ({exc})"
     return None
+
+
+def raise_if_fifo(by: int) -> int | None:
+    """If the calling thread runs SCHED_FIFO, put it ``by`` higher (at most 99); returns its new
+    priority, or None (not SCHED_FIFO, or not permitted)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return None
+        p = min(99, os.sched_getparam(0).sched_priority + by)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(p))
+    except (OSError, AttributeError):
+        return None
+    return p
 
 
 class _WakeEstimate:
