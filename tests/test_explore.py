@@ -54,7 +54,7 @@ def test_a_gateway_that_does_not_latch_is_found_replayed_and_shrunk(monkeypatch)
     assert r.violations and r.violations[0].invariant == "latch"
     again = ex.run_seed(CFG, RIG, seed, span_s=SPAN, stop_on="latch")
     assert [v.line() for v in again.violations] == [v.line() for v in r.violations]     # the replay is exact
-    small = ex.shrink(CFG, RIG, seed, r.events, "latch", SPAN, max_runs=6)
+    small = ex.shrink(CFG, RIG, seed, r.events, "latch", SPAN, max_runs=3)
     assert len(small) < len(r.events)
     assert any(v.invariant == "latch" for v in ex.run_seed(CFG, RIG, seed, small, SPAN, stop_on="latch").violations)
 
