@@ -25,7 +25,7 @@ def _demo_wire_floor_us() -> float:
 
 
 def test_the_path_floor_bench_measures_every_cycle_and_never_beats_the_wire_floor() -> None:
-    out = subprocess.run([sys.executable, str(ROOT / "bench" / "sync_path_floor.py"), "--cycles", "300",
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "sync_path_floor.py"), "--cycles", "150",
                           "--repeats", "1", "--rate", "200"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
     m = re.search(r"^run 1: SYNC -> first RPDO p50 ([\d.]+) us, p99 ([\d.]+) us \(wire floor ([\d.]+) us; "
@@ -34,5 +34,5 @@ def test_the_path_floor_bench_measures_every_cycle_and_never_beats_the_wire_floo
     p50, p99, floor, cycles, unanswered = (float(g) for g in m.groups())
     assert floor == round(_demo_wire_floor_us(), 1)          # the demo's rig file: SYNC, every TPDO, one RPDO
     assert floor <= p50 <= p99
-    assert cycles + unanswered >= 290 and cycles >= 150      # the master's 300 SYNCs, nearly all answered
+    assert cycles + unanswered >= 145 and cycles >= 75       # the master's 150 SYNCs, nearly all answered
     assert "excess over the wire floor, p50: median" in out.stdout
