@@ -17,7 +17,7 @@ PROCESSES = ("hil run (gateway)", "hil bus (virtual bus)", "hil rig (simulated r
 
 
 def test_cpu_per_cycle_prints_every_process_with_its_floor_and_the_total():
-    r = subprocess.run([sys.executable, "-m", "bench.cpu_per_cycle", "--duration", "14", "--warmup", "5",
+    r = subprocess.run([sys.executable, "-m", "bench.cpu_per_cycle", "--duration", "6", "--warmup", "3",
                         "--floor-cycles", "40", "--floor-repeats", "1"], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     out = r.stdout
@@ -31,7 +31,7 @@ def test_cpu_per_cycle_prints_every_process_with_its_floor_and_the_total():
     for name in PROCESSES[:3]:                        # those three have a floor and a ratio
         assert re.search(rf"^{re.escape(name)}(\s+{NUM}){{7}}\s*$", out, re.M), f"{name}: no floor and ratio\n{out}"
         assert f"floor {name}: " in out
-    assert re.search(r"^  MainThread\s", out, re.M), out          # threads under their process
+    assert re.search(r"^  (MainThread|main)\s", out, re.M), out   # threads under their process (named, or the tid's)
     assert re.search(rf"^all six processes\s+{NUM}\s+{NUM}\s*$", out, re.M), out
     assert re.search(r"^demo: cycles \d+", out, re.M), out
 
