@@ -64,7 +64,7 @@ DEFAULT_QUEUE_FRAMES = 32768
 DEFAULT_HOLD_S = 0.05
 DEFAULT_BURST_HOLD_S = 0.001   # a burst's first frame waits at most this long for the rest (wire time on)
 MAILBOX_MAX = 256              # frames one trigger's mailbox holds on a channel (the oldest expire first)
-RECV_BYTES = 65536       # one recv per readable client per loop turn
+RECV_BYTES = 262144      # one recv per readable client per loop turn
 
 
 def _percentiles(probe: Any) -> dict[str, Any]:

@@ -98,14 +98,15 @@ class Wire:
             self.drops += 1
             return False
         self.seq += 1
-        entry = (t_s, key, self.seq, bits, item)
-        if arrivals and t_s < arrivals[-1][0]:       # out of order (a caller's own times): keep them sorted
+        if t_s <= self.busy_until_s and not arrivals:   # the wire is busy: it competes when it falls free
+            heapq.heappush(self.pending, (key, self.seq, t_s, bits, item))
+        elif arrivals and t_s < arrivals[-1][0]:        # out of order (a caller's own times): keep them sorted
             k = len(arrivals)
             while k and arrivals[k - 1][0] > t_s:
                 k -= 1
-            arrivals.insert(k, entry)
+            arrivals.insert(k, (t_s, key, self.seq, bits, item))
         else:
-            arrivals.append(entry)
+            arrivals.append((t_s, key, self.seq, bits, item))
         self._waiting_bits += bits
         if n + 1 > self.max_queue_seen:
             self.max_queue_seen = n + 1
@@ -122,6 +123,7 @@ class Wire:
         """Run the wire up to ``now_s``: start the frames whose turn has come, in turn; return
         the finished ones."""
         pending, arrivals, inflight = self.pending, self.arrivals, self.inflight
+        push, pop = heapq.heappush, heapq.heappop
         while True:
             b = self.busy_until_s
             if self._end_due is not None:            # the frame on the wire ends at b
@@ -130,7 +132,9 @@ class Wire:
                 item, self._end_due = self._end_due, None
                 if self.on_end is not None:
                     self.on_end(b, item)
-            self._admit(b)
+            while arrivals and arrivals[0][0] <= b:  # what arrived by b competes at b
+                t_arr, key, seq, bits, item = arrivals.popleft()
+                push(pending, (key, seq, t_arr, bits, item))
             if pending:
                 start = b                          # the wire is free at b and frames wait
             elif arrivals:
@@ -140,7 +144,7 @@ class Wire:
                 self._admit(start)
             else:
                 break
-            key, _seq, t_arr, bits, item = heapq.heappop(pending)
+            key, _seq, t_arr, bits, item = pop(pending)
             self._waiting_bits -= bits
             dur = bits * self.bit_s
             end = start + dur
@@ -154,7 +158,10 @@ class Wire:
             inflight.append((end, item))
             self._end_due = item
             self._last_bits = bits
-        self._admit(now_s)                         # what came by now competes when the wire falls free
+        if arrivals:
+            self._admit(now_s)                     # what came by now competes when the wire falls free
+        if not inflight or inflight[0][0] > now_s:
+            return []
         out: list[tuple[float, Any]] = []
         while inflight and inflight[0][0] <= now_s:
             out.append(inflight.popleft())
