@@ -12,7 +12,7 @@ session), JSON in and out, one answer a query:
                                               send EMCY; a valve with fault=true (default) goes to
                                               FAULT_HOLD (neutral) first, as CiA 408 valves do
     {"op": "status"}                          every node's NMT state, valve states, link counters,
-                                              the SYNC answers' ledger ("sync": nodes.SyncLedger)
+                                              the SYNC answers' ledger ("sync": sync_responder.SyncLedger)
 
 A refused command is answered ``{"ok": false, "error": "<field>: ..."}`` (the fields are
 checked as :mod:`simulated_bus.faults` checks the bus's). The bus's own faults (drop,

@@ -43,7 +43,7 @@ the Stewart platform simulator publishes its MRU samples on.
 
 On a simulated clock (:class:`hil.core.clock.SimClock`) none of this: the model advances
 in ticks and to each SYNC and RPDO instant, and each node answers ``answer_delay_s`` after
-the SYNC (:class:`simulated_bus.nodes.SyncResponder`).
+the SYNC (:class:`simulated_bus.sync_responder.SyncResponder`).
 
 The bus link is watched (every ``link_check_s``): when the bus goes away (the
 virtual bus server killed or restarted) the runner tears its side down and
@@ -335,7 +335,7 @@ class RigRunner:
 
     def fault_status(self) -> dict:
         """Every node's NMT state (valves: state, status word, EMCYs sent), the link counters and
-        the SYNC answers' ledger (simulated_bus.nodes.SyncLedger)."""
+        the SYNC answers' ledger (simulated_bus.sync_responder.SyncLedger)."""
         nodes = {}
         for n in self.nodes:
             d = {"nmt": n.node.nmt.state, "silent": n.silent, "silent_heartbeat": n.silent_heartbeat,

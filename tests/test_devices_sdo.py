@@ -33,7 +33,8 @@ from devices.deviceset import eds_path, make_driver
 from devices.encoder import EncoderDriver
 from devices.node import DeviceError
 from devices.valve import STATE_ACTIVE, ValveDriver
-from simulated_bus.nodes import SimulatedSensor, SimulatedValve, SyncResponder
+from simulated_bus.nodes import SimulatedSensor, SimulatedValve
+from simulated_bus.sync_responder import SyncResponder
 
 RIG_TOML = resources.files("devices").joinpath("data", "rig.toml")
 MASTER_ID = 1

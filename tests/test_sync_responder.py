@@ -1,4 +1,4 @@
-"""The simulated nodes' SYNC answer (simulated_bus.nodes.SyncResponder): sent frame by frame
+"""The simulated nodes' SYNC answer (simulated_bus.sync_responder.SyncResponder): sent frame by frame
 with a bounded wait for the transmit queue; an answer the bus refuses is counted per node
 that had a frame in it, never raised into the bus's notifier (where canopen would only log
 it and the loss would go unseen)."""
@@ -9,7 +9,7 @@ import threading
 
 import can
 
-from simulated_bus.nodes import SYNC_SEND_TIMEOUT_S, SyncResponder
+from simulated_bus.sync_responder import SYNC_SEND_TIMEOUT_S, SyncResponder
 
 
 class _Bus(can.BusABC):

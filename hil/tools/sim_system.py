@@ -42,11 +42,11 @@ from hil.link import zenoh_link as zl
 from hil.tools.fault_schedule import Event
 from hil.tools.recording import summarize
 from simulated_bus.mru_faults import MruFaultInjector, parse_fault
-from simulated_bus.nodes import ANSWER_TIME_S, answer_time
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig_faults import apply_rig_fault
 from simulated_bus.rig_runner import RigRunner
 from simulated_bus.simbus import SimChannel
+from simulated_bus.sync_responder import ANSWER_TIME_S, answer_time
 
 __all__ = ["ANSWER_SEED_OFFSET", "SimSystem"]
 

@@ -58,7 +58,7 @@ def _bus_counters(s: System) -> dict:
 
 
 def _ledger(s: System) -> dict:
-    """The rig's SYNC ledger (simulated_bus.nodes.SyncLedger) with its lag drops, its nodes'
+    """The rig's SYNC ledger (simulated_bus.sync_responder.SyncLedger) with its lag drops, its nodes'
     status and the time of the query (s)."""
     st = s.rig_fault({"op": "status"}, GUEST_QUERY_TIMEOUT_S)
     led = dict(st["sync"], lag_drops=st["lag_drops"], nodes=st["nodes"], queried_s=time.time())
@@ -125,7 +125,7 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         assert len(counts) * 0.9 - dropped <= n <= len(counts) * 1.1, f"0x{cob:03X}: {n} in {len(counts)} cycles"
 
     # The simulated devices' TPDOs, frame for frame against the rig's own ledger
-    # (simulated_bus.nodes.SyncLedger, read before and after): every SYNC on the wire between
+    # (simulated_bus.sync_responder.SyncLedger, read before and after): every SYNC on the wire between
     # the two readings reached the rig, each got one answer, and every frame of every answer is
     # in candump's log, each TPDO id once per answer. The ledger's stamps bound the SYNCs it
     # handled and the answers it sent on the guest's one clock, so the counts are exact whether
