@@ -9,6 +9,8 @@ receiver in one write when the wire falls idle (at most ``burst_hold_s`` after t
 them ended; :mod:`simulated_bus.vbus_wire`), and a client's transmit mailbox (``< arm ... >``)
 is sent by its trigger's end on the wire without a round trip to the client. It binds
 127.0.0.1 unless told otherwise.
+The mailboxes themselves are :mod:`simulated_bus.vbus_mailbox`; the loop waits with
+:mod:`simulated_bus.vbus_poll`.
 
 Frames for a new raw client are held ``hold_s`` (default 50 ms) after its rawmode
 ``< ok >`` and then delivered (held, not dropped): python-can's client reads the ``< ok >``
@@ -27,7 +29,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import select
 import selectors
 import socket
 import threading
@@ -40,6 +41,8 @@ from simulated_bus.faults import BusFaults
 from simulated_bus.vbus_client import DEFAULT_BITRATE, DEFAULT_HOST
 from simulated_bus.vbus_fanout import ST_CLOSING, ST_HI, ST_OPEN, ST_RAW, Channel, Client, Fanout
 from simulated_bus.vbus_faults import FaultRelease
+from simulated_bus.vbus_mailbox import MAILBOX_MAX, arm, disarm, fire
+from simulated_bus.vbus_poll import Poller, set_timer_slack_ns
 from simulated_bus.vbus_protocol import (
     ECHO,
     GREETING,
@@ -63,7 +66,6 @@ __all__ = ["DEFAULT_BURST_HOLD_S", "DEFAULT_HOLD_S", "DEFAULT_QUEUE_FRAMES", "MA
 DEFAULT_QUEUE_FRAMES = 32768
 DEFAULT_HOLD_S = 0.05
 DEFAULT_BURST_HOLD_S = 0.001   # a burst's first frame waits at most this long for the rest (wire time on)
-MAILBOX_MAX = 256              # frames one trigger's mailbox holds on a channel (the oldest expire first)
 RECV_BYTES = 262144      # one recv per readable client per loop turn
 
 
@@ -78,65 +80,10 @@ def _percentiles(probe: Any) -> dict[str, Any]:
     return {}
 
 
-class _Poller:
-    """What the loop needs of a selector (register, unregister, modify, select), on
-    ``select.select`` with the fd lists kept between calls: ``select(2)`` takes its timeout in
-    microseconds (poll and epoll in whole milliseconds), and the lists are rebuilt only when a
-    socket comes, goes or changes its interest. ``select`` returns ``(data, mask)`` pairs."""
-
-    def __init__(self) -> None:
-        self._keys: dict[int, tuple[Any, int, Any]] = {}    # fd -> (file object, events, data)
-        self._r: list[int] = []
-        self._w: list[int] = []
-        self._dirty = False
-
-    def register(self, fileobj: Any, events: int, data: Any) -> None:
-        self._keys[fileobj.fileno()] = (fileobj, events, data)
-        self._dirty = True
-
-    def modify(self, fileobj: Any, events: int, data: Any) -> None:
-        self.register(fileobj, events, data)
-
-    def unregister(self, fileobj: Any) -> None:
-        fd = fileobj.fileno()
-        if fd < 0:                             # closed already: find it by its object
-            fd = next((k for k, v in self._keys.items() if v[0] is fileobj), -1)
-        self._keys.pop(fd, None)
-        self._dirty = True
-
-    def select(self, timeout: float) -> list[tuple[Any, int]]:
-        if self._dirty:
-            self._r = [fd for fd, (_f, ev, _d) in self._keys.items() if ev & selectors.EVENT_READ]
-            self._w = [fd for fd, (_f, ev, _d) in self._keys.items() if ev & selectors.EVENT_WRITE]
-            self._dirty = False
-        r, w, _ = select.select(self._r, self._w, (), timeout)
-        keys = self._keys
-        if not w:
-            return [(keys[fd][2], selectors.EVENT_READ) for fd in r if fd in keys]
-        out: dict[int, int] = {}
-        for fd in r:
-            out[fd] = selectors.EVENT_READ
-        for fd in w:
-            out[fd] = out.get(fd, 0) | selectors.EVENT_WRITE
-        return [(keys[fd][2], m) for fd, m in out.items() if fd in keys]
-
-    def close(self) -> None:
-        self._keys.clear()
-
 _QUICKACK = getattr(socket, "TCP_QUICKACK", None)   # Linux
 
 # the server's log keeps the name of the module users know it by
 _log = logging.getLogger("simulated_bus.vbus")
-
-
-def _set_timer_slack_ns(ns: int) -> None:
-    """prctl(PR_SET_TIMERSLACK) for the calling thread (Linux; elsewhere nothing)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(29, ctypes.c_ulong(ns), 0, 0, 0)   # PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        pass
 
 
 class VirtualBusServer:
@@ -242,7 +189,7 @@ class VirtualBusServer:
                           for n in self.channel_names}
         for ch in self._channels.values():
             if ch.wire is not None:
-                ch.wire.on_end = lambda t_end, item, ch=ch: self._on_wire_end(ch, t_end, item)
+                ch.wire.on_end = lambda t_end, item, ch=ch: fire(ch, t_end, item, self._wall_off, self._release)
         self._stats.restart(t0, self.channel_names)
         self._wall_off = time.time() - time.monotonic()
         self._stopping = False
@@ -317,9 +264,9 @@ class VirtualBusServer:
         # milliseconds): delayed frames (fault injection) leave when they are due, and the
         # wire's frames at the end of their time on the wire. The kernel's default timer
         # slack (50 us for a normal thread) would add up to that to every wake-up: 1 us here.
-        _set_timer_slack_ns(1000)
+        set_timer_slack_ns(1000)
         raise_if_fifo(FRAME_PATH_ABOVE)    # the wire: above the other simulated devices' bulk work
-        sel = _Poller()
+        sel = Poller()
         self._sel = sel
         sel.register(self._lsock, selectors.EVENT_READ, None)
         sel.register(self._wake_r, selectors.EVENT_READ, False)
@@ -589,23 +536,9 @@ class VirtualBusServer:
                 if r is None:
                     c.malformed += 1
                 elif wire is not None:         # without wire time there is no trigger's end: nothing fires
-                    last = ch.last_trigger.setdefault(r[0], [None, set(), set()])
-                    if last[0] is not None and r[1] <= last[0] <= r[2] and c not in last[1]:
-                        self._send_late(ch, c, r, t_arr, last)   # its trigger has passed: sent now
-                        continue
-                    box = ch.mailboxes.setdefault(r[0], [])
-                    box.append((c, *r[1:]))
-                    if len(box) > MAILBOX_MAX:
-                        ch.expired += 1
-                        del box[0]
+                    arm(ch, c, r, t_arr, release)
             elif cmd == b"disarm" and c.state == ST_RAW and len(toks) == 2:
-                try:
-                    box = ch.mailboxes.get(b"%03X" % int(toks[1], 16))
-                except ValueError:
-                    c.malformed += 1
-                    box = None
-                if box:
-                    box[:] = [e for e in box if e[0] is not c]
+                disarm(ch, c, toks[1])
             elif cmd == b"bcmmode" and len(toks) == 1 and c.state == ST_OPEN:
                 self._out.reply(c, OK)
             elif cmd == b"echo" and len(toks) == 1:
@@ -631,57 +564,6 @@ class VirtualBusServer:
                               float(obj.get("sync_duration_s", 0.0)),
                               durations_s={int(k): float(v) for k, v in obj.get("durations_s", {}).items()})
         return {"ok": True, "channel": ch.name}
-
-    def _send_late(self, ch: Channel, c: Client, r: tuple, t_arr: float, last: list) -> None:
-        """A mailbox frame armed after the end of the trigger its window holds (the client was
-        late): it goes on the wire now, as a device's late answer (:mod:`simulated_bus.vbus_wire`)."""
-        _trig, _nb, _na, fid, key, _n, hexb = r
-        if self._release.faults.active:
-            hexb = self._release.filter(ch, c, fid, hexb, t_arr)
-        if hexb is not None:
-            offer(ch.wire, t_arr, key, c, fid, hexb, len(hexb) // 2, 0)
-        ch.armed += 1
-        ch.late += 1
-        last[2].add(c)
-
-    def _on_wire_end(self, ch: Channel, t_end: float, item: tuple) -> None:
-        """A frame's last bit on ``ch``'s wire at monotonic ``t_end``: the mailboxes it
-        triggers send what is armed for this instant (:mod:`simulated_bus.vbus_wire`)."""
-        src, idb, _hexb, _n, ext = item
-        last = ch.last_trigger.get(idb) if not ext else None
-        if last is None:
-            return
-        t_stamp = t_end + self._wall_off
-        last[0], last[1], last[2] = t_stamp, set(), set()
-        box = ch.mailboxes.get(idb)
-        if not box:
-            return
-        release = self._release
-        keep, who = [], []
-        for e in box:
-            c, nb, na, fid, key, _n, hexb = e
-            if c.state == ST_CLOSING:
-                continue
-            if na < t_stamp:
-                ch.expired += 1
-                continue
-            if nb > t_stamp:
-                keep.append(e)
-                continue
-            if release.faults.active:
-                hexb = release.filter(ch, c, fid, hexb, t_end)
-            if hexb is not None:
-                offer(ch.wire, t_end, key, c, fid, hexb, len(hexb) // 2, 0)
-            ch.armed += 1
-            if c is not src and c not in who:
-                who.append(c)
-        if keep:
-            ch.mailboxes[idb] = keep
-        else:
-            del ch.mailboxes[idb]
-        last[1].update(who)
-        if who:
-            ch.fired[id(item)] = who
 
     def _fault_command(self, obj: Any) -> dict[str, Any]:
         with self._lock:
