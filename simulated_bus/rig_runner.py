@@ -84,8 +84,8 @@ from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
 from devices.socketcand import FiredFrame
 from hil.core.clock import WALL, Clock
-from hil.core.rt import FRAME_PATH_ABOVE, raise_if_fifo
 from hil.core.params import Config
+from hil.core.rt import FRAME_PATH_ABOVE, raise_if_fifo
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import REST, RigModel

@@ -32,8 +32,8 @@ those whose window has passed are dropped, the others wait; the trigger frame re
 client as ``< fired TRIG SECS.USECS HEXDATA >`` instead of ``< frame ... >``, so that it knows
 its answer went out. A frame armed after the end of a trigger its window holds, when that
 trigger sent nothing of this client's, goes on the wire at once (a device answering late): a
-client that sent its arm before it saw the trigger knows its answer goes out. Only this project's client (:mod:`devices.socketcand`) arms; python-can's
-never sees a ``fired`` line.
+client that sent its arm before it saw the trigger knows its answer goes out. Only this
+project's client (:mod:`devices.socketcand`) arms; python-can's never sees a ``fired`` line.
 """
 
 from __future__ import annotations

@@ -60,8 +60,8 @@ class Wire:
     (a device's transmit mailbox that a SYNC on the wire sends, as a CAN controller does).
     """
 
-    __slots__ = ("_end_due", "_last_bits", "_waiting_bits", "arrivals", "bit_s", "busy_s", "busy_until_s", "delivered", "drops",
-                 "inflight", "max_queue", "max_queue_seen", "max_wait_s", "on_end", "pending", "queued", "seq")
+    __slots__ = ("_end_due", "_last_bits", "_waiting_bits", "arrivals", "bit_s", "busy_s", "busy_until_s", "delivered",
+                 "drops", "inflight", "max_queue", "max_queue_seen", "max_wait_s", "on_end", "pending", "queued", "seq")
 
     def __init__(self, bitrate: int, max_queue: int) -> None:
         if bitrate <= 0:
