@@ -85,7 +85,6 @@ from devices.deviceset import disconnect, open_bus
 from devices.socketcand import FiredFrame
 from hil.core.clock import WALL, Clock
 from hil.core.params import Config
-from hil.core.rt import FRAME_PATH_ABOVE, raise_if_fifo
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import REST, RigModel
@@ -571,11 +570,7 @@ class _Front(can.Listener):
     def __init__(self, runner: RigRunner) -> None:
         self.runner = runner
         self.sync_id = runner.sync_id
-        self.raised = 0                    # the thread (ident) put above the rest of the rig
 
     def on_message_received(self, msg: can.Message) -> None:
-        if self.raised != threading.get_ident():   # the frame path: above the model thread, tracker and Zenoh
-            self.raised = threading.get_ident()
-            raise_if_fifo(FRAME_PATH_ABOVE)
         if msg.arbitration_id == self.sync_id and not msg.is_extended_id:
             self.runner._on_sync_frame(msg)

@@ -9,8 +9,10 @@ share, so a runaway FIFO thread cannot lock it up.
 Priorities used (highest first):
     50  the gateway's control cycle (``loop.rt_priority``)
     45  the gateway's other threads: Zenoh, telemetry, commands (``loop.rt_priority`` - 5)
-    41  the simulated hardware's frame path: the virtual bus's loop and the rig's frame
-        handling (:data:`FRAME_PATH_ABOVE` over their process's ``--rt-priority``)
+    41  the virtual bus's loop, the wire (:data:`FRAME_PATH_ABOVE` over its ``--rt-priority``);
+        the rig's frame handling stays at its process's priority, level with its heartbeat
+        producers: above them, a flood into the rig would starve its heartbeats (as a real
+        device's timers never are) on a slow machine
     40  the simulated hardware of ``hil demo`` and the fault tests: rig, bus, platform,
         router (``--rt-priority``), because on a lab they are separate devices that do
         not queue behind whatever else this PC runs.
