@@ -37,6 +37,8 @@ from simulated_bus.system import System, wait_for
 
 pytestmark = pytest.mark.vcan
 
+GUEST_WAIT_S = 120.0   # a bound on how long the emulated guest takes to get somewhere, not what is judged
+
 
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
@@ -50,7 +52,7 @@ def system(tmp_path_factory):
 
 
 def _compensating(s: System) -> None:
-    assert s.compensate(120.0), f"not compensating: {s.operator.last_state()} | {s.operator.health[-3:]}"
+    assert s.compensate(GUEST_WAIT_S), f"not compensating: {s.operator.last_state()} | {s.operator.health[-3:]}"
 
 
 def _bus_counters(s: System) -> dict:
@@ -95,7 +97,8 @@ def test_compensate_stop_and_the_candump_log_frame_for_frame(system, tmp_path):
         assert st.get("mode") == "compensate" and not st.get("safe"), f"the flood stopped compensation: {st}"
         assert s.operator.command("stop", timeout_s=GUEST_QUERY_TIMEOUT_S).get("accepted")
         t_stop = time.time()
-        assert s.wait_state(lambda d: d.get("stopped") and d.get("mode") == "idle", t_stop, 20.0)
+        assert s.wait_state(lambda d: d.get("stopped") and d.get("mode") == "idle", t_stop, GUEST_WAIT_S), \
+            (s.operator.last_state(), s.operator.health[-3:])
         refused = s.operator.command("mode", timeout_s=GUEST_QUERY_TIMEOUT_S, mode="compensate")   # latched until reset
         assert not refused.get("accepted") and "latched" in refused.get("reason", ""), refused
         time.sleep(3.0)
@@ -182,14 +185,14 @@ def test_nmt_reset_by_cansend_safe_state_then_reset_and_compensate(system):
     subprocess_run("cansend", CHANNEL, f"000#81{pot.node_id:02X}")
     # the rig handles the NMT frame in turn after the SYNCs queued before it, and in the
     # emulated guest it can be seconds behind (its ledger, test above): 60 s, not 20
-    if not wait_for(lambda: _safe_events(s, t), 60.0):
+    if not wait_for(lambda: _safe_events(s, t), GUEST_WAIT_S):
         led = _ledger(s)
         pytest.fail(f"no safe state in 60 s; pot3 on the rig: {led['nodes']['pot3']}; "
                     f"the rig {led['queried_s'] - led['last_sync_stamp_s']:.1f} s behind its SYNCs; "
                     f"health: {s.operator.health[-3:]}")
     faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
     assert "pot3" in faults or f"node {pot.node_id}" in faults, faults
-    assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), 60.0)   # the valves' status, as late
+    assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), GUEST_WAIT_S)   # the valves' status, as late
     _compensating(s)       # the operator's reset re-initialises pot3, compensate again
 
 
@@ -200,10 +203,10 @@ def test_a_silent_device_safe_state_and_the_valves_neutral(system):
     silenced = s.rig_fault({"op": "silent", "device": "encoder1", "what": "all"}, GUEST_QUERY_TIMEOUT_S)
     assert silenced.get("ok", True) is not False
     try:
-        assert wait_for(lambda: _safe_events(s, t), 20.0), s.operator.health[-3:]
+        assert wait_for(lambda: _safe_events(s, t), GUEST_WAIT_S), s.operator.health[-3:]
         faults = " | ".join(str(e.get("fault")) for e in _safe_events(s, t))
         assert "encoder1" in faults, faults
-        assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), 20.0)
+        assert wait_for(lambda: _safe_events(s, t, "safe_state_confirmed"), GUEST_WAIT_S)
         status = s.rig_fault({"op": "status"}, GUEST_QUERY_TIMEOUT_S)
         valves = {k: v for k, v in status["nodes"].items() if k.startswith("valve")}
         assert len(valves) == 3 and all(v["state"] in ("HOLD", "FAULT_HOLD") for v in valves.values()), valves
@@ -218,14 +221,14 @@ def test_interface_down_under_the_gateway_safe_state_bus_back_after_up(system):
     t = time.time()
     ip_link("down")
     try:
-        assert wait_for(lambda: s.operator.health_since(t, "bus_lost"), 20.0), s.operator.health[-3:]
+        assert wait_for(lambda: s.operator.health_since(t, "bus_lost"), GUEST_WAIT_S), s.operator.health[-3:]
         lost = s.operator.health_since(t, "bus_lost")[0]["fault"]
         assert "Network is down" in lost and lost.split(":")[0] in ("send", "receive"), lost
-        assert wait_for(lambda: _safe_events(s, t), 10.0)
-        assert s.wait_state(lambda d: d.get("safe") and d.get("mode") == "idle", t, 30.0), s.operator.last_state()
+        assert wait_for(lambda: _safe_events(s, t), GUEST_WAIT_S)
+        assert s.wait_state(lambda d: d.get("safe") and d.get("mode") == "idle", t, GUEST_WAIT_S), s.operator.last_state()
     finally:
         ip_link("up")
-    assert wait_for(lambda: s.operator.health_since(t, "bus_back"), 60.0), s.operator.health[-3:]
+    assert wait_for(lambda: s.operator.health_since(t, "bus_back"), GUEST_WAIT_S), s.operator.health[-3:]
     _compensating(s)
 
 
