@@ -368,8 +368,17 @@ class RigRunner:
     def _advance_model(self, now: float) -> None:
         """Whole model steps up to clock time ``now``, the valves' commands held (on the
         machine's clock: under ``_lock``; a lag beyond ``max_lag_s`` is dropped and counted)."""
+        self._step_to(self._step_at(now), now)
+
+    def _step_at(self, now: float) -> int:
+        """The whole model steps from ``_t0`` up to clock time ``now``. Counted with a margin of
+        1e-6 step: the clock's seconds since boot (1e4-1e7 s) carry a rounding error of
+        1e-12-1e-9 s, so a time exactly on a step must not round to the step before."""
+        return int((now - self._t0) / self.model.dt_s + 1e-6)
+
+    def _step_to(self, target: int, now: float) -> None:
+        """The model stepped to step ``target`` (clock time ``now`` for a dropped lag)."""
         dt = self.model.dt_s
-        target = int((now - self._t0) / dt + 1e-9)
         done = self.steps
         if target > done and not self.clock.simulated and (target - done) * dt > self.max_lag_s:
             lag = (target - done) * dt
@@ -500,6 +509,7 @@ class RigRunner:
         valves' watchdogs, the monotonic-to-stamp offset."""
         clock = self.clock
         dt = self.model.dt_s
+        slice_steps = max(1, round(MODEL_SLICE_S / dt))
         try:
             next_tick = clock.monotonic()
             while not self._stop.is_set():
@@ -508,9 +518,9 @@ class RigRunner:
                 if now - (self._t0 + self.steps * dt) > self.max_lag_s:
                     with self._lock:               # too far behind: the lag is dropped, not caught up
                         self._advance_model(now)
-                while self._t0 + (self.steps + 1) * dt <= now - self.tick_s and not self._stop.is_set():
-                    with self._lock:               # a catch-up, in turns
-                        self._advance_model(min(now, self._t0 + self.steps * dt + MODEL_SLICE_S))
+                while self.steps < self._step_at(now - self.tick_s) and not self._stop.is_set():
+                    with self._lock:               # a catch-up, in turns of at least one step
+                        self._step_to(min(self._step_at(now), self.steps + slice_steps), now)
                     while self.responder.answering:
                         clock.sleep(MODEL_YIELD_S)
                 for v in self.valve_nodes:
