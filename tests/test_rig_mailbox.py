@@ -15,6 +15,7 @@ from devices.deviceset import DeviceSet
 from devices.socketcand import SocketcandBus
 from hil.core.params import default_config
 from simulated_bus.rig_runner import RigRunner
+from simulated_bus.system import wait_for
 from simulated_bus.vbus import VirtualBusServer
 
 
@@ -61,9 +62,10 @@ def _cycles(ds: DeviceSet, n: int, period_s: float = 0.004) -> int:
 def test_the_bus_sends_the_armed_answer_at_the_sync_s_end(system) -> None:
     srv, rig, runner, ds = system
     runner.period_s = 0.004                         # the rig predicts the next SYNC from the master's period
+    n = 1 + sum(c["state"] == "raw" for c in srv.stats()["clients"])
     listener = SocketcandBus("vcan0", port=srv.port)
     try:
-        time.sleep(0.05)
+        assert wait_for(lambda: sum(c["state"] == "raw" for c in srv.stats()["clients"]) >= n, 10.0)
         assert _cycles(ds, 60) == 60                 # every TPDO of every cycle, armed or live
         st = runner.fault_status()
         assert st["mailbox"]["arming"] and st["mailbox"]["fired"] > 0

@@ -14,17 +14,30 @@ import pytest
 
 from devices.busload import frame_bits
 from devices.socketcand import FiredFrame, SocketcandBus
+from simulated_bus.system import wait_for
 from simulated_bus.vbus import VirtualBusServer
 from simulated_bus.vbus_client import raw_session
 
 BITRATE = 1_000_000
 
 
+def raw_clients(srv: VirtualBusServer, n: int) -> None:
+    """Wait (bounded) until ``n`` clients are in raw mode on the bus: their frames are heard."""
+    assert wait_for(lambda: sum(c["state"] == "raw" for c in srv.stats()["clients"]) >= n, 10.0), \
+        srv.stats()["clients"]
+
+
+def waiting(srv: VirtualBusServer, n: int) -> None:
+    """Wait (bounded) until the bus holds ``n`` armed frames on vcan0: an arm is in before what follows."""
+    assert wait_for(lambda: srv.stats()["mailboxes"].get("vcan0", {}).get("waiting", 0) == n, 10.0), \
+        srv.stats()["mailboxes"]
+
+
 @pytest.fixture
 def bus_and_clients():
     with VirtualBusServer(port=0, hold_s=0.0, bitrate=BITRATE) as srv:
         buses = [SocketcandBus("vcan0", port=srv.port) for _ in range(3)]     # master, rig, listener
-        time.sleep(0.05)
+        raw_clients(srv, 3)
         try:
             yield srv, buses
         finally:
@@ -47,7 +60,7 @@ def test_armed_frames_leave_at_the_sync_s_end_and_the_armer_hears_it_fired(bus_a
     now = time.time()
     tpdos = [(0x18B, bytes(range(8))), (0x18C, b"\x01\x02"), (0x28B, b"")]
     rig.arm(0x080, now - 1.0, now + 30.0, tpdos)
-    time.sleep(0.05)                                  # the arm is in before the SYNC
+    waiting(srv, 3)                                   # the arm is in before the SYNC
     master.send_many([(0x080, b"")])
     got = recv_n(listener, 4)
     assert [m.arbitration_id for m in got] == [0x080, 0x18B, 0x18C, 0x28B]
@@ -73,7 +86,7 @@ def test_a_window_that_has_passed_sends_nothing_and_one_ahead_waits(bus_and_clie
     now = time.time()
     rig.arm(0x080, now - 2.0, now - 1.0, [(0x18B, b"\x01")])          # passed
     rig.arm(0x080, now + 3600.0, now + 3601.0, [(0x18C, b"\x02")])    # an hour ahead
-    time.sleep(0.05)
+    waiting(srv, 2)
     master.send_many([(0x080, b""), (0x215, b"\x0f\x00\x00\x00")])
     got = recv_n(listener, 2)
     assert [m.arbitration_id for m in got] == [0x080, 0x215]
@@ -83,8 +96,7 @@ def test_a_window_that_has_passed_sends_nothing_and_one_ahead_waits(bus_and_clie
     mb = srv.stats()["mailboxes"]["vcan0"]
     assert (mb["sent"], mb["expired"], mb["waiting"]) == (0, 1, 1)
     rig.disarm(0x080)
-    time.sleep(0.05)
-    assert srv.stats()["mailboxes"]["vcan0"]["waiting"] == 0
+    waiting(srv, 0)
 
 
 def test_a_burst_delivered_together_keeps_each_frame_s_own_end_stamp(bus_and_clients) -> None:
@@ -102,17 +114,20 @@ def test_malformed_arm_lines_are_counted_and_python_can_clients_never_see_fired(
     raw = raw_session("127.0.0.1", srv.port, "vcan0")
     try:
         raw.sendall(b"< arm 080 1 2 18B 0 >< arm 080 2 1 18B 00 >< arm 88888 1 2 18B 00 >< arm 080 x 2 18B 00 >")
-        time.sleep(0.1)
-        me = [c for c in srv.stats()["clients"] if c["state"] == "raw" and c["malformed"]]
-        assert len(me) == 1 and me[0]["malformed"] == 4
+
+        def malformed() -> list[int]:
+            return [c["malformed"] for c in srv.stats()["clients"] if c["state"] == "raw" and c["malformed"]]
+
+        wait_for(lambda: sum(malformed()) >= 4, 10.0)
+        assert malformed() == [4]
     finally:
         raw.close()
     pc = can.Bus(interface="socketcand", host="127.0.0.1", port=srv.port, channel="vcan0")
     try:
-        time.sleep(0.1)
+        raw_clients(srv, 4)
         now = time.time()
         rig.arm(0x080, now - 1.0, now + 30.0, [(0x18B, b"\x01")])
-        time.sleep(0.05)
+        waiting(srv, 1)
         master.send_many([(0x080, b"")])
         seen = []
         end = time.monotonic() + 5.0
@@ -138,7 +153,7 @@ def test_the_bus_measures_sync_to_first_rpdo_from_its_own_stamps(bus_and_clients
     sync = recv_n(rig, 1)[0]
     rig.send_many([(0x18B, bytes(8))])
     recv_n(master, 1)
-    time.sleep(0.01)                                 # no longer back to back with the SYNC
+    time.sleep(0.01)                                 # a gap on the wire after it (a slower machine only widens it)
     master.send_many([(0x215, b"\x0f\x00\x00\x00")])
     got = recv_n(listener, 3)
     assert [m.arbitration_id for m in got] == [0x080, 0x18B, 0x215]
@@ -152,7 +167,7 @@ def test_a_burst_is_delivered_whole_or_in_two_parts_with_the_same_stamps(split: 
     with VirtualBusServer(port=0, hold_s=0.0, bitrate=BITRATE, burst_split=split) as srv:
         a, rx = SocketcandBus("vcan0", port=srv.port), SocketcandBus("vcan0", port=srv.port)
         try:
-            time.sleep(0.05)
+            raw_clients(srv, 2)
             a.send_many([(0x215 + k, bytes(4)) for k in range(3)])
             got = recv_n(rx, 3)
             assert [m.arbitration_id for m in got] == [0x215, 0x216, 0x217]
