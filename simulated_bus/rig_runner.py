@@ -10,21 +10,9 @@ fraction of a millisecond, whatever its firmware does meanwhile):
 
 - each valve's RPDO first brings the model up to the RPDO's end on the wire (its stamp) with
   the commands held until then, then takes effect;
-- once every valve that takes RPDOs has this cycle's, the model is stepped ahead to the next
-  SYNC (the last SYNC's stamp plus the period), the sensors are sampled there and every
-  node's TPDOs are packed and armed in the bus's transmit mailbox
-  (:meth:`devices.socketcand.SocketcandBus.arm`, ``hil bus`` only), valid for half a period
-  either side; the bus sends them at that SYNC's end on its wire, with no round trip to
-  this process, and the SYNC arrives as a :class:`devices.socketcand.FiredFrame`;
-- an answer armed before the rig saw its SYNC but after that SYNC's end on the wire (a slow
-  cycle: the RPDOs late, the machine busy) is sent by the bus the moment the arm arrives,
-  late but before a live answer could be;
-- a SYNC that comes without an answer armed for it (none armed: the first, one after a
-  missed RPDO, a bus that has no mailbox such as kernel vcan or a real socketcand daemon) is
-  answered at once, as before, sampled at its stamp, and
-  the next answer is armed right after it with the commands as they stand (a cycle's RPDOs
-  that come later take effect from the next SYNC): one late cycle does not make the next
-  one late too;
+- once every valve that takes RPDOs has this cycle's, the next SYNC's answer is prepared and
+  armed in the bus's transmit mailbox; a SYNC without its answer armed is answered at once,
+  sampled at its stamp (:mod:`simulated_bus.rig_answer_ahead`);
 - a background thread keeps the model on real time while no cycle steps it (ticks of
   ``tick_s``, :data:`WATCH_S` while the cycle runs) and runs the valves' watchdogs. If the
   model falls more than ``max_lag_s`` behind (a stalled machine), the lag is dropped and
@@ -82,12 +70,12 @@ from devices.bus import EVERY_HEARTBEAT, can_filters, server_closed
 from devices.cia301 import COB_NMT, cob_sdo_rx
 from devices.config import RigConfig
 from devices.deviceset import disconnect, open_bus
-from devices.socketcand import FiredFrame
 from hil.core.clock import WALL, Clock
 from hil.core.params import Config
 from simulated_bus.nodes import build_nodes
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.rig import REST, RigModel
+from simulated_bus.rig_answer_ahead import AnswerAhead, Back, Front
 from simulated_bus.sensors import SENSOR_SEED_OFFSET, SensorModel
 
 __all__ = ["RigRunner", "device_filters"]
@@ -111,10 +99,6 @@ one alone is a stall of the machine, said only if it is as long as :data:`LONG_S
 LONG_STALL_S = 0.25
 """A stall of the rig this long is said at once: its devices are silent for as long (the gateway
 calls a device silent after 100 ms, ``hil demo`` after 300 ms)."""
-
-UNFIRED_GIVE_UP = 50
-"""Armed SYNCs in a row that came without their answer sent, with none ever sent, after which
-the rig stops arming (the bus has no transmit mailbox)."""
 
 MODEL_SLICE_S, MODEL_YIELD_S = 0.0005, 0.0002
 """The model thread's turns (s): it steps for at most MODEL_SLICE_S, and while a SYNC
@@ -175,20 +159,9 @@ class RigRunner:
         self.period_s = 1.0 / rig.gateway.rate_hz
         self.sync_id = rig.gateway.sync_cob_id
         self.report = report
-        self._lock = threading.Lock()      # the model (state, steps, t0): the bus thread and the model thread step it
-        self._arm_lock = threading.Lock()  # arming and emptying the mailbox, one at a time
+        self.lock = threading.Lock()      # the model (state, steps, t0): the bus thread and the model thread step it
         self._wall_off = clock.time() - clock.monotonic()   # monotonic -> the stamps' clock
-        self.arming = False                # the bus has a transmit mailbox and it works (start())
-        self.arms = 0                      # answers armed
-        self.fired = 0                     # SYNCs that came with their armed answer sent
-        self.missed = 0                    # SYNCs armed for that came without it (answered live)
-        self.late = 0                      # of the fired: armed after the SYNC's end, sent late by the bus
-        self.live = 0                      # SYNCs answered live
-        self._unfired = 0
-        self._armed_for: float | None = None     # the SYNC stamp the mailbox's answer is for
-        self._last_sync: float | None = None     # stamp of the last SYNC
-        self._commanded: set = set()             # valves with their command since that SYNC
-        self._last_cmd = -1e9                    # clock.monotonic() of the last valve command
+        self.ahead = AnswerAhead(self)     # the SYNC answer armed ahead (machine's clock)
         self._delays: deque[float] = deque(maxlen=BEHIND_WINDOW)
         self._drops: deque[tuple[float, float]] = deque(maxlen=LAG_DROPS)   # (clock time, lag) of the last drops
         self._delay_n = 0
@@ -196,13 +169,13 @@ class RigRunner:
         self.reports: list[str] = []
         if clock.simulated:
             for v in self.valve_nodes:
-                v.before_command = lambda _stamp: self._advance_model(self.clock.monotonic())
+                v.before_command = lambda _stamp: self.advance_model(self.clock.monotonic())
         else:
             for v in self.valve_nodes:
-                v.before_command = self._before_command
-                v.on_command = self._on_command
+                v.before_command = self.ahead.before_command
+                v.on_command = self.ahead.on_command
             for n in (*self.sensor_nodes, *self.valve_nodes):
-                n.on_change = self._disarm
+                n.on_change = self.ahead.disarm
         self.sim_time_s = 0.0
         self.lag_drops = 0
         self.steps = 0
@@ -233,7 +206,7 @@ class RigRunner:
         """The raw readings of the model as it stands (a simulated clock: read when a SYNC asks,
         once per model step, instead of at every tick): the model is brought up to the SYNC's
         instant first, as a real sensor samples at the SYNC."""
-        self._advance_model(self.clock.monotonic())
+        self.advance_model(self.clock.monotonic())
         if self._raw_at != self.steps:
             self._raw = self._read_raw()
             self._raw_at = self.steps
@@ -254,9 +227,9 @@ class RigRunner:
         self.network.bus = self._bus
         self.network.subscribe(0x000, self._on_nmt)
         if not self.clock.simulated:       # sees each SYNC before canopen routes it, and after
-            self.network.listeners.insert(0, _Front(self))
-            self.network.listeners.append(_Back(self))
-            self.arming = callable(getattr(self._bus, "arm", None))
+            self.network.listeners.insert(0, Front(self.ahead, self.sync_id))
+            self.network.listeners.append(Back(self.ahead, self.sync_id))
+            self.ahead.arming = callable(getattr(self._bus, "arm", None))
         self.network.notifier = self.clock.listen(self._bus, self.network.listeners)   # canopen's connect()
         for n in self.nodes:
             n.node.nmt.send_command(0x81)   # reset: boot-up message
@@ -275,7 +248,7 @@ class RigRunner:
         addressed node (or every node, id 0) resets as a real device does. Any NMT command
         empties the mailbox (a node's state may change what it answers)."""
         if not self.clock.simulated:
-            self._disarm()
+            self.ahead.disarm()
         if len(data) < 2 or data[0] not in _NMT_RESETS:
             return
         for n in self.nodes:
@@ -322,7 +295,7 @@ class RigRunner:
                         bus = None
                     if bus is not None:
                         self._bus = bus
-                        self._armed_for = None
+                        self.ahead.armed_for = None
                         self.network.bus = bus
                         self.network.notifier = self.clock.listen(bus, self.network.listeners)
                         for n in self.nodes:
@@ -345,8 +318,7 @@ class RigRunner:
         return {"nodes": nodes, "link_up": self.link_up, "link_losses": self.link_losses,
                 "reconnects": self.reconnects, "sim_time_s": self.sim_time_s, "lag_drops": self.lag_drops,
                 "sync": self.responder.ledger._asdict(),
-                "mailbox": {"arming": self.arming, "armed": self.arms, "fired": self.fired, "late": self.late,
-                            "missed": self.missed, "live": self.live},
+                "mailbox": self.ahead.status(),
                 "behind_ms": round(self.behind_s * 1e3, 1)}
 
     def _base(self, t_s: float):
@@ -361,11 +333,11 @@ class RigRunner:
         """One tick in virtual time: the model up to now with the valves' commands held, the
         valves' watchdogs."""
         now = self.clock.monotonic()
-        self._advance_model(now)
+        self.advance_model(now)
         for v in self.valve_nodes:
             v.tick(now)
 
-    def _advance_model(self, now: float) -> None:
+    def advance_model(self, now: float) -> None:
         """Whole model steps up to clock time ``now``, the valves' commands held (on the
         machine's clock: under ``_lock``; a lag beyond ``max_lag_s`` is dropped and counted)."""
         self._step_to(self._step_at(now), now)
@@ -399,87 +371,24 @@ class RigRunner:
             self.sim_time_s = target * dt
 
     # ------------------------------------------------------------------ the machine's clock
-    def _mono(self, stamp_s: float) -> float:
+    def mono(self, stamp_s: float) -> float:
         """A frame's stamp (s since the epoch) on the monotonic clock, never later than now."""
         t = stamp_s - self._wall_off
         now = self.clock.monotonic()
         return t if t < now else now
 
-    def _on_sync_frame(self, msg: can.Message) -> None:
-        """A SYNC, before the responder sees it: sent by the mailbox, or to be answered live
-        (the sensors sampled at its stamp)."""
-        stamp = msg.timestamp
-        armed_for, self._armed_for = self._armed_for, None
-        self._commanded.clear()
-        fired = isinstance(msg, FiredFrame)
-        if not fired and armed_for is not None and abs(stamp - armed_for) <= 0.5 * self.period_s:
-            self.late += 1                     # armed before this SYNC was seen, after it ended: the bus sends it late
-            fired = True
-        if fired:
-            self.fired += 1
-            self._unfired = 0
-            self.responder.answered_by_mailbox = True
-            with self._lock:                   # the steps up to now while the wire carries the answer, so that
-                self._advance_model(self.clock.monotonic())   # few are left between the RPDOs and the next SYNC
-        else:
-            self.note_delay(self.clock.time() - stamp)
-            self.live += 1
-            if armed_for is not None:
-                self.missed += 1
-                self._unfired += 1
-                if self._unfired >= UNFIRED_GIVE_UP and not self.fired:
-                    self.arming = False
-                    _log.info("rig: %d armed SYNC answers never sent by the bus: answering every SYNC live",
-                              self._unfired)
-            with self._lock:
-                self._advance_model(self._mono(stamp))
-                self._raw = self._read_raw()
-        self._last_sync = stamp
+    def mono_of(self, stamp_s: float) -> float:
+        """A stamp (s since the epoch) on the monotonic clock, ahead of now or not."""
+        return stamp_s - self._wall_off
 
-    def _before_command(self, stamp_s: float) -> None:
-        """A valve's RPDO: the model up to the RPDO's end on the wire, the old commands held."""
-        self.note_delay(self.clock.time() - stamp_s)
-        with self._lock:
-            self._advance_model(self._mono(stamp_s))
+    def sample_sensors(self) -> None:
+        """The sensors sampled on the model as it stands: the readings the next answer packs."""
+        self._raw = self._read_raw()
 
-    def _on_command(self, valve) -> None:
-        """A valve took its command: once every valve has this cycle's, arm the next answer."""
-        self._commanded.add(valve)
-        self._last_cmd = self.clock.monotonic()
-        if not self.arming or self._last_sync is None or self._armed_for is not None:
-            return
-        if all(v in self._commanded for v in self.valve_nodes if v.takes_rpdo):
-            self._arm_next()
-
-    def _arm_next(self) -> None:
-        """The model to the next SYNC, the sensors sampled there, every node's TPDOs armed."""
-        nxt = self._last_sync + self.period_s
-        t = nxt - self._wall_off
-        if t <= self.clock.monotonic():        # too late: that SYNC is answered live
-            return
-        with self._arm_lock:
-            with self._lock:
-                self._advance_model(t)
-                self._raw = self._read_raw()
-                _senders, out = self.responder.pack()
-            if not out:
-                return
-            half = 0.5 * self.period_s
-            try:
-                self._bus.arm(self.sync_id, nxt - half, nxt + half, out)
-            except Exception:  # noqa: BLE001 - the bus is down: that SYNC (if any) is answered live
-                return
-            self._armed_for = nxt
-            self.arms += 1
-
-    def _disarm(self) -> None:
-        """Empty the mailbox: what a node would answer changed (the next SYNC is answered live)."""
-        with self._arm_lock:
-            if self._armed_for is None or self._bus is None:
-                return
-            self._armed_for = None
-            with contextlib.suppress(Exception):
-                self._bus.disarm(self.sync_id)
+    @property
+    def bus(self) -> can.BusABC | None:
+        """The bus the rig's nodes are on (None while the link is down)."""
+        return self._bus
 
     def note_delay(self, delay_s: float) -> None:
         """How late a frame is handled here after its end on the wire; their median over the
@@ -516,16 +425,16 @@ class RigRunner:
                 now = clock.monotonic()
                 self._wall_off = clock.time() - now
                 if now - (self._t0 + self.steps * dt) > self.max_lag_s:
-                    with self._lock:               # too far behind: the lag is dropped, not caught up
-                        self._advance_model(now)
+                    with self.lock:               # too far behind: the lag is dropped, not caught up
+                        self.advance_model(now)
                 while self.steps < self._step_at(now - self.tick_s) and not self._stop.is_set():
-                    with self._lock:               # a catch-up, in turns of at least one step
+                    with self.lock:               # a catch-up, in turns of at least one step
                         self._step_to(min(self._step_at(now), self.steps + slice_steps), now)
                     while self.responder.answering:
                         clock.sleep(MODEL_YIELD_S)
                 for v in self.valve_nodes:
                     v.tick(now)
-                next_tick += WATCH_S if now - self._last_cmd < 0.1 else self.tick_s
+                next_tick += WATCH_S if now - self.ahead.last_cmd < 0.1 else self.tick_s
                 delay = next_tick - clock.monotonic()
                 if delay > 0:
                     self._stop.wait(delay)
@@ -557,30 +466,3 @@ class RigRunner:
 
     def __exit__(self, *exc) -> None:
         self.stop()
-
-
-class _Back(can.Listener):
-    """After canopen has routed a SYNC answered live: arm the next answer at once."""
-
-    def __init__(self, runner: RigRunner) -> None:
-        self.runner = runner
-        self.sync_id = runner.sync_id
-
-    def on_message_received(self, msg: can.Message) -> None:
-        r = self.runner
-        if (msg.arbitration_id == self.sync_id and not msg.is_extended_id and not isinstance(msg, FiredFrame)
-                and r.arming and r._armed_for is None and r._last_sync == msg.timestamp):
-            r._arm_next()
-
-
-class _Front(can.Listener):
-    """The rig runner's look at each frame before canopen routes it (machine's clock): a SYNC
-    goes to :meth:`RigRunner._on_sync_frame` first."""
-
-    def __init__(self, runner: RigRunner) -> None:
-        self.runner = runner
-        self.sync_id = runner.sync_id
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if msg.arbitration_id == self.sync_id and not msg.is_extended_id:
-            self.runner._on_sync_frame(msg)

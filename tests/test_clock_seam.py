@@ -18,7 +18,7 @@ from hil.core.clock import SimClock, WallClock
 ROOT = Path(__file__).resolve().parents[1]
 SEAM = ("hil/gateway/loop.py", "hil/gateway/mru.py", "hil/core/rt.py", "devices/deviceset.py", "devices/bus.py",
         "devices/one_master.py", "devices/profiles.py", "devices/receive.py", "devices/recorder.py", "devices/startup.py",
-        "simulated_bus/nodes.py", "simulated_bus/sync_responder.py",
+        "simulated_bus/nodes.py", "simulated_bus/sync_responder.py", "simulated_bus/rig_answer_ahead.py",
         "simulated_bus/rig_runner.py", "simulated_bus/wire.py", "simulated_bus/faults.py",
         "simulated_bus/mru_faults.py", "simulated_bus/simbus.py", "hil/tools/sim_system.py")
 TIME_CALLS = {"time", "monotonic", "perf_counter", "sleep"}
