@@ -17,19 +17,32 @@ import selectors
 import socket
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from simulated_bus.vbus_protocol import LineBuffer
 from simulated_bus.wire import Wire
 
-__all__ = ["SEND_COALESCE", "ST_CLOSING", "ST_HI", "ST_OPEN", "ST_RAW", "Channel", "Client", "Fanout"]
+__all__ = ["SEND_COALESCE", "ST_CLOSING", "ST_HI", "ST_OPEN", "ST_RAW", "Channel", "Client", "Fanout", "channel_names"]
 
 SEND_COALESCE = 262144   # join queued chunks up to this size before one send()
 
 #: a connection's states: before ``open``, opened, in rawmode, closed (or closing)
 ST_HI, ST_OPEN, ST_RAW, ST_CLOSING = 0, 1, 2, 3
 _STATE_NAMES = {ST_HI: "handshake", ST_OPEN: "open", ST_RAW: "raw", ST_CLOSING: "closing"}
+
+
+def channel_names(channels: Sequence[str] | str) -> tuple[str, ...]:
+    """The channel names a bus serves (a sequence, or one comma-separated string); raises
+    ValueError naming them if one is empty, has a space or ``<>``, or comes twice."""
+    if isinstance(channels, str):
+        channels = channels.split(",")
+    names = [c.strip() for c in channels]
+    if not names or any(not c or any(ch.isspace() or ch in "<>" for ch in c) for c in names):
+        raise ValueError(f"channel names must be non-empty, without spaces or <>: {names!r}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate channel names: {names!r}")
+    return tuple(names)
 
 
 class Channel:

@@ -39,8 +39,9 @@ from typing import Any
 from hil.core.rt import FRAME_PATH_ABOVE, raise_if_fifo
 from simulated_bus.faults import BusFaults
 from simulated_bus.vbus_client import DEFAULT_BITRATE, DEFAULT_HOST
-from simulated_bus.vbus_fanout import ST_CLOSING, ST_HI, ST_OPEN, ST_RAW, Channel, Client, Fanout
+from simulated_bus.vbus_fanout import ST_CLOSING, ST_HI, ST_OPEN, ST_RAW, Channel, Client, Fanout, channel_names
 from simulated_bus.vbus_faults import FaultRelease
+from simulated_bus.vbus_handshake import on_handshake_line, probe_request
 from simulated_bus.vbus_mailbox import MAILBOX_MAX, arm, disarm, fire
 from simulated_bus.vbus_poll import Poller, set_timer_slack_ns
 from simulated_bus.vbus_protocol import (
@@ -51,12 +52,10 @@ from simulated_bus.vbus_protocol import (
     error_line,
     fault_request,
     frame_line,
-    json_answer,
-    json_request,
     split_segment,
     stamp,
 )
-from simulated_bus.vbus_stats import SNAPSHOT_S, BusStats
+from simulated_bus.vbus_stats import SNAPSHOT_S, BusStats, channel_figures
 from simulated_bus.vbus_wire import BITS, advance_wires, next_wire_due, offer
 from simulated_bus.wire import Wire
 
@@ -67,17 +66,6 @@ DEFAULT_QUEUE_FRAMES = 32768
 DEFAULT_HOLD_S = 0.05
 DEFAULT_BURST_HOLD_S = 0.001   # a burst's first frame waits at most this long for the rest (wire time on)
 RECV_BYTES = 262144      # one recv per readable client per loop turn
-
-
-def _percentiles(probe: Any) -> dict[str, Any]:
-    """A probe's figures, read from another thread than the loop's (a deque changing under the
-    copy is read again)."""
-    for _ in range(5):
-        try:
-            return probe.percentiles_us()
-        except RuntimeError:
-            continue
-    return {}
 
 
 _QUICKACK = getattr(socket, "TCP_QUICKACK", None)   # Linux
@@ -113,13 +101,6 @@ class VirtualBusServer:
                  queue_frames: int = DEFAULT_QUEUE_FRAMES, hold_s: float = DEFAULT_HOLD_S,
                  sndbuf: int | None = None, max_clients: int = 64, wire_time: bool = True,
                  burst_hold_s: float = DEFAULT_BURST_HOLD_S, burst_split: bool = False) -> None:
-        if isinstance(channels, str):
-            channels = [c for c in channels.split(",")]
-        channels = [c.strip() for c in channels]
-        if not channels or any(not c or any(ch.isspace() or ch in "<>" for ch in c) for c in channels):
-            raise ValueError(f"channel names must be non-empty, without spaces or <>: {channels!r}")
-        if len(set(channels)) != len(channels):
-            raise ValueError(f"duplicate channel names: {channels!r}")
         if bitrate <= 0:
             raise ValueError(f"bitrate {bitrate} must be > 0")
         if queue_frames < 1:
@@ -128,7 +109,7 @@ class VirtualBusServer:
             raise ValueError(f"burst_hold_s {burst_hold_s} must be in 0..1 s")
         self.host = host
         self.port = port
-        self.channel_names = tuple(channels)
+        self.channel_names = channel_names(channels)
         self.bitrate = int(bitrate)
         self.queue_frames = int(queue_frames)
         self.hold_s = float(hold_s)
@@ -152,6 +133,8 @@ class VirtualBusServer:
         self._error: BaseException | None = None
         self._release = FaultRelease()
         self._out = Fanout(self.queue_frames, self._close)
+        self._requests = {b"stats": lambda _p: self.stats(), b"fault": self._fault_request,
+                          b"probe": lambda p: probe_request(p, self._channels)}
         self._held: list[Client] = []       # raw clients whose frames are still held
 
     @property
@@ -250,10 +233,7 @@ class VirtualBusServer:
             queue_frames=self.queue_frames, chans=chans, clients=clients, closed=closed,
             wire_drops=sum(ch.wire.drops for ch in self._channels.values() if ch.wire is not None),
             faults=self._release.counters())
-        out["probes"] = {ch.name: _percentiles(ch.probe) for ch in self._channels.values() if ch.probe is not None}
-        out["mailboxes"] = {ch.name: {"sent": ch.armed, "late": ch.late, "expired": ch.expired,
-                                      "waiting": sum(len(b) for b in ch.mailboxes.values())}
-                            for ch in self._channels.values()}
+        out.update(channel_figures(self._channels.values()))
         out["burst_hold_us"] = round(self.burst_hold_s * 1e6, 1)
         out["burst_split"] = self.burst_split
         return out
@@ -424,59 +404,13 @@ class VirtualBusServer:
             self._on_lines(c, parts)
         else:
             for i, p in enumerate(parts):
-                self._on_handshake_line(c, p)
+                on_handshake_line(c, p, self._channels, self._out, self._requests)
                 if c.close_after_flush:
                     return
                 if c.state != ST_HI:        # opened: the rest goes the raw path
                     if c.state in (ST_OPEN, ST_RAW):
                         self._on_lines(c, parts[i + 1:])
                     return
-
-    def _on_handshake_line(self, c: Client, p: bytes) -> None:
-        toks, bad = split_segment(p)
-        c.malformed += bad
-        if toks is None:
-            return
-        cmd = toks[0]
-        if cmd == b"open" and len(toks) == 2:
-            ch = self._channels.get(toks[1])
-            if ch is None:
-                c.malformed += 1
-                self._out.reply(c, error_line(b"unknown channel " + toks[1][:64]))
-                return
-            c.channel = ch
-            c.state = ST_OPEN
-            self._out.reply(c, OK)
-        elif cmd == b"stats" and len(toks) == 1:
-            self._out.reply(c, json_answer(self.stats()))
-            c.close_after_flush = True   # closed once the answer is out
-            c.lines.clear()
-            self._out.flush(c)
-        elif cmd == b"echo" and len(toks) == 1:
-            self._out.reply(c, ECHO)
-        elif cmd == b"probe" and len(toks) >= 2:
-            try:
-                ans = self._set_probe(json_request(p, b"probe"))
-            except (ValueError, UnicodeDecodeError, TypeError, KeyError) as exc:
-                ans = {"ok": False, "error": f"probe: {exc}"}
-            self._out.reply(c, json_answer(ans))
-            c.close_after_flush = True
-            c.lines.clear()
-            self._out.flush(c)
-        elif cmd == b"fault" and len(toks) >= 2:
-            try:
-                obj = fault_request(p)
-            except (ValueError, UnicodeDecodeError) as exc:
-                ans = self._release.refuse(f"command: not JSON: {exc}")
-            else:
-                ans = self._fault_command(obj)
-            self._out.reply(c, json_answer(ans))
-            c.close_after_flush = True
-            c.lines.clear()
-            self._out.flush(c)
-        else:
-            c.malformed += 1
-            self._out.reply(c, error_line(b"unknown command"))
 
     def _on_lines(self, c: Client, parts: list[bytes]) -> None:
         ch = c.channel
@@ -550,22 +484,12 @@ class VirtualBusServer:
         if frames:
             self._out.fanout(c, ch, frames, bits, n_ext)
 
-    def _set_probe(self, obj: Any) -> dict[str, Any]:
-        """``< probe {"channel", "sync_id", "rpdo_ids", "sync_duration_s", "durations_s"} >``: the
-        SYNC -> first RPDO latency of that channel from the bus's own stamps, for every frame
-        delivered from now on (:class:`devices.busload.SyncToRpdo`); ``stats()`` reports it under
-        ``probes``. A listener that would read every frame for it is not needed."""
-        from devices.busload import SyncToRpdo
-
-        ch = self._channels.get(str(obj["channel"]).encode())
-        if ch is None:
-            return {"ok": False, "error": f"probe: unknown channel {obj['channel']!r}"}
-        ch.probe = SyncToRpdo(int(obj["sync_id"]), [int(x) for x in obj["rpdo_ids"]],
-                              float(obj.get("sync_duration_s", 0.0)),
-                              durations_s={int(k): float(v) for k, v in obj.get("durations_s", {}).items()})
-        return {"ok": True, "channel": ch.name}
-
-    def _fault_command(self, obj: Any) -> dict[str, Any]:
+    def _fault_request(self, p: bytes) -> dict[str, Any]:
+        """``< fault {...} >``: a fault rule command (:class:`simulated_bus.vbus_faults.FaultRelease`)."""
+        try:
+            obj = fault_request(p)
+        except (ValueError, UnicodeDecodeError) as exc:
+            return self._release.refuse(f"command: not JSON: {exc}")
         with self._lock:
             load = self._stats.load_last_second(time.monotonic(), self._channels.values(), self.bitrate)
         return self._release.command(obj, self.channel_names, time.monotonic(), load, self.bitrate)

@@ -21,7 +21,7 @@ from typing import Any
 
 from simulated_bus.vbus_fanout import Channel, Client
 
-__all__ = ["CLOSED_KEEP", "SNAPSHOT_KEEP", "SNAPSHOT_S", "BusStats", "format_stats"]
+__all__ = ["CLOSED_KEEP", "SNAPSHOT_KEEP", "SNAPSHOT_S", "BusStats", "channel_figures", "format_stats"]
 
 SNAPSHOT_S = 0.25        # statistics snapshot period
 SNAPSHOT_KEEP = 41       # 10 s of snapshots
@@ -119,6 +119,26 @@ class BusStats:
             "closed_clients": closed,
             "faults": faults,
         }
+
+
+def _percentiles(probe: Any) -> dict[str, Any]:
+    """A probe's figures, read from another thread than the loop's (a deque changing under the
+    copy is read again)."""
+    for _ in range(5):
+        try:
+            return probe.percentiles_us()
+        except RuntimeError:
+            continue
+    return {}
+
+
+def channel_figures(channels: Iterable[Channel]) -> dict[str, Any]:
+    """The report's ``probes`` (each channel's SYNC -> first RPDO figures, where a probe is
+    set) and ``mailboxes`` (frames sent from transmit mailboxes, late, expired, waiting)."""
+    channels = list(channels)
+    return {"probes": {ch.name: _percentiles(ch.probe) for ch in channels if ch.probe is not None},
+            "mailboxes": {ch.name: {"sent": ch.armed, "late": ch.late, "expired": ch.expired,
+                                    "waiting": sum(len(b) for b in ch.mailboxes.values())} for ch in channels}}
 
 
 def format_stats(st: dict[str, Any]) -> str:
