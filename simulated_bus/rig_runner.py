@@ -430,6 +430,7 @@ class RigRunner:
                 while self.steps < self._step_at(now - self.tick_s) and not self._stop.is_set():
                     with self.lock:               # a catch-up, in turns of at least one step
                         self._step_to(min(self._step_at(now), self.steps + slice_steps), now)
+                    clock.sleep(MODEL_YIELD_S)    # the other threads' turn: heartbeats, SDO, frames
                     while self.responder.answering:
                         clock.sleep(MODEL_YIELD_S)
                 for v in self.valve_nodes:
