@@ -14,8 +14,9 @@ from typing import Any
 from hil.control.law import COMPENSATE
 from hil.core.kinematics import tool_point_earth
 from hil.core.signals import INPUTS
+from hil.core.values import json_safe
 
-__all__ = ["json_safe", "state_sample"]
+__all__ = ["state_sample"]
 
 
 def state_sample(loop: Any, now: float, mru4, mru_age_s: float | None = None) -> dict:
@@ -54,12 +55,3 @@ def state_sample(loop: Any, now: float, mru4, mru_age_s: float | None = None) ->
     })
 
 
-def json_safe(obj):
-    """Replace non-finite floats by None, recursively (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    return obj

@@ -19,9 +19,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from hil.core.values import json_safe
 from hil.tools.operability import CSV_COLUMNS, Criteria, boundary_segments, cell_edges, operable_grid
 
-__all__ = ["format_table", "jsonable", "plot_heatmap", "write_outputs"]
+__all__ = ["format_table", "plot_heatmap", "write_outputs"]
 
 
 def plot_heatmap(path: Path, hs_m: Sequence[float], period_s: Sequence[float], rows: Sequence[dict],
@@ -88,14 +89,6 @@ def plot_heatmap(path: Path, hs_m: Sequence[float], period_s: Sequence[float], r
     return drawn
 
 
-def jsonable(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    return x
 
 
 def write_outputs(out: Path, result: dict[str, Any]) -> list[Path]:
@@ -121,7 +114,7 @@ def write_outputs(out: Path, result: dict[str, Any]) -> list[Path]:
     title = (f"Operability: {spec}, {ns} seed{'s' if ns != 1 else ''} x {g['duration_s']:g} s per cell, "
              f"{n_ok}/{len(rows)} cells operable\n{result.get('model', 'the shipped rig and gains')}")
     result["boundary"] = plot_heatmap(p_png, g["hs_m"], g["period_s"], rows, crit, title)
-    p_json.write_text(json.dumps(jsonable(result), indent=1), encoding="utf-8")
+    p_json.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")
     return [p_csv, p_json, p_png]
 
 

@@ -76,9 +76,10 @@ def run(a: argparse.Namespace, executor=None, on_event: Callable[[dict], None] |
     """
     import sys
 
+    from hil.core.values import json_safe
     from hil.tools.executor import DaskExecutor
     from hil.tools.operability import cell_rows, finite_run, grid_configs, parse_grid, run_grid
-    from hil.tools.operability_output import format_table, jsonable, write_outputs
+    from hil.tools.operability_output import format_table, write_outputs
     from hil.tools.progress import ProgressBar
     from hil.tools.tune.command import load_raw
 
@@ -143,7 +144,7 @@ def run(a: argparse.Namespace, executor=None, on_event: Callable[[dict], None] |
     result["wall_s"] = time.perf_counter() - wall0
     failed = sum(1 for s in summaries if not finite_run(s))
     if a.json:
-        print(json.dumps(jsonable(result)))
+        print(json.dumps(json_safe(result)))
         return 0
     say(format_table(result))
     say(f"{sum(1 for r in rows if r['operable'])}/{len(rows)} cells operable; {len(cfgs)} runs in {run_wall:.1f} s "
