@@ -67,6 +67,9 @@ def wait_for(cond: Callable[[], Any], timeout_s: float = 10.0, poll_s: float = 0
 class System:
     """Router, virtual bus, simulated rig, platform and gateway as processes (module docstring)."""
 
+    query_timeout_s = 5.0
+    """How long an operator command waits for the gateway's answer (s): a bound, never judged."""
+
     def __init__(self, tmp_dir: str | Path, rig_name: str = "sys", *, tolerant: bool = True,
                  control: dict[str, dict[str, Any]] | None = None, record_frames: bool = True,
                  watch_bus: bool = True, start_mode: str = "idle", epoch_delay_s: float = 2.0,
@@ -228,20 +231,22 @@ class System:
 
     # ------------------------------------------------------------------ operating it
     def compensate(self, timeout_s: float = 15.0) -> bool:
-        """Reset, then request compensate until accepted (the MRU must be fresh) and wait for it."""
+        """Reset, then request compensate until accepted (the MRU must be fresh) and wait for it;
+        each command waits up to :attr:`query_timeout_s` for its answer."""
         op = self.operator
+        q_s = self.query_timeout_s
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             with contextlib.suppress(TimeoutError):
-                op.command("reset")              # again each try: a fault still present re-latches
-                if op.command("mode", mode="compensate").get("accepted"):
+                op.command("reset", timeout_s=q_s)   # again each try: a fault still present re-latches
+                if op.command("mode", timeout_s=q_s, mode="compensate").get("accepted"):
                     t_ok = time.time()
 
                     def on(t_ok: float = t_ok) -> bool:    # a state published after the acceptance
                         st = op.last_state()
                         return st.get("_rx_s", 0.0) > t_ok + 0.05 and st.get("mode") == "compensate"
 
-                    if wait_for(on, min(2.0, max(0.1, end - time.monotonic()))):
+                    if wait_for(on, min(q_s, max(0.1, end - time.monotonic()))):
                         time.sleep(0.1)
                         st = op.last_state()
                         if st.get("mode") == "compensate" and not st.get("safe"):

@@ -50,12 +50,17 @@ GUEST_SDO_TIMEOUT_S = 10.0
 GUEST_QUERY_TIMEOUT_S = 30.0
 
 
+#: the simulated devices' heartbeat period in the guest (ms; the gateway calls a device silent after
+#: three): the rig's heartbeat threads share one interpreter with its model on an emulated CPU, which
+#: cannot keep the model's real time, and were seen 600 ms late under a cangen flood
+GUEST_DEVICE_HEARTBEAT_MS = 500
+
+
 def _guest(text: str) -> str:
     import re
 
-    from simulated_bus.demo_config import DEMO_DEVICE_HEARTBEAT
-
-    text = re.sub(*DEMO_DEVICE_HEARTBEAT, text)          # device heartbeats 200 ms, as hil demo's
+    text, n = re.subn(r"(?m)^heartbeat_ms = 100\b", f"heartbeat_ms = {GUEST_DEVICE_HEARTBEAT_MS}", text)
+    assert n >= 7, f"rig.toml: {n} device heartbeat_ms = 100 lines, expected one per device"
     # the valves' watchdogs: a guest cycle or heartbeat was seen > 600 ms late (EMCY 0x8130)
     text = re.sub(r"(?m)^setpoint_timeout_ms = \d+", "setpoint_timeout_ms = 2000", text)
     text = re.sub(r"(?m)^consumer_heartbeat_ms = \d+", "consumer_heartbeat_ms = 3000", text)
@@ -94,6 +99,8 @@ def guest_system(*args, **kwargs):
     from simulated_bus.system import System
 
     class GuestSystem(System):
+        query_timeout_s = GUEST_QUERY_TIMEOUT_S
+
         def _cmd(self, name):
             cmd, ready, stop_timeout = super()._cmd(name)
             if "--rt-priority" in cmd:
