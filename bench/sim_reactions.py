@@ -6,7 +6,7 @@ tests/test_sim_faults.py judge), seed 11, the fault at --onset s. Nothing here d
 machine's speed: the figures are the same on every machine, and the script prints them as the
 Markdown rows of the document.
 
-    python bench/sim_reactions.py [--onset 5.5] [--seed 11]
+    python bench/sim_reactions.py [--onset 2.5] [--seed 11]
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def _ms(t_s: float | None, onset_s: float) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--onset", type=float, default=5.5, help="the fault's start (virtual s)")
+    ap.add_argument("--onset", type=float, default=2.5, help="the fault's start (virtual s)")
     ap.add_argument("--seed", type=int, default=11)
     a = ap.parse_args()
     print("| scenario | fault (source) | cycles | safe ms | neutral on the wire ms | excursion mm | base mm |")

@@ -11,7 +11,10 @@ from hil.tools.fault_schedule import Event
 from hil.tools.sim_probe import Excursion, ValveProbe
 from hil.tools.sim_system import SimSystem
 
-CFG = load_config()
+#: the shipped configuration with the platform's ramp-in and the loop's hold -> compensate blend at
+#: 1 s each instead of 5 s and 3 s: every fault starts once both are over, and so the part of each
+#: run before the fault (the same in every test) is short
+CFG = load_config(overrides={"sea": {"ramp_s": 1.0}, "loop": {"ramp_s": 1.0}})
 EPOCH = 1_700_000_000.0
 
 

@@ -6,8 +6,9 @@ rig, the wire at 1 Mbit/s and the MRU feed. Nothing here depends on the machine'
 expectations are exact: the cycle at which the fault is detected (counted from the cycle in
 which it starts), the wire time from which every valve RPDO carries neutral, and the fault
 record. Excursions (the true tool point's largest distance from its target between the fault
-and the safe state) are held to issue 17's bounds (docs/faults.md). Seed 11, fault at t = 5.5 s
-(compensating since 0.1 s, the loop's ramp over by 3.1 s, the platform's ramp-in by 5 s).
+and the safe state) are held to issue 17's bounds (docs/faults.md). Seed 11, fault at t = 2.5 s
+(compensating since 0.1 s, the loop's ramp over by 1.1 s, the platform's ramp-in by 1 s:
+sim_faults_support.CFG).
 """
 
 from __future__ import annotations
@@ -21,11 +22,12 @@ from sim_faults_support import CFG, run_fault
 
 from devices.config import default_rig_config
 from hil.core.errors import ConfigError
+from hil.core.params import load_config
 from hil.tools.fault_schedule import Event, parse_schedule
 from hil.tools.sim_system import SimSystem
 
 N = CFG.loop.missing_cycles_fault          # 50 cycles: a silent input is a fault
-ONSET, RUN = 5.5, 6.5
+ONSET, RUN = 2.5, 3.5
 ENC2, POT3, PRESS2 = 0x18C, 0x18D, 0x28E
 
 
@@ -161,7 +163,8 @@ def test_a_silent_valve_is_the_safe_state_never_confirmed():
 
 # --------------------------------------------------------------------------- determinism
 def _trace(seed: int, schedule=()) -> str:
-    return SimSystem(CFG, seed=seed, schedule=schedule, keep_samples=False).run(1.5)["trace_sha256"]
+    """The trace of 1.5 s with the shipped configuration (as ``hil sim --can`` runs it)."""
+    return SimSystem(load_config(), seed=seed, schedule=schedule, keep_samples=False).run(1.5)["trace_sha256"]
 
 
 def test_the_same_seed_gives_a_bit_identical_trace_and_another_seed_another():
