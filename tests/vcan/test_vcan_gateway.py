@@ -37,11 +37,13 @@ from simulated_bus.system import System, wait_for
 
 pytestmark = [
     pytest.mark.vcan,
-    # Known failure, not fixed yet (2026-12-22): in the emulated guest, with this round's gateway and
-    # rig, the first test's stop is not seen as a state sample within GUEST_WAIT_S and the module's
-    # shared system then stays in the safe state (a cansend reset of pot3 is never seen OPERATIONAL
-    # again), so every test of the module fails with it. Reported as xfail, never as passed; the
-    # devices and kernel modules of the tier pass.
+    # Known failure, not fixed yet (2026-12-22): in the emulated guest the gateway answers a Zenoh
+    # command too late (an "error reply: Timeout" from the router after the flood and the stop) and,
+    # after a cansend NMT reset of pot3, its re-initialisation does not bring pot3 back OPERATIONAL
+    # within GUEST_WAIT_S; the module's shared system then stays in the safe state and every later
+    # test fails with it. The rig's heartbeats under the flood and the operator's command timeouts
+    # were fixed this round (the first test now passes the flood and the stop). Reported as xfail,
+    # never as passed; the devices and kernel modules of the tier pass.
     pytest.mark.xfail(reason="known: the gateway module's stop and NMT-reset recovery fail in the emulated guest "
                              "(2026-12-22); see the module's pytestmark", strict=False),
 ]
