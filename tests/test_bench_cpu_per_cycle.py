@@ -17,7 +17,7 @@ PROCESSES = ("hil run (gateway)", "hil bus (virtual bus)", "hil rig (simulated r
 
 
 def test_cpu_per_cycle_prints_every_process_with_its_floor_and_the_total():
-    r = subprocess.run([sys.executable, "-m", "bench.cpu_per_cycle", "--duration", "6", "--warmup", "3",
+    r = subprocess.run([sys.executable, "-m", "bench.cpu_per_cycle", "--duration", "3", "--warmup", "2",
                         "--floor-cycles", "40", "--floor-repeats", "1"], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     out = r.stdout
