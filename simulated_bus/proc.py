@@ -21,6 +21,7 @@ from collections.abc import Iterator, Sequence
 
 __all__ = ["ChildProcess", "local_ports", "python_cmd", "run_process"]
 
+KILL_WAIT_S = 30.0
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -43,7 +44,10 @@ class ChildProcess:
         return self.proc.poll() is None
 
     def stop(self, timeout: float = 5.0, sig: int = signal.SIGTERM) -> int | None:
-        """Signal (SIGTERM by default), wait up to ``timeout``, then SIGKILL. Returns the exit code."""
+        """Signal (SIGTERM by default), wait up to ``timeout``, then SIGKILL. Returns the exit code.
+
+        After SIGKILL the wait is at least ``KILL_WAIT_S``: the kernel always ends the process, but
+        on a saturated machine reaping it can take longer than a polite stop was given."""
         p = self.proc
         if p.poll() is None:
             with contextlib.suppress(ProcessLookupError):
@@ -53,7 +57,7 @@ class ChildProcess:
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     p.kill()
-                p.wait(timeout)
+                p.wait(max(timeout, KILL_WAIT_S))
         return p.returncode
 
 
