@@ -37,6 +37,7 @@ from hil.core.rt import SIM_PRIORITY
 from hil.link import zenoh_link as zl
 from hil.link.zenoh_session import free_tcp_port, make_config
 from hil.tools.demo_mru import mru_feed_line, mru_feed_summary, start_mru_feed
+from hil.tools.demo_rate import demo_rate_hz, law_step_us, rate_line
 from hil.tools.progress import ProgressBar
 from hil.tools.recording import (
     TIMESERIES_COLUMNS,
@@ -336,6 +337,16 @@ def format_demo_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def choose_rate(interface: str, channel: str) -> dict:
+    """The demo's rate on this machine (:mod:`hil.tools.demo_rate`): the law step's cost, us,
+    the rig file's rate and the rate chosen, Hz."""
+    import tomllib
+
+    rig_rate_hz = float(tomllib.loads(demo_rig_file(29536, interface, channel, None))["gateway"]["rate_hz"])
+    step_us = law_step_us()
+    return {"law_step_us": round(step_us, 2), "rig_rate_hz": rig_rate_hz, "rate_hz": demo_rate_hz(step_us, rig_rate_hz)}
+
+
 def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config: str | None, *,
               interface: str = "socketcand", channel: str = "vcan0", rate_hz: float | None = None,
               bus_port: int | None = None, zenoh_port: int | None = None, write_config: str | None = None,
@@ -344,14 +355,23 @@ def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config:
         print(write_by_hand(write_config, bus_port or 29536, zenoh_port or 7447, config, interface, channel, rate_hz))
         return 0
 
-    def announce(e: DemoEndpoints) -> None:
-        print("\n".join(e.lines()), file=sys.stderr, flush=True)
+    choice, said = None, []
+    if rate_hz is None:                  # the rig file's rate where this machine carries it (hil.tools.demo_rate)
+        choice = choose_rate(interface, channel)
+        if choice["rate_hz"] < choice["rig_rate_hz"]:
+            rate_hz = choice["rate_hz"]
+            said.append(f"hil demo: {rate_line(choice['law_step_us'], rate_hz, choice['rig_rate_hz'])}")
+
+    def announce(e: DemoEndpoints) -> None:      # once the ports are taken: a config error stays one line
+        print("\n".join(said + e.lines()), file=sys.stderr, flush=True)
 
     s = run_demo(duration_s, out_dir, progress, config, interface=interface, channel=channel, rate_hz=rate_hz,
                  bus_port=bus_port, zenoh_port=zenoh_port, announce=announce, dashboard_port=dashboard_port,
                  on_dashboard=lambda url: print(f"hil demo: dashboard {url}", file=sys.stderr, flush=True),
                  mru_format=mru_format,
                  on_rig_trouble=lambda line: print(f"hil demo: {line}", file=sys.stderr, flush=True))
+    if choice is not None:
+        s["rate_choice"] = choice
     print(json.dumps(s) if as_json else format_demo_summary(s))
     if "error" in s:
         behind = f" ({s['rig_behind'][0]})" if s.get("rig_behind") else ""

@@ -20,8 +20,10 @@ def add_arguments(de: argparse.ArgumentParser) -> None:
                     help="python-can interface of the rig and the gateway (default socketcand: the virtual bus, "
                          "`hil bus`; socketcan: kernel SocketCAN, e.g. vcan0, and no bus process)")
     de.add_argument("--channel", default="vcan0", metavar="CH", help="CAN channel (default vcan0)")
-    de.add_argument("--rate", type=float, metavar="HZ", help="SYNC and control rate (default: the rig file's "
-                                                             "500 Hz; e.g. 20 in a slow emulated guest)")
+    de.add_argument("--rate", type=float, metavar="HZ",
+                    help="SYNC and control rate (default: the rig file's 500 Hz where this machine carries it, "
+                         "else 250, 125 or 50 Hz, chosen from the law step's cost and said on the first line; "
+                         "e.g. 20 in a slow emulated guest)")
     de.add_argument("--bus-port", type=int, metavar="P", help="the virtual bus's port on 127.0.0.1 (default: a free one)")
     de.add_argument("--zenoh-port", type=int, metavar="P", help="the Zenoh router's port on 127.0.0.1 "
                                                                 "(default: a free one)")
