@@ -91,3 +91,20 @@ def test_a_given_rate_is_never_changed_nor_measured(monkeypatch, capsys):
     assert calls == [500.0]
     assert "rate_choice" not in capsys.readouterr().out
 
+
+
+def _summary(rate_hz):
+    return {"duration_s": 7.0, "error_rms_mm": 0.2, "error_peak_mm": 0.5, "error_source": "tracker",
+            "heave_rms_mm": 24.0, "error_ratio": 0.009, "min_limit_margin": [0.3, 0.3, 0.08],
+            "spool_saturated_frac": 0.0, "loop_lateness_p99_us": 100.0, "compute_p99_us": 500.0,
+            "overrun_frac": 0.01, "overruns": 1, "cycles": 100, "skipped": 1, "cpu_frac": 0.3,
+            "mru_rate_hz": 100.0, "mru_age_p99_ms": 11.0, "mru_rejected": {}, "faults": [], "out_dir": "x",
+            "bus_frames_s": 2962.0, "bus_load_frac": 0.28,
+            "endpoints": {"rate_hz": rate_hz}}
+
+
+def test_the_summary_says_the_rate_the_loop_ran_at_when_it_is_not_the_rig_files():
+    loop = next(ln for ln in demo.format_demo_summary(_summary(250.0)).splitlines() if ln.startswith("loop "))
+    assert loop.split(None, 1)[1].startswith("250 Hz, lateness p99 100 us")
+    loop = next(ln for ln in demo.format_demo_summary(_summary(None)).splitlines() if ln.startswith("loop "))
+    assert loop.split(None, 1)[1].startswith("lateness p99 100 us")

@@ -307,8 +307,10 @@ def format_demo_summary(s: dict) -> str:
         f"spools saturated       {100 * s['spool_saturated_frac']:.2f} % of telemetry samples",
     ]
     if s.get("loop_lateness_p99_us") is not None:
+        rate_hz = (s.get("endpoints") or {}).get("rate_hz")
+        at = "" if rate_hz is None else f"{rate_hz:g} Hz, "         # said when it is not the rig file's
         lines += [
-            f"loop                   lateness p99 {s['loop_lateness_p99_us']:.0f} us, compute p99 "
+            f"loop                   {at}lateness p99 {s['loop_lateness_p99_us']:.0f} us, compute p99 "
             f"{s['compute_p99_us']:.0f} us, overruns {100 * s['overrun_frac']:.2f} % "
             f"({s['overruns']} of {s['cycles']} cycles, {s['skipped']} deadlines skipped), gateway CPU "
             f"{100 * s['cpu_frac']:.0f} % of a core",
