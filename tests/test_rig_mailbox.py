@@ -46,11 +46,13 @@ def system():
 
 
 def _cycles(ds: DeviceSet, n: int, period_s: float = 0.004) -> int:
-    """``n`` cycles at a slow period (a loaded machine keeps up); returns the complete ones."""
+    """``n`` cycles at a slow period (a loaded machine keeps up); returns the complete ones. After
+    a stall the next SYNC comes at once and the rest a period apart again, never bunched (as the
+    loop skips deadlines): the rig's prediction of the next SYNC holds again one cycle later."""
     complete = 0
     t = time.monotonic()
     for _ in range(n):
-        t += period_s
+        t = max(t + period_s, time.monotonic())
         time.sleep(max(0.0, t - time.monotonic()))
         ds.sync()
         complete += ds.wait(2.0)
@@ -61,20 +63,25 @@ def _cycles(ds: DeviceSet, n: int, period_s: float = 0.004) -> int:
 
 def test_the_bus_sends_the_armed_answer_at_the_sync_s_end(system) -> None:
     srv, rig, runner, ds = system
-    runner.period_s = 0.004                         # the rig predicts the next SYNC from the master's period
+    runner.period_s = 0.02                          # the rig predicts the next SYNC from the master's period:
+    #                                                 valid half a period either side, far beyond a loaded machine's stalls
     n = 1 + sum(c["state"] == "raw" for c in srv.stats()["clients"])
     listener = SocketcandBus("vcan0", port=srv.port)
     try:
         assert wait_for(lambda: sum(c["state"] == "raw" for c in srv.stats()["clients"]) >= n, 10.0)
-        assert _cycles(ds, 60) == 60                 # every TPDO of every cycle, armed or live
+        assert _cycles(ds, 60, runner.period_s) == 60      # every TPDO of every cycle, armed or live
         st = runner.fault_status()
         assert st["mailbox"]["arming"] and st["mailbox"]["fired"] > 0
         assert st["mailbox"]["fired"] + st["mailbox"]["live"] == st["sync"]["syncs"]        # start-up's SYNC: live
         assert st["sync"]["answers"] == st["sync"]["syncs"]
-        frames = []
-        end = time.monotonic() + 1.0                 # what it heard (heartbeats go on: bounded)
-        while time.monotonic() < end and (m := listener.recv(0.2)) is not None:
+        frames = []                                  # what it heard: the 60 SYNCs and the frame after the last
+        syncs, end = 0, time.monotonic() + 60.0      # (heartbeats go on: read by count, bounded in time)
+        while time.monotonic() < end and (m := listener.recv(1.0)) is not None:
             frames.append(m)
+            if syncs >= 60:
+                break
+            syncs += m.arbitration_id == rig.gateway.sync_cob_id
+        assert syncs >= 60, f"the listener heard {syncs} of the 60 SYNCs"
     finally:
         listener.shutdown()
     tpdo_ids = sorted(p.cob_id for d in rig.devices for p in d.tpdos)
