@@ -100,3 +100,54 @@ def test_a_fault_during_a_flood_at_capacity_owes_its_bound_from_the_floods_end()
     latch = {o.onset_s: o.latch_s for o in ex.obligations(events, CFG, RIG) if o.kind == "valve_reset"}
     assert latch[1.1] == pytest.approx(3 * period + 0.2)       # 0.2 s of the flood left at the reset
     assert latch[2.0] == pytest.approx(3 * period)             # after it: the bound itself
+
+
+class _Loop:
+    def __init__(self) -> None:
+        self.faults: list = []
+
+
+class _System:
+    """What Checker reads of a system for the gateway's own joint-limit faults: the loop's
+    fault list and the rig's true state."""
+
+    def __init__(self, q) -> None:
+        self.loop, self.q = _Loop(), list(q)
+
+    def rig_state(self):
+        return self.q
+
+
+def _limit_fault(q2: float):
+    from hil.core.faults import Fault, FaultKind
+
+    return Fault("q2_rad", FaultKind.JOINT_LIMIT, f"q = {q2:.4f} within 0.02 of its limits [0.98, 2.2]", 0.0)
+
+
+def test_a_joint_truly_at_its_limit_is_the_gateway_protecting_the_crane_not_a_failed_recovery():
+    # seed 90004 (hil explore --replay 90004): a compensate at a pose from which the sea's swing
+    # takes q2 to its margin; the gateway's joint-limit safe state then is no failed recovery
+    c = ex.Checker([], CFG, RIG)
+    q_min2, margin2 = CFG.manipulator.q_min[1], CFG.loop.limit_margin[1]
+    s = _System((1.4, q_min2 + margin2 - 0.0002, 0.14))
+    c._note_protective(29.0, s)
+    assert c.protective == [] and not c._faulted_after(28.0, 30.0)
+    s.loop.faults.append(_limit_fault(s.q[1]))
+    c._note_protective(29.002, s)
+    c._note_protective(29.004, s)                  # the same fault, seen again: counted once
+    assert c.protective == [(29.002, "joint 2: q = 0.9998 within 0.02 of its limits [0.98, 2.2]")]
+    assert c._faulted_after(24.5, 30.5) and not c._faulted_after(29.1, 35.0)
+
+
+def test_a_joint_limit_fault_with_the_true_joint_far_from_it_excuses_nothing():
+    c = ex.Checker([], CFG, RIG)
+    s = _System((1.4, 1.6, 0.14))
+    s.loop.faults.append(_limit_fault(0.99))       # what the gateway measured, not where the joint is
+    c._note_protective(29.0, s)
+    assert c.protective == [] and not c._faulted_after(24.5, 30.5)
+    s.loop.faults.clear()                          # a reset clears the loop's list
+    c._note_protective(30.0, s)
+    s.q[1] = CFG.manipulator.q_min[1] + CFG.loop.limit_margin[1]
+    s.loop.faults.append(_limit_fault(s.q[1]))
+    c._note_protective(31.0, s)
+    assert [t for t, _ in c.protective] == [31.0]

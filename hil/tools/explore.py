@@ -20,7 +20,11 @@ Invariants (:class:`Checker`), every control cycle:
   (while compensating steadily) to the safe state, within the bound of docs/faults.md for its kind;
 - ``recovery``: after the faults end, ``reset`` leaves the safe state within RESET_WAIT_S and an
   accepted ``compensate`` is compensating again ``ramp_s`` + 1 s later, the tool point within
-  :data:`RECOVERY_ERROR_M` of its target;
+  :data:`RECOVERY_ERROR_M` of its target. A safe state the gateway enters on its own, for a
+  joint that truly came within ``loop.limit_margin`` of its limit (the rig's state says so, to
+  :data:`LIMIT_CHECK_TOL`), is the gateway protecting the crane, not a failed recovery: a
+  ``compensate`` at a pose from which the sea state's motion needs more range than the joints
+  have ends so on a real rig too. Those are counted (``protective``), not judged;
 - ``cycling``: no exception anywhere and the loop never stops cycling (no cycle stands for more
   than :data:`MAX_CYCLE_GAP_S`, a device-set re-initialisation included);
 - ``accounted``: every frame sent is delivered or counted as dropped by a rule or the wire.
@@ -35,12 +39,13 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field
-from typing import Any
 
 from devices.config import RigConfig
 from devices.pdo import PdoCodec
 from hil.core.clock import WALL
+from hil.core.faults import FaultKind
 from hil.core.params import Config
+from hil.core.signals import JOINTS
 from hil.gateway.loop import COMPENSATE, RESET_WAIT_S
 from hil.tools.fault_schedule import Event
 from hil.tools.sim_probe import ValveProbe
@@ -53,6 +58,7 @@ FIRST_FAULT_S = 5.0          # after the start-up and the compensate ramp
 RECOVERY_ERROR_M = 0.005     # the tool point within this of its target once compensation is back
 MAX_CYCLE_GAP_S = 1.0        # the loop cycles on, whatever its hardware does (virtual s)
 BUS_REOPEN_S = 2.5           # a lost bus is a fault this long for the recovery check: two reopen attempts
+LIMIT_CHECK_TOL = 0.005      # a joint-limit fault is real when the true joint is this close to its margin (rad, m)
 #: the excursion bounds (mm) from the fault to the safe state, by fault kind (docs/faults.md)
 EXCURSION_MM = {"sensor_silent": 1.0, "tpdo_drop_all": 3.0, "wrong_dlc": 2.0, "valve_emcy": 3.0,
                 "valve_reset": 3.0, "bus_down": 3.0}
@@ -237,6 +243,8 @@ class Checker:
         self._next = 0                         # the first obligation of _by_onset not yet live
         self._live: list[tuple[int, Obligation]] = []   # obligations started and not yet judged
         self.cycles = 0
+        self.protective: list[tuple[float, str]] = []   # (t, fault text) of the gateway's own real joint-limit faults
+        self._n_faults = 0                               # the loop's fault list as seen last cycle
         self._valve_watchdog_s = max((d.setpoint_timeout_ms for d in rig.devices if d.profile == "cia408"),
                                      default=0) / 1000.0 + 0.002     # + the rig's tick
 
@@ -262,6 +270,7 @@ class Checker:
         self._t_prev = t
         if self.probe.bad_count:
             self.fail("spool_range", t, self.probe.bad[0])
+        self._note_protective(t, s)
         # the safe state and neutral valves, from each latching fault on
         if loop.safe or loop.stopped:
             if self._safe_since is None:
@@ -346,8 +355,24 @@ class Checker:
                        for p in self.obl if p.kind != "operator_stop")
 
     def _faulted_after(self, t0: float, t1: float) -> bool:
-        """A fault (or a stop) starts, or is still on, between ``t0`` and ``t1``."""
-        return any(o.onset_s <= t1 and o.end_s >= t0 for o in self.obl)
+        """A fault (or a stop) starts, or is still on, between ``t0`` and ``t1``, or the gateway
+        protected a joint at its limit then."""
+        return any(o.onset_s <= t1 and o.end_s >= t0 for o in self.obl) \
+            or any(t0 <= tp <= t1 for tp, _ in self.protective)
+
+    def _note_protective(self, t: float, s: SimSystem) -> None:
+        """Each new fault of the loop's that is a joint at its limit in the rig's true state."""
+        faults = s.loop.faults
+        if len(faults) < self._n_faults:          # cleared by a reset
+            self._n_faults = 0
+        m, margin = self.cfg.manipulator, self.cfg.loop.limit_margin
+        q = s.rig_state()
+        for f in faults[self._n_faults:]:
+            if f.kind is FaultKind.JOINT_LIMIT and f.source in JOINTS:
+                i = JOINTS.index(f.source)
+                if min(q[i] - m.q_min[i], m.q_max[i] - q[i]) <= margin[i] + LIMIT_CHECK_TOL:
+                    self.protective.append((t, f.text))
+        self._n_faults = len(faults)
 
     @staticmethod
     def _accepted(s: SimSystem, t: float) -> bool:
@@ -375,7 +400,7 @@ class SeedResult:
     wall_s: float
     cycles: int
     shrunk: list[Event] | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
+    protective: list[tuple[float, str]] = field(default_factory=list)   # the gateway's own joint-limit safe states
 
 
 def run_seed(cfg: Config, rig: RigConfig, seed: int, events: list[Event] | None = None,
@@ -392,7 +417,8 @@ def run_seed(cfg: Config, rig: RigConfig, seed: int, events: list[Event] | None 
         checker.finish(s)
     except Exception as exc:  # noqa: BLE001 - an exception anywhere is a violation, with its seed
         checker.fail("cycling", s.clock.now_s, f"{type(exc).__name__}: {exc}")
-    return SeedResult(seed, events, checker.violations, span_s, WALL.perf_counter() - w0, checker.cycles)
+    return SeedResult(seed, events, checker.violations, span_s, WALL.perf_counter() - w0, checker.cycles,
+                      protective=checker.protective)
 
 
 def shrink(cfg: Config, rig: RigConfig, seed: int, events: list[Event], invariant: str,

@@ -61,6 +61,8 @@ def run(a: argparse.Namespace) -> int:
     w0 = WALL.perf_counter()
     def told(frac: float, r) -> None:             # one line a seed on stderr, as it ends
         v = r.violations[0].line() if r.violations else "every invariant held"
+        if r.protective:
+            v += f"; {len(r.protective)} joint-limit safe state(s), the gateway protecting the crane"
         print(f"hil explore: seed {r.seed} ({100 * frac:.0f} %): {len(r.events)} events, {v}", file=sys.stderr,
               flush=True)
 
@@ -73,7 +75,8 @@ def run(a: argparse.Namespace) -> int:
     out = {"seeds": len(results), "sim_hours": sim_s / 3600.0, "wall_s": wall_s,
            "sim_hours_per_wall_minute": (sim_s / 3600.0) / (wall_s / 60.0) if wall_s > 0 else math.inf,
            "cycles": sum(r.cycles for r in results), "events": sum(len(r.events) for r in results),
-           "violations": []}
+           "violations": [],
+           "protective": [{"seed": r.seed, "t_s": t, "fault": text} for r in results for t, text in r.protective]}
     for r in found:
         v = r.violations[0]
         entry = {"seed": r.seed, "invariant": v.invariant, "t_s": v.t_s, "detail": v.detail,
@@ -93,7 +96,7 @@ def run(a: argparse.Namespace) -> int:
     else:
         print(f"hil explore: {out['seeds']} seeds, {out['sim_hours']:.3f} simulated h in {wall_s:.1f} s "
               f"({out['sim_hours_per_wall_minute']:.3f} simulated h per wall minute), {out['events']} events, "
-              f"{len(found)} with a violation")
+              f"{len(found)} with a violation, {len(out['protective'])} joint-limit safe states")
         for e in out["violations"]:
             print(f"seed {e['seed']}: {e['invariant']} at t = {e['t_s']:.6f} s: {e['detail']}")
             print(f"  replay: {e['replay']}")
