@@ -8,7 +8,7 @@ import itertools
 import pytest
 
 from hil.tools import demo
-from hil.tools.demo_rate import LAW_US_PER_S_MAX, demo_rate_hz, law_step_us, rate_line
+from hil.tools.demo_rate import LAW_US_PER_S_MAX, demo_rate_hz, law_step_us, missed_line, rate_line
 
 
 @pytest.mark.parametrize(("step_us", "rate_hz"), [(4.0, 500.0), (12.0, 500.0), (12.01, 250.0), (16.6, 250.0),
@@ -108,3 +108,24 @@ def test_the_summary_says_the_rate_the_loop_ran_at_when_it_is_not_the_rig_files(
     assert loop.split(None, 1)[1].startswith("250 Hz, lateness p99 100 us")
     loop = next(ln for ln in demo.format_demo_summary(_summary(None)).splitlines() if ln.startswith("loop "))
     assert loop.split(None, 1)[1].startswith("lateness p99 100 us")
+
+
+def test_a_demo_without_compensation_says_when_the_rigs_answers_missed_their_syncs():
+    # this morning's failing 500 Hz demo (docs/benchmarks.md) and a 250 Hz one that compensated
+    failing = {"sent": 7328, "late": 600, "expired": 11240, "waiting": 0}
+    assert missed_line(failing, 500.0) == ("the simulated rig's answers missed their SYNC for 62 % of their frames "
+                                           "(600 sent late, 11240 expired): the machine is too slow for 500 Hz; "
+                                           "try --rate 250")
+    assert missed_line({"sent": 18200, "late": 1800, "expired": 352, "waiting": 16}, 250.0) == ""
+    assert missed_line(None, 500.0) == "" and missed_line({"sent": 0, "late": 0, "expired": 0}, 500.0) == ""
+
+
+def test_the_demos_last_line_names_the_missed_answers(monkeypatch, capsys):
+    _fake_demo(monkeypatch, 5.0)
+    monkeypatch.setattr(demo, "run_demo", lambda *a, **k: {"error": "no stretch of compensate mode", "out_dir": "x",
+                                                            "bus_mailbox": {"sent": 10, "late": 5, "expired": 85}})
+    assert demo.main_demo(1.0, None, True, False, None) == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last == ("hil demo: the gateway never compensated long enough to measure it (the simulated rig's answers "
+                    "missed their SYNC for 90 % of their frames (5 sent late, 85 expired): the machine is too slow "
+                    "for 500 Hz; try --rate 250)")

@@ -37,7 +37,7 @@ from hil.core.rt import SIM_PRIORITY
 from hil.link import zenoh_link as zl
 from hil.link.zenoh_session import free_tcp_port, make_config
 from hil.tools.demo_mru import mru_feed_line, mru_feed_summary, start_mru_feed
-from hil.tools.demo_rate import demo_rate_hz, law_step_us, rate_line
+from hil.tools.demo_rate import demo_rate_hz, law_step_us, missed_line, rate_line
 from hil.tools.progress import ProgressBar
 from hil.tools.recording import (
     TIMESERIES_COLUMNS,
@@ -376,7 +376,9 @@ def main_demo(duration_s: float, out_dir, as_json: bool, progress: bool, config:
         s["rate_choice"] = choice
     print(json.dumps(s) if as_json else format_demo_summary(s))
     if "error" in s:
-        behind = f" ({s['rig_behind'][0]})" if s.get("rig_behind") else ""
+        ran_hz = rate_hz if rate_hz is not None else choice["rig_rate_hz"]
+        why = s["rig_behind"][0] if s.get("rig_behind") else missed_line(s.get("bus_mailbox"), ran_hz)
+        behind = f" ({why})" if why else ""
         print(f"hil demo: the gateway never compensated long enough to measure it{behind}", file=sys.stderr)
         return 1
     return 0

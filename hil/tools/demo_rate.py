@@ -21,7 +21,8 @@ import math
 import statistics
 import time
 
-__all__ = ["LAW_US_PER_S_MAX", "RATE_DIVISORS", "demo_rate_hz", "law_step_us", "rate_line"]
+__all__ = ["LAW_US_PER_S_MAX", "MISSED_SHARE_TOO_SLOW", "RATE_DIVISORS", "demo_rate_hz", "law_step_us", "missed_line",
+           "rate_line"]
 
 RATE_DIVISORS = (1, 2, 4, 10)
 """The demo's loop rates are the rig file's divided by these (500 Hz: 500, 250, 125, 50 Hz)."""
@@ -30,6 +31,13 @@ LAW_US_PER_S_MAX = 6000.0
 """Law-step time per second of loop, us/s, up to which the demo's six processes keep their rate
 on two cores: a 12 us step at 500 Hz. The demo held 500 Hz with steps of 4-10 us and lost it
 at 17-23 us, where 250 Hz held (docs/benchmarks.md, 'The demo's rate on a slow machine')."""
+
+
+MISSED_SHARE_TOO_SLOW = 0.3
+"""Share of the rig's armed answer frames that the bus sent late or let expire above which a
+demo without compensation is the machine's doing: the failing 500 Hz demos of
+docs/benchmarks.md ('The demo's rate on a slow machine') missed 62 % and 89 %, a 250 Hz demo that
+compensated 11 %."""
 
 
 def law_step_us(steps: int = 400, repeats: int = 5, clock=time.perf_counter) -> float:
@@ -78,3 +86,18 @@ def rate_line(step_us: float, rate_hz: float, rig_rate_hz: float) -> str:
     return (f"this machine takes {step_us:.1f} us per law step, too slow for {rig_rate_hz:g} Hz "
             f"(at most {LAW_US_PER_S_MAX / rig_rate_hz:.0f} us); running at {rate_hz:g} Hz "
             f"(give --rate {rig_rate_hz:g} to insist)")
+
+
+def missed_line(mailbox: dict | None, rate_hz: float) -> str:
+    """Why a demo never compensated, when the bus's mailbox counts say the simulated rig's
+    answers missed their SYNCs (``sent``, ``late``, ``expired`` frames: ``hil bus``'s figures);
+    "" when they do not say so."""
+    if not mailbox:
+        return ""
+    sent, late, expired = (int(mailbox.get(k) or 0) for k in ("sent", "late", "expired"))
+    total = sent + late + expired
+    if total == 0 or (late + expired) / total <= MISSED_SHARE_TOO_SLOW:
+        return ""
+    return (f"the simulated rig's answers missed their SYNC for {100 * (late + expired) / total:.0f} % of their "
+            f"frames ({late} sent late, {expired} expired): the machine is too slow for {rate_hz:g} Hz; "
+            f"try --rate {rate_hz / 2:g}")
