@@ -53,5 +53,3 @@ def state_sample(loop: Any, now: float, mru4, mru_age_s: float | None = None) ->
         "mru_filter": loop.mru.counters(),
         **(loop.extra_telemetry() if loop.extra_telemetry is not None else {}),
     })
-
-

@@ -89,8 +89,6 @@ def plot_heatmap(path: Path, hs_m: Sequence[float], period_s: Sequence[float], r
     return drawn
 
 
-
-
 def write_outputs(out: Path, result: dict[str, Any]) -> list[Path]:
     """``operability.csv``, ``operability.json``, ``operability.png`` into ``out`` (created)."""
     out = Path(out)
