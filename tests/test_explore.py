@@ -22,6 +22,7 @@ from hil.tools.fault_schedule import parse_schedule
 CFG = load_config()
 RIG = default_rig_config()
 SPAN = 24.0
+SHRINK_SPAN = 12.0                 # the shrinking test: a try that no longer violates runs to its end
 
 
 def test_schedules_are_seeded_cover_the_fault_kinds_and_parse_back():
@@ -48,15 +49,15 @@ def test_a_gateway_that_does_not_latch_is_found_replayed_and_shrunk(monkeypatch)
     from hil.gateway.loop import ControlLoop
 
     monkeypatch.setattr(ControlLoop, "_enter_safe", lambda self, fault, others=(): None)
-    seed = next(s for s in range(50) if any(o.latch_s for o in ex.obligations(ex.random_schedule(s, RIG, SPAN),
+    seed = next(s for s in range(50) if any(o.latch_s for o in ex.obligations(ex.random_schedule(s, RIG, SHRINK_SPAN),
                                                                               CFG, RIG)))
-    r = ex.run_seed(CFG, RIG, seed, span_s=SPAN, stop_on="latch")
+    r = ex.run_seed(CFG, RIG, seed, span_s=SHRINK_SPAN, stop_on="latch")
     assert r.violations and r.violations[0].invariant == "latch"
-    again = ex.run_seed(CFG, RIG, seed, span_s=SPAN, stop_on="latch")
+    again = ex.run_seed(CFG, RIG, seed, span_s=SHRINK_SPAN, stop_on="latch")
     assert [v.line() for v in again.violations] == [v.line() for v in r.violations]     # the replay is exact
-    small = ex.shrink(CFG, RIG, seed, r.events, "latch", SPAN, max_runs=3)
+    small = ex.shrink(CFG, RIG, seed, r.events, "latch", SHRINK_SPAN, max_runs=3)
     assert len(small) < len(r.events)
-    assert any(v.invariant == "latch" for v in ex.run_seed(CFG, RIG, seed, small, SPAN, stop_on="latch").violations)
+    assert any(v.invariant == "latch" for v in ex.run_seed(CFG, RIG, seed, small, SHRINK_SPAN, stop_on="latch").violations)
 
 
 def test_a_spool_command_out_of_range_on_the_wire_is_found(monkeypatch):
