@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from functools import reduce
 
 import numpy as np
 import pytest
@@ -134,6 +135,50 @@ def test_each_format_goes_from_the_platform_through_the_bridge_to_zenoh(zenoh_cl
         truth = motion.sample(np.array(t) - epoch)
         assert np.max(np.abs(heave - truth.heave_m)) < 1e-5
         assert np.max(np.abs(pitch - truth.pitch_rad)) < 1e-6
+
+
+# --------------------------------------------------------------------------- bad input, as a real process
+def _nmea(body: str) -> bytes:
+    """A sentence with its checksum, computed here (XOR of the bytes between $ and *)."""
+    return f"${body}*{reduce(lambda a, c: a ^ c, body.encode(), 0):02X}\r\n".encode()
+
+
+def test_a_stream_with_bad_input_publishes_exactly_its_good_samples(zenoh_client):
+    """Datagrams with a bad checksum, a truncated or unknown sentence and values out of range
+    between six good ones, into ``hil mru-bridge`` over UDP: exactly the six reach Zenoh, in order,
+    the rest are counted by reason in its summary, and a health event names the rejects."""
+    port, session = zenoh_client
+    rig = "mb-bad-input"
+    keys = zl.Keys(rig)
+    got = _Collector()
+    subs = [zl.Subscriber(session, keys.mru, got.mru), zl.Subscriber(session, keys.health, got.event)]
+    good = [_nmea(f"PSXN,23,0.{i},1.0,10.0,-0.0{i}") for i in range(6)]
+    bad = [good[0].replace(b"0.0,1.0", b"0.9,1.0"),            # checksum
+           good[1][:14] + b"\r\n",                             # truncated
+           _nmea("GPZDA,1,2,3"),                                # unknown
+           _nmea("PSXN,23,0,89.0,0,0"),                         # range: beyond mru.pitch_max_rad
+           _nmea("PSXN,23,0,1.0,0,-9.5")]                       # range: beyond mru.heave_max_m
+    udp = ("127.0.0.1", free_udp_port())
+    z = ["--zenoh-port", str(port), "--rig-name", rig]
+    try:
+        with run_process(python_cmd("-m", "hil", "mru-bridge", "--format", "psxn23", "--udp", f"{udp[0]}:{udp[1]}",
+                                    "--json", *z), r"hil mru-bridge: reading", start_timeout=60.0) as bridge:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+                for g, x in zip(good, bad + [b""]):              # the last datagram is good: when its sample
+                    for d in (g, x):                             # is here, every one before it was read
+                        if d:
+                            tx.sendto(d, udp)
+            assert wait_for(lambda: len(got.samples) >= len(good), 60.0), bridge.lines[-5:]
+            assert wait_for(lambda: any(h.get("event") == "mru_bridge_rejecting" for h in got.health), 30.0)
+        lines = list(bridge.lines)
+    finally:
+        for s in subs:
+            s.close()
+    summary = next(json.loads(line) for line in reversed(lines) if line.startswith("{"))
+    assert summary["published"] == len(got.samples) == len(good)
+    assert summary["rejected"] == {"checksum": 1, "truncated": 1, "unknown": 1, "range": 2}
+    assert [s["heave_m"] for s in got.samples] == [pytest.approx(i / 100) for i in range(6)]    # heave up
+    assert [s["seq"] for s in got.samples] == sorted(s["seq"] for s in got.samples)
 
 
 # --------------------------------------------------------------------------- the whole demo through the bridge
