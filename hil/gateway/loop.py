@@ -383,7 +383,7 @@ class ControlLoop:
             self._finish_reset(fault, now)
         elif fault is not None and not self.safe:
             self._enter_safe(fault, m.faults)
-        finite = all(x - x == 0.0 for x in v[:9])  # every input has had a good value
+        finite = not deg or all(x - x == 0.0 for x in v[:9])   # every input has had a good value
         if self.mode == COMPENSATE and self.mru.age(now, now_mono) > self.mru.limits.max_predict_s:
             self.mru_degraded += 1                     # the reference no longer predicted: degraded
         else:

@@ -83,7 +83,7 @@ def run_sim(cfg: Config, progress: Callable[[float], None] | None = None) -> Sim
     wall0 = time.perf_counter()
     stats = loop.run((n_cycles + 1) * period_s)          # from t = -period: the wait for the first deadline, n cycles
     wall = time.perf_counter() - wall0
-    rows = rec.rows[:rec.k]
+    rows = np.array(rec.rows, dtype=float).reshape(-1, len(COLUMNS))
     summary = summarize(rows, m.q_min, m.q_max)
     summary["realtime_factor"] = summary["duration_s"] / wall if wall > 0 else float("inf")
     summary["wall_s"] = wall
@@ -102,7 +102,8 @@ class _Recorder(SimHardware):
                  progress: Callable[[float], None] | None) -> None:
         super().__init__(cfg, clock=clock)
         self.loop: ControlLoop | None = None
-        self.rows = np.empty((n_cycles, len(COLUMNS)))
+        self.rows: list[tuple[float, ...]] = []       # one row of COLUMNS per cycle (an array at the end)
+        self.n_cycles = n_cycles
         self.k = 0
         self.target = (0.0, 0.0)
         self._progress = progress
@@ -122,7 +123,7 @@ class _Recorder(SimHardware):
             self.offer_mru(self.t_s)
 
     def write(self, u: tuple[float, float, float], active: bool) -> None:
-        if not self._wrote and self.k < len(self.rows):
+        if not self._wrote and self.k < self.n_cycles:
             t = self.t_s
             (h, hd, ph, phd), _ = self.motion(t)
             x = self.x
@@ -132,11 +133,11 @@ class _Recorder(SimHardware):
             law = self.loop.law
             xr = law.x_ref if active else (math.nan, math.nan)
             tx, ty = self.target
-            self.rows[self.k] = (t, h, hd, ph, phd, *x[0:12], cmd[0], cmd[1], cmd[2], x[12], x[13], x[14],
-                                 xe, ye, xe - tx, ye - ty, xr[0], xr[1])
+            self.rows.append((t, h, hd, ph, phd, *x[0:12], cmd[0], cmd[1], cmd[2], x[12], x[13], x[14],
+                              xe, ye, xe - tx, ye - ty, xr[0], xr[1]))
             self.k += 1
             if self._progress is not None and self.k % self._per_progress == 0:
-                self._progress(self.k / len(self.rows))
+                self._progress(self.k / self.n_cycles)
         super().write(u, active)
 
 
