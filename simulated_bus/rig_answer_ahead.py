@@ -10,6 +10,13 @@ answered live (sampled at its stamp) and the next answer is armed right after it
 node would answer changing, or any NMT command, empties the mailbox. A bus without a
 mailbox (kernel vcan, a real socketcand daemon) is noticed after :data:`UNFIRED_GIVE_UP`
 SYNCs and every SYNC is answered live from then on.
+
+The rig judges each SYNC it answered by when its answer went out: a mailbox answer armed
+after its SYNC ended (the bus sent it late), or a live answer sent more than half a period
+after its SYNC (a real device answers in a fraction of a millisecond), missed its SYNC. Over
+:data:`MISSED_WINDOW` answered SYNCs, a share missed above :data:`MISSED_SHARE_TOO_SLOW` says
+the machine is too slow for the rate (:meth:`Rig.answers_missed`), which the gateway would
+otherwise see only as late TPDOs from a device.
 """
 
 from __future__ import annotations
@@ -24,13 +31,22 @@ import can
 from devices.socketcand import FiredFrame
 from hil.core.clock import Clock
 
-__all__ = ["UNFIRED_GIVE_UP", "AnswerAhead"]
+__all__ = ["MISSED_SHARE_TOO_SLOW", "MISSED_WINDOW", "UNFIRED_GIVE_UP", "AnswerAhead"]
 
 _log = logging.getLogger("simulated_bus.rig_runner")
 
 UNFIRED_GIVE_UP = 50
 """Armed SYNCs in a row that came without their answer sent, with none ever sent, after which
 the rig stops arming (the bus has no transmit mailbox)."""
+
+MISSED_WINDOW = 1000
+"""Answered SYNCs over which the share missed is judged: 2 s at 500 Hz, so that one
+stall of the machine (35-300 ms on these VMs: docs/benchmarks.md) is at most 15 % of it."""
+
+MISSED_SHARE_TOO_SLOW = 0.3
+"""Above this share of missed answers the machine is too slow for the rate: demos that never
+compensated missed 62 % and 89 %, one at half the rate that compensated 11 % (docs/benchmarks.md,
+"The demo's rate on a slow machine")."""
 
 
 class Rig(Protocol):
@@ -54,6 +70,8 @@ class Rig(Protocol):
 
     def note_delay(self, delay_s: float) -> None: ...
 
+    def answers_missed(self, share: float, syncs: int) -> None: ...
+
 
 class AnswerAhead:
     """Arms the rig's next SYNC answer in the bus's mailbox and counts how SYNCs were answered."""
@@ -68,6 +86,11 @@ class AnswerAhead:
         self.late = 0                      # of the fired: armed after the SYNC's end, sent late by the bus
         self.live = 0                      # SYNCs answered live
         self.unfired = 0                   # armed SYNCs in a row that came without their answer
+        self.too_late = 0                  # SYNCs whose answer could not be armed before they came
+        self._answered = 0                 # this window: SYNCs answered (MISSED_WINDOW)
+        self._missed = 0                   # of them: answered late
+        self._answers_seen = 0             # the responder's answer count at the last SYNC judged
+        self._judged: float | None = None  # stamp of the SYNC judged as the mailbox's (on_sync)
         self.armed_for: float | None = None      # the SYNC stamp the mailbox's answer is for
         self.last_sync: float | None = None      # stamp of the last SYNC
         self.commanded: set = set()              # valves with their command since that SYNC
@@ -76,7 +99,24 @@ class AnswerAhead:
     def status(self) -> dict:
         """The counters, as the rig's fault status reports them under ``mailbox``."""
         return {"arming": self.arming, "armed": self.arms, "fired": self.fired, "late": self.late,
-                "missed": self.missed, "live": self.live}
+                "missed": self.missed, "too_late": self.too_late, "live": self.live}
+
+    def _tally(self, missed: bool) -> None:
+        """One SYNC answered; a window's share missed above the bound is said."""
+        self._answered += 1
+        self._missed += missed
+        if self._answered >= MISSED_WINDOW:
+            share = self._missed / self._answered
+            self._answered = self._missed = 0
+            if share > MISSED_SHARE_TOO_SLOW:
+                self.runner.answers_missed(share, MISSED_WINDOW)
+
+    def after_sync(self, msg: can.Message) -> None:
+        """A SYNC after the responder saw it: a live answer judged by when it went out."""
+        led = self.runner.responder.ledger
+        answered, self._answers_seen = led.answers != self._answers_seen, led.answers
+        if answered and self._judged != msg.timestamp and led.last_sync_stamp_s == msg.timestamp:
+            self._tally(led.last_answer_s - msg.timestamp > 0.5 * self.runner.period_s)
 
     def on_sync(self, msg: can.Message) -> None:
         """A SYNC, before the responder sees it: sent by the mailbox, or to be answered live
@@ -86,10 +126,13 @@ class AnswerAhead:
         armed_for, self.armed_for = self.armed_for, None
         self.commanded.clear()
         fired = isinstance(msg, FiredFrame)
-        if not fired and armed_for is not None and abs(stamp - armed_for) <= 0.5 * r.period_s:
+        late = not fired and armed_for is not None and abs(stamp - armed_for) <= 0.5 * r.period_s
+        if late:
             self.late += 1                     # armed before this SYNC was seen, after it ended: the bus sends it late
             fired = True
         if fired:
+            self._tally(late)
+            self._judged = stamp
             self.fired += 1
             self.unfired = 0
             r.responder.answered_by_mailbox = True
@@ -133,6 +176,7 @@ class AnswerAhead:
         nxt = self.last_sync + r.period_s
         t = r.mono_of(nxt)
         if t <= r.clock.monotonic():           # too late: that SYNC is answered live
+            self.too_late += 1
             return
         with self.lock:
             with r.lock:
@@ -174,7 +218,7 @@ class Front(can.Listener):
 
 
 class Back(can.Listener):
-    """After canopen has routed a SYNC answered live: arm the next answer at once."""
+    """After canopen has routed a SYNC: judge a live answer's time; arm the next answer at once."""
 
     def __init__(self, ahead: AnswerAhead, sync_id: int) -> None:
         self.ahead = ahead
@@ -182,6 +226,8 @@ class Back(can.Listener):
 
     def on_message_received(self, msg: can.Message) -> None:
         a = self.ahead
-        if (msg.arbitration_id == self.sync_id and not msg.is_extended_id and not isinstance(msg, FiredFrame)
-                and a.arming and a.armed_for is None and a.last_sync == msg.timestamp):
+        if msg.arbitration_id != self.sync_id or msg.is_extended_id:
+            return
+        a.after_sync(msg)
+        if not isinstance(msg, FiredFrame) and a.arming and a.armed_for is None and a.last_sync == msg.timestamp:
             a.arm_next()

@@ -23,7 +23,9 @@ When the rig cannot keep up (the median delay between a frame's end on the wire 
 handling here above a period, or model lag dropped :data:`LAG_DROPS` times within
 :data:`LAG_DROPS_WINDOW_S`) it says so, once and again whenever it
 doubles: "simulated rig 120 ms behind real time: the machine is too slow for 500 Hz; use
---rate" (``report``, else a warning on this module's logger). A node whose answer changes
+--rate" (``report``, else a warning on this module's logger); and once when its armed answers
+miss their SYNCs while the model keeps up (:mod:`simulated_bus.rig_answer_ahead`): "simulated
+rig behind real time: its answers missed 62 % of the last 1000 SYNCs: ...". A node whose answer changes
 (silenced, reset, an internal fault) and any NMT command empty the mailbox: the next SYNC is
 answered live. The platform motion, if given, drives the base: at the simulation time, or,
 with ``epoch_s``, at the wall-clock time since that epoch (the step's own time), the clock
@@ -167,6 +169,7 @@ class RigRunner:
         self._delay_n = 0
         self.behind_s = 0.0                # the worst delay behind real time reported
         self.reports: list[str] = []
+        self._said_missed = False          # answers_missed has spoken
         if clock.simulated:
             for v in self.valve_nodes:
                 v.before_command = lambda _stamp: self.advance_model(self.clock.monotonic())
@@ -401,12 +404,24 @@ class RigRunner:
             if med > max(self.period_s, 0.002):
                 self._behind(med)
 
+    def answers_missed(self, share: float, syncs: int) -> None:
+        """The answer ahead missed ``share`` of the last ``syncs`` SYNCs it owed an answer: said
+        once (the model may keep up while the answers do not: what the gateway sees as late TPDOs)."""
+        if self._said_missed:
+            return
+        self._said_missed = True
+        self._say(f"simulated rig behind real time: its answers missed {100 * share:.0f} % of the last {syncs} "
+                  f"SYNCs: the machine is too slow for {self.rig.gateway.rate_hz:g} Hz; use --rate")
+
     def _behind(self, lag_s: float) -> None:
         if lag_s < 2.0 * self.behind_s:
             return
         self.behind_s = lag_s
-        text = (f"simulated rig {lag_s * 1e3:.0f} ms behind real time: the machine is too slow for "
-                f"{self.rig.gateway.rate_hz:g} Hz; use --rate")
+        self._say(f"simulated rig {lag_s * 1e3:.0f} ms behind real time: the machine is too slow for "
+                  f"{self.rig.gateway.rate_hz:g} Hz; use --rate")
+
+    def _say(self, text: str) -> None:
+        """A line of trouble: to ``report``, else a warning on this module's logger."""
         self.reports.append(text)
         if self.report is not None:
             self.report(text)

@@ -144,3 +144,103 @@ def test_the_rig_says_once_when_it_falls_behind_real_time_and_again_when_twice_a
         assert runner.fault_status()["behind_ms"] == 300.0
     finally:
         bus.shutdown()
+
+
+class _AheadRig:
+    """What AnswerAhead needs of the rig, on a clock stepped by hand: each SYNC's answer is set
+    by the test (the responder's ledger), and what the rig says is recorded."""
+
+    def __init__(self) -> None:
+        import threading
+        from types import SimpleNamespace
+
+        from hil.core.clock import SimClock
+        from simulated_bus.sync_responder import SyncLedger
+
+        self.clock = SimClock()
+        self.lock = threading.Lock()
+        self.period_s = 0.002
+        self.sync_id = 0x080
+        self.responder = SimpleNamespace(answered_by_mailbox=False, ledger=SyncLedger(), pack=lambda: ((), ()))
+        self.valve_nodes = ()
+        self.bus = None
+        self.said: list[tuple[float, int]] = []
+
+    def advance_model(self, now: float) -> None: ...
+
+    def mono(self, stamp_s: float) -> float:
+        return stamp_s
+
+    def mono_of(self, stamp_s: float) -> float:
+        return stamp_s
+
+    def sample_sensors(self) -> None: ...
+
+    def note_delay(self, delay_s: float) -> None: ...
+
+    def answers_missed(self, share: float, syncs: int) -> None:
+        self.said.append((share, syncs))
+
+
+def _syncs(ahead, rig, outcomes: str) -> None:
+    """One SYNC per letter, through the rig's listeners (Front, the responder, Back): f its armed
+    answer sent by the bus at its end, l armed after it ended (the bus sends it late), q answered
+    live 0.4 ms after it, s answered live 1.2 ms after it (over half the 2 ms period), x nothing
+    to answer."""
+    import can
+
+    from devices.socketcand import FiredFrame
+    from simulated_bus.rig_answer_ahead import Back, Front
+
+    front, back = Front(ahead, rig.sync_id), Back(ahead, rig.sync_id)
+    for o in outcomes:
+        stamp = rig.clock.now_s = rig.clock.now_s + rig.period_s
+        ahead.armed_for = stamp if o in "fl" else None
+        cls = FiredFrame if o == "f" else can.Message
+        msg = cls(timestamp=stamp, arbitration_id=rig.sync_id, is_extended_id=False, data=b"")
+        front.on_message_received(msg)
+        led = rig.responder.ledger._replace(syncs=rig.responder.ledger.syncs + 1, last_sync_stamp_s=stamp)
+        if o != "x":                                          # the responder: answered (by the mailbox, or live)
+            lag = {"q": 0.0004, "s": 0.0012}.get(o, 0.0)
+            led = led._replace(answers=led.answers + 1, last_answer_s=stamp + lag)
+        rig.responder.ledger = led
+        rig.responder.answered_by_mailbox = False
+        back.on_message_received(msg)
+
+
+def test_the_rig_says_when_its_answers_miss_their_syncs_over_a_window() -> None:
+    from simulated_bus.rig_answer_ahead import MISSED_SHARE_TOO_SLOW, MISSED_WINDOW, AnswerAhead
+
+    w = MISSED_WINDOW
+    bound = round(MISSED_SHARE_TOO_SLOW * w)                 # 300 of 1000
+    rig = _AheadRig()
+    ahead = AnswerAhead(rig)
+    ahead.arming = True
+    _syncs(ahead, rig, "x" * 400)                            # nothing answered: nothing judged
+    half = bound // 2
+    _syncs(ahead, rig, "f" * (w - bound - 100) + "q" * 100 + "l" * half + "s" * half)   # at the bound: not above
+    assert rig.said == []
+    assert ahead.status()["late"] == half
+    _syncs(ahead, rig, "fq" * ((w - bound - 2) // 2) + "ls" * (half + 1))               # two more: above it
+    assert rig.said == [((bound + 2) / w, w)]
+    _syncs(ahead, rig, "s" * (w - 1))                        # a window not yet full: nothing
+    assert len(rig.said) == 1
+
+
+def test_the_rig_says_once_that_its_answers_miss_their_syncs() -> None:
+    import can
+
+    from tests.helpers import new_channel, virtual_rig
+
+    said: list[str] = []
+    rig = virtual_rig(new_channel("missed"))
+    bus = can.Bus(interface="virtual", channel=rig.bus.channel)
+    runner = RigRunner(rig, default_config(), bus=bus, report=said.append)
+    try:
+        runner.answers_missed(0.62, 1000)
+        runner.answers_missed(0.89, 1000)
+        assert said == ["simulated rig behind real time: its answers missed 62 % of the last 1000 SYNCs: the machine "
+                        "is too slow for 500 Hz; use --rate"]
+        assert runner.reports == said
+    finally:
+        bus.shutdown()

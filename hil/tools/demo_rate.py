@@ -21,6 +21,8 @@ import math
 import statistics
 import time
 
+from simulated_bus.rig_answer_ahead import MISSED_SHARE_TOO_SLOW  # the rig's own bound, on the bus's counts
+
 __all__ = ["LAW_US_PER_S_MAX", "MISSED_SHARE_TOO_SLOW", "RATE_DIVISORS", "demo_rate_hz", "law_step_us", "missed_line",
            "rate_line"]
 
@@ -31,13 +33,6 @@ LAW_US_PER_S_MAX = 6000.0
 """Law-step time per second of loop, us/s, up to which the demo's six processes keep their rate
 on two cores: a 12 us step at 500 Hz. The demo held 500 Hz with steps of 4-10 us and lost it
 at 17-23 us, where 250 Hz held (docs/benchmarks.md, 'The demo's rate on a slow machine')."""
-
-
-MISSED_SHARE_TOO_SLOW = 0.3
-"""Share of the rig's armed answer frames that the bus sent late or let expire above which a
-demo without compensation is the machine's doing: the failing 500 Hz demos of
-docs/benchmarks.md ('The demo's rate on a slow machine') missed 62 % and 89 %, a 250 Hz demo that
-compensated 11 %."""
 
 
 def law_step_us(steps: int = 400, repeats: int = 5, clock=time.perf_counter) -> float:
