@@ -148,14 +148,21 @@ def test_serial_frames_are_dated_back_to_their_first_byte():
 
 
 # --------------------------------------------------------------------------- bad input
-def test_a_stream_with_bad_input_publishes_exactly_the_good_samples():
-    b, out = bridge("psxn23")
+def good_and_bad_psxn23() -> tuple[list[bytes], list[bytes]]:
+    """Six good $PSXN,23 sentences (heave 0, 1, ... 5 cm up) and five bad ones: a bad checksum,
+    a truncated and an unknown sentence, two values out of the gateway's [mru] range."""
     good = [nmea(f"PSXN,23,0.{i},1.0,10.0,-0.0{i}") for i in range(6)]
     bad = [good[0].replace(b"0.0,1.0", b"0.9,1.0"),                 # checksum
            good[1][:14] + b"\r\n",                                  # truncated
            nmea("GPZDA,1,2,3"),                                     # unknown
            nmea("PSXN,23,0,89.0,0,0"),                              # range: beyond mru.pitch_max_rad
            nmea("PSXN,23,0,1.0,0,-9.5")]                            # range: beyond mru.heave_max_m
+    return good, bad
+
+
+def test_a_stream_with_bad_input_publishes_exactly_the_good_samples():
+    b, out = bridge("psxn23")
+    good, bad = good_and_bad_psxn23()
     t = T0
     for g, x in zip(good, bad + [b""]):
         for chunk in (g, x):

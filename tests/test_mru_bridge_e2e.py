@@ -19,7 +19,6 @@ import subprocess
 import sys
 import threading
 import time
-from functools import reduce
 
 import numpy as np
 import pytest
@@ -32,6 +31,7 @@ from hil.link.mru_input import free_udp_port
 from simulated_bus.platform import PlatformMotion
 from simulated_bus.proc import python_cmd, run_process
 from simulated_bus.system import wait_for
+from tests.test_mru_bridge import good_and_bad_psxn23
 
 
 def _hil(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
@@ -138,11 +138,6 @@ def test_each_format_goes_from_the_platform_through_the_bridge_to_zenoh(zenoh_cl
 
 
 # --------------------------------------------------------------------------- bad input, as a real process
-def _nmea(body: str) -> bytes:
-    """A sentence with its checksum, computed here (XOR of the bytes between $ and *)."""
-    return f"${body}*{reduce(lambda a, c: a ^ c, body.encode(), 0):02X}\r\n".encode()
-
-
 def test_a_stream_with_bad_input_publishes_exactly_its_good_samples(zenoh_client):
     """Datagrams with a bad checksum, a truncated or unknown sentence and values out of range
     between six good ones, into ``hil mru-bridge`` over UDP: exactly the six reach Zenoh, in order,
@@ -152,12 +147,7 @@ def test_a_stream_with_bad_input_publishes_exactly_its_good_samples(zenoh_client
     keys = zl.Keys(rig)
     got = _Collector()
     subs = [zl.Subscriber(session, keys.mru, got.mru), zl.Subscriber(session, keys.health, got.event)]
-    good = [_nmea(f"PSXN,23,0.{i},1.0,10.0,-0.0{i}") for i in range(6)]
-    bad = [good[0].replace(b"0.0,1.0", b"0.9,1.0"),            # checksum
-           good[1][:14] + b"\r\n",                             # truncated
-           _nmea("GPZDA,1,2,3"),                                # unknown
-           _nmea("PSXN,23,0,89.0,0,0"),                         # range: beyond mru.pitch_max_rad
-           _nmea("PSXN,23,0,1.0,0,-9.5")]                       # range: beyond mru.heave_max_m
+    good, bad = good_and_bad_psxn23()
     udp = ("127.0.0.1", free_udp_port())
     z = ["--zenoh-port", str(port), "--rig-name", rig]
     try:
