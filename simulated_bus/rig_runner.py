@@ -23,7 +23,7 @@ When the rig cannot keep up (the median delay between a frame's end on the wire 
 handling here above a period, or model lag dropped :data:`LAG_DROPS` times within
 :data:`LAG_DROPS_WINDOW_S`) it says so, once and again whenever it
 doubles: "simulated rig 120 ms behind real time: the machine is too slow for 500 Hz; use
---rate" (``report``, else a warning on this module's logger); and once when its armed answers
+--rate" (``report``, else a warning on this module's logger); and once when its answers
 miss their SYNCs while the model keeps up (:mod:`simulated_bus.rig_answer_ahead`): "simulated
 rig behind real time: its answers missed 62 % of the last 1000 SYNCs: ...". A node whose answer changes
 (silenced, reset, an internal fault) and any NMT command empty the mailbox: the next SYNC is
@@ -405,7 +405,7 @@ class RigRunner:
                 self._behind(med)
 
     def answers_missed(self, share: float, syncs: int) -> None:
-        """The answer ahead missed ``share`` of the last ``syncs`` SYNCs it owed an answer: said
+        """The answers to ``share`` of the last ``syncs`` SYNCs answered went out too late: said
         once (the model may keep up while the answers do not: what the gateway sees as late TPDOs)."""
         if self._said_missed:
             return

@@ -33,7 +33,9 @@ def test_cpu_per_cycle_prints_every_process_with_its_floor_and_the_total():
         assert f"floor {name}: " in out
     assert re.search(r"^  (MainThread|main)\s", out, re.M), out   # threads under their process (named, or the tid's)
     assert re.search(rf"^all six processes\s+{NUM}\s+{NUM}\s*$", out, re.M), out
-    assert re.search(r"^demo: cycles \d+", out, re.M), out
+    # the demo's own summary, whether or not it compensated long enough to measure (on a machine too
+    # slow for the bench's 500 Hz it says why: "demo: NOT MEASURED: ...")
+    assert re.search(r"^demo: .*sync_to_rpdo_p50_us \d+.*; faults ", out, re.M), out
 
 
 def test_cpu_per_cycle_refuses_counts_below_one():

@@ -140,35 +140,54 @@ def test_each_format_goes_from_the_platform_through_the_bridge_to_zenoh(zenoh_cl
 # --------------------------------------------------------------------------- bad input, as a real process
 def test_a_stream_with_bad_input_publishes_exactly_its_good_samples(zenoh_client):
     """Datagrams with a bad checksum, a truncated or unknown sentence and values out of range
-    between six good ones, into ``hil mru-bridge`` over UDP: exactly the six reach Zenoh, in order,
-    the rest are counted by reason in its summary, and a health event names the rejects."""
+    between six good ones, into ``hil mru-bridge`` over UDP: exactly the six are published, in
+    order, and the rest are counted by reason in its summary.
+
+    Zenoh delivers only to subscribers it has routed, so first a good and an unknown sentence go
+    every 0.1 s until a sample and a health event naming the reject have come through (counted:
+    the summary has them too); the stream is sent after that, once."""
     port, session = zenoh_client
     rig = "mb-bad-input"
     keys = zl.Keys(rig)
     got = _Collector()
     subs = [zl.Subscriber(session, keys.mru, got.mru), zl.Subscriber(session, keys.health, got.event)]
     good, bad = good_and_bad_psxn23()
+    probe_good, probe_bad = good[0], bad[2]                  # heave 0 (as the stream's first), and unknown
     udp = ("127.0.0.1", free_udp_port())
     z = ["--zenoh-port", str(port), "--rig-name", rig]
+
+    def rejecting() -> list[dict]:
+        with got.lock:
+            return [h for h in got.health if h.get("event") == "mru_bridge_rejecting"]
+
     try:
         with run_process(python_cmd("-m", "hil", "mru-bridge", "--format", "psxn23", "--udp", f"{udp[0]}:{udp[1]}",
                                     "--json", *z), r"hil mru-bridge: reading", start_timeout=60.0) as bridge:
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-                for g, x in zip(good, bad + [b""]):              # the last datagram is good: when its sample
-                    for d in (g, x):                             # is here, every one before it was read
+                probes = 0
+                while not (got.samples and rejecting()) and probes < 600:
+                    tx.sendto(probe_good, udp)
+                    tx.sendto(probe_bad, udp)
+                    probes += 1
+                    time.sleep(0.1)                          # pacing the probes, not a bound on anything
+                assert got.samples and rejecting(), (probes, bridge.lines[-5:])
+                for g, x in zip(good, bad + [b""]):          # the last datagram is good: when its sample
+                    for d in (g, x):                         # is here, every one before it was read
                         if d:
                             tx.sendto(d, udp)
-            assert wait_for(lambda: len(got.samples) >= len(good), 60.0), bridge.lines[-5:]
-            assert wait_for(lambda: any(h.get("event") == "mru_bridge_rejecting" for h in got.health), 30.0)
+            assert wait_for(lambda: len(got.samples) > 0 and got.samples[-1]["seq"] == probes + len(good), 60.0), \
+                bridge.lines[-5:]
         lines = list(bridge.lines)
     finally:
         for s in subs:
             s.close()
     summary = next(json.loads(line) for line in reversed(lines) if line.startswith("{"))
-    assert summary["published"] == len(got.samples) == len(good)
-    assert summary["rejected"] == {"checksum": 1, "truncated": 1, "unknown": 1, "range": 2}
-    assert [s["heave_m"] for s in got.samples] == [pytest.approx(i / 100) for i in range(6)]    # heave up
-    assert [s["seq"] for s in got.samples] == sorted(s["seq"] for s in got.samples)
+    assert summary["published"] == probes + len(good)
+    assert summary["rejected"] == {"checksum": 1, "truncated": 1, "unknown": 1 + probes, "range": 2}
+    stream = [s for s in got.samples if s["seq"] > probes]
+    assert [s["heave_m"] for s in stream] == [pytest.approx(i / 100) for i in range(6)]    # heave up
+    assert [s["seq"] for s in stream] == list(range(probes + 1, probes + 7))
+    assert rejecting()[0]["reason"] == "unknown"
 
 
 # --------------------------------------------------------------------------- the whole demo through the bridge
