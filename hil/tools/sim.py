@@ -104,7 +104,6 @@ class _Recorder(SimHardware):
         self.loop: ControlLoop | None = None
         self.rows: list[tuple[float, ...]] = []       # one row of COLUMNS per cycle (an array at the end)
         self.n_cycles = n_cycles
-        self.k = 0
         self.target = (0.0, 0.0)
         self._progress = progress
         self._per_progress = max(1, int(cfg.controller.rate_hz))
@@ -119,11 +118,11 @@ class _Recorder(SimHardware):
 
     def start_cycle(self) -> None:
         super().start_cycle()
-        if self.k:
+        if self.rows:
             self.offer_mru(self.t_s)
 
     def write(self, u: tuple[float, float, float], active: bool) -> None:
-        if not self._wrote and self.k < self.n_cycles:
+        if not self._wrote and len(self.rows) < self.n_cycles:
             t = self.t_s
             (h, hd, ph, phd), _ = self.motion(t)
             x = self.x
@@ -135,9 +134,9 @@ class _Recorder(SimHardware):
             tx, ty = self.target
             self.rows.append((t, h, hd, ph, phd, *x[0:12], cmd[0], cmd[1], cmd[2], x[12], x[13], x[14],
                               xe, ye, xe - tx, ye - ty, xr[0], xr[1]))
-            self.k += 1
-            if self._progress is not None and self.k % self._per_progress == 0:
-                self._progress(self.k / self.n_cycles)
+            k = len(self.rows)
+            if self._progress is not None and k % self._per_progress == 0:
+                self._progress(k / self.n_cycles)
         super().write(u, active)
 
 
